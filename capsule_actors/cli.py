@@ -1,0 +1,73 @@
+"""Command-line entry point: ``capsule-actors COMMAND ...``.
+
+Each command lives in ``capsule_actors.commands.<name>`` and exposes
+``add_parser(subparsers)`` (which must set ``func`` via ``set_defaults``) and
+keeps heavy imports inside its run function so ``--help`` stays fast.
+Expected errors (:class:`~capsule_actors.errors.CapsuleError`) become one line
+on stderr and the error's exit code; anything else is a bug and keeps its
+traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from capsule_actors import __version__
+from capsule_actors.errors import CapsuleError
+
+# Order is the order shown in --help. A module that does not exist yet is
+# skipped so partially built trees still run.
+COMMAND_MODULES: tuple[str, ...] = (
+    "run",
+    "replay",
+    "info",
+    "recover",
+    "scenario",
+    "faults",
+    "device",
+    "reproduce",
+    "plan",
+    "bench",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="capsule-actors",
+        description="Robot-assisted lens-capsule cleaning: simulate, run, record, replay.",
+    )
+    parser.add_argument("--version", action="version", version=f"capsule-actors {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(f"capsule_actors.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"capsule_actors.commands.{name}":
+                continue
+            raise
+        module.add_parser(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        code = args.func(args)
+    except CapsuleError as exc:
+        print(f"capsule-actors {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"capsule-actors {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,133 @@
+"""Typed messages that flow between actors.
+
+Every message is a frozen :class:`msgspec.Struct` deriving from
+:class:`Message`; the runtime encodes them as MessagePack and publishes a JSON
+Schema for each type as its MCAP channel schema. Units are SI and carried in
+field names; timestamps are integer nanoseconds on the run's clock.
+
+Arrays travel as little-endian ``bytes`` plus a dtype/shape description so the
+encoding is exact and compact; helpers convert to numpy at the actor edge.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import msgspec
+import numpy as np
+
+
+class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Base of every message. ``stamp_ns`` is when the producer made it."""
+
+    stamp_ns: int
+
+    # Bumped when a type's fields change incompatibly; part of the schema name.
+    schema_version: ClassVar[int] = 1
+
+
+def f32_bytes(values: np.ndarray) -> bytes:
+    """Encode a float array as little-endian float32 bytes (exact, compact)."""
+    return np.ascontiguousarray(values, dtype="<f4").tobytes()
+
+
+def f32_array(data: bytes) -> np.ndarray:
+    """Decode :func:`f32_bytes` output (read-only view)."""
+    return np.frombuffer(data, dtype="<f4")
+
+
+# --------------------------------------------------------------- devices -> system
+
+
+class AScanBlock(Message, frozen=True):
+    """One averaged A-scan from the intraocular OCT: intensity vs optical depth.
+
+    ``samples`` is float32 little-endian; sample ``i`` sits at optical path
+    length ``i * sample_spacing_m`` from the fibre tip (optical, i.e. n x
+    geometric). ``lines_averaged`` raw lines were averaged into it.
+    """
+
+    seq: int
+    sample_spacing_m: float
+    lines_averaged: int
+    samples: bytes
+
+
+class JointState(Message, frozen=True):
+    """Measured joint positions of the RCM arm (encoders) and the XYZ stage."""
+
+    theta1_rad: float
+    theta2_rad: float
+    d3_m: float
+    theta4_rad: float
+    stage_x_m: float = 0.0
+    stage_y_m: float = 0.0
+    stage_z_m: float = 0.0
+    following_error_m: float = 0.0
+    fault: str = ""
+
+
+class Pressure(Message, frozen=True):
+    """Intraocular pressure reading."""
+
+    iop_pa: float
+
+
+class SwitchState(Message, frozen=True):
+    """Optical switch channel as echoed by the device (1 = intraocular, 2 = transpupillary)."""
+
+    channel: int
+
+
+# --------------------------------------------------------------- within the system
+
+
+class Distance(Message, frozen=True):
+    """Tracker output: physical tool-to-tissue distance along the fibre axis.
+
+    ``found`` is False when the window search found nothing and the previous
+    value was held; ``window_m`` is the current search half-width.
+    """
+
+    seq: int
+    distance_m: float
+    found: bool
+    window_m: float
+
+
+class DistanceEstimate(Message, frozen=True):
+    """Kalman-smoothed distance and its rate, with the filter's 1-sigma."""
+
+    distance_m: float
+    velocity_m_s: float
+    sigma_m: float
+    innovation_gated: bool = False
+
+
+class JointCommand(Message, frozen=True):
+    """Position set-point for the arm, as requested by the controller or planner."""
+
+    theta1_rad: float
+    theta2_rad: float
+    d3_m: float
+    theta4_rad: float
+    source: str = ""
+
+
+class SwitchCommand(Message, frozen=True):
+    channel: int
+
+
+class SafetyEvent(Message, frozen=True):
+    """A supervisor decision: ``level`` is "info", "warn", "retract" or "fault"."""
+
+    level: str
+    reason: str
+    detail: str = ""
+
+
+class OperatorCommand(Message, frozen=True):
+    """An operator request: "start", "pause", "resume", "abort"."""
+
+    command: str
+    argument: str = ""
