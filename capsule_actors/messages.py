@@ -131,3 +131,24 @@ class OperatorCommand(Message, frozen=True):
 
     command: str
     argument: str = ""
+
+
+class Volume(Message, frozen=True):
+    """One transpupillary OCT volume (V-scan), as the OCT sees it (uncorrected).
+
+    ``voxels`` is uint8 intensity, C order, shape ``(n_x, n_y, n_z)``: x and y
+    are the galvo scan axes (lateral), z is optical depth along the OCT beam.
+    Voxel ``(i, j, k)`` is the apparent point ``origin_m + (i*dx, j*dy,
+    k*dz)`` in the OCT frame ({o}): apparent, because depth is optical path
+    length and the beam is refracted at the cornea (see
+    ``capsule_actors.refraction`` for the correction). ``z_actuator_m`` is the
+    position of the OCT's Z actuator when the volume was taken (already
+    folded into ``origin_m``).
+    """
+
+    seq: int
+    shape: tuple[int, int, int]
+    voxel_size_m: tuple[float, float, float]
+    origin_m: tuple[float, float, float]
+    z_actuator_m: float
+    voxels: bytes
