@@ -12,7 +12,8 @@
     ├── UnsafeRun                     the supervisor faulted the run   -> exit 1
     ├── DeviceError                   a device misbehaved (operating error)
     │   ├── DeviceTimeout             no reply within the deadline
-    │   └── DeviceDisconnected        the port went away
+    │   ├── DeviceDisconnected        the port went away
+    │   └── DeviceRejected            the device refused a command (ERR reply)
     ├── ChannelOverflow               a ``fault``-policy channel overflowed
     ├── SystemFault                   supervision escalated an actor failure
     └── FitError                      a fit could not be made from the data
@@ -82,3 +83,7 @@ class SystemFault(CapsuleError):
 
 class FitError(CapsuleError):
     pass
+
+
+class DeviceRejected(DeviceError):
+    """The device answered with a well-formed refusal (e.g. ``ERR 4 LIMIT``)."""
