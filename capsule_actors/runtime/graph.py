@@ -1,0 +1,304 @@
+"""The wiring: one :class:`Graph` declares actors, topics, timers, sources, sinks.
+
+A topic has exactly one producer (an actor output, a source or a timer) and
+one message type. Subscribers (actors and sinks) each declare, per topic, the
+overflow policy of the edge into their single bounded inbox. :meth:`Graph.validate`
+checks the structure; :func:`~capsule_actors.runtime.kernel.run_graph` also
+instantiates each actor and checks the types it ``accepts``. Any problem
+raises :class:`GraphError` before anything runs.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+from collections.abc import Awaitable, Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Literal, Protocol
+
+from capsule_actors.errors import ScenarioError
+from capsule_actors.messages import Message
+from capsule_actors.runtime.codec import schema_name
+from capsule_actors.runtime.records import RUNTIME_TOPIC_PREFIX, Tick
+
+if TYPE_CHECKING:
+    from capsule_actors.runtime.kernel import SinkContext, SourceContext
+
+Policy = Literal["block", "drop_oldest", "drop_newest", "fault"]
+POLICIES: tuple[str, ...] = ("block", "drop_oldest", "drop_newest", "fault")
+MAX_CAPACITY = 65_536  # an inbox deeper than this is a design error, not a buffer
+MAX_RESTARTS_LIMIT = 100
+
+
+class GraphError(ScenarioError):
+    """The wiring is invalid; the run refuses to start (CLI exit 2)."""
+
+
+class Actor(Protocol):
+    """What the runtime calls. State lives in the object; no I/O, no clock reads.
+
+    ``accepts`` lists the message types the handler takes; ``handle`` returns
+    the (topic, message) pairs to publish, in order. It must be a pure function
+    of the actor's state, the message and ``now_ns``.
+    """
+
+    accepts: tuple[type[Message], ...]
+
+    def handle(self, msg: Message, now_ns: int) -> Iterable[tuple[str, Message]]: ...
+
+
+SourceFn = Callable[["SourceContext"], Awaitable[None]]
+SinkFn = Callable[["SinkContext"], Awaitable[None]]
+
+
+@dataclass(frozen=True)
+class Supervision:
+    """Per-actor failure policy.
+
+    ``restart``: after the n-th failure (n <= ``max_restarts``) wait
+    ``min(backoff_initial_s * 2**(n-1), backoff_max_s)`` and continue with a
+    fresh instance from the factory; the next failure escalates.
+    ``escalate``: the first failure raises :class:`~capsule_actors.errors.SystemFault`.
+    """
+
+    policy: Literal["restart", "escalate"] = "escalate"
+    max_restarts: int = 3
+    backoff_initial_s: float = 0.01
+    backoff_max_s: float = 1.0
+
+    def backoff_s(self, restart_number: int) -> float:
+        assert restart_number >= 1, restart_number
+        return min(self.backoff_initial_s * 2 ** (restart_number - 1), self.backoff_max_s)
+
+
+ESCALATE = Supervision()
+
+
+def restart(max_restarts: int = 3, backoff_initial_s: float = 0.01,
+            backoff_max_s: float = 1.0) -> Supervision:
+    """Shorthand for a restart-with-bounded-backoff :class:`Supervision`."""
+    return Supervision("restart", max_restarts, backoff_initial_s, backoff_max_s)
+
+
+@dataclass(frozen=True)
+class ActorSpec:
+    name: str
+    factory: str  # "module:qualname" of a callable(**config) -> Actor
+    config: Mapping[str, Any]
+    capacity: int | None
+    inputs: Mapping[str, str]  # topic -> overflow policy
+    outputs: Mapping[str, type[Message]]  # topic -> type
+    supervision: Supervision
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    name: str
+    topic: str
+    msg_type: type[Message]
+    run: SourceFn
+
+
+@dataclass(frozen=True)
+class TimerSpec:
+    topic: str
+    period_ns: int
+    phase_ns: int
+
+
+@dataclass(frozen=True)
+class SinkSpec:
+    name: str
+    topic: str
+    capacity: int | None
+    policy: str
+    run: SinkFn
+
+
+@dataclass
+class Graph:
+    """The whole system's wiring, declared in one place.
+
+    ``seed`` drives every source's ``numpy.random.Generator``; ``config`` is
+    recorded verbatim in the run metadata (must be JSON-serialisable).
+    """
+
+    name: str
+    seed: int = 0
+    config: Mapping[str, Any] = field(default_factory=dict)
+    actors: dict[str, ActorSpec] = field(default_factory=dict)
+    sources: dict[str, SourceSpec] = field(default_factory=dict)
+    timers: dict[str, TimerSpec] = field(default_factory=dict)
+    sinks: dict[str, SinkSpec] = field(default_factory=dict)
+
+    def actor(self, name: str, factory: Callable[..., Actor] | str, *,
+              capacity: int | None = None, inputs: Mapping[str, str],
+              outputs: Mapping[str, type[Message]] | None = None,
+              config: Mapping[str, Any] | None = None,
+              supervision: Supervision = ESCALATE) -> None:
+        """Declare an actor built by ``factory(**config)`` (a module-level callable)."""
+        self._claim(name)
+        self.actors[name] = ActorSpec(name, factory_ref(factory), dict(config or {}), capacity,
+                                      dict(inputs), dict(outputs or {}), supervision)
+
+    def source(self, name: str, *, topic: str, msg_type: type[Message], run: SourceFn) -> None:
+        """Declare a driver source: ``await run(ctx)`` publishes ``msg_type`` on ``topic``."""
+        self._claim(name)
+        self.sources[name] = SourceSpec(name, topic, msg_type, run)
+
+    def timer(self, topic: str, *, period_s: float, phase_s: float = 0.0) -> None:
+        """Declare a timer publishing :class:`Tick` on ``topic`` every ``period_s``."""
+        self._claim(topic)
+        period_ns = round(period_s * 1e9)
+        phase_ns = round(phase_s * 1e9)
+        if period_ns <= 0 or phase_ns < 0:
+            raise GraphError(f"timer {topic!r}: period must be > 0 and phase >= 0")
+        self.timers[topic] = TimerSpec(topic, period_ns, phase_ns)
+
+    def sink(self, name: str, *, topic: str, capacity: int | None = None,
+             policy: str = "block", run: SinkFn) -> None:
+        """Declare a driver sink: ``await run(ctx)`` consumes ``topic`` via ``ctx.receive()``."""
+        self._claim(name)
+        self.sinks[name] = SinkSpec(name, topic, capacity, policy, run)
+
+    def _claim(self, name: str) -> None:
+        if not name or name.startswith(RUNTIME_TOPIC_PREFIX):
+            raise GraphError(f"name {name!r} is empty or uses the reserved prefix")
+        if name in self.actors or name in self.sources or name in self.sinks \
+                or name in self.timers:
+            raise GraphError(f"name {name!r} declared twice")
+
+    # ------------------------------------------------------------- validation
+
+    def topic_types(self) -> dict[str, tuple[type[Message], str]]:
+        """topic -> (message type, producer name); raises on a second producer."""
+        topics: dict[str, tuple[type[Message], str]] = {}
+
+        def add(topic: str, msg_type: type[Message], producer: str) -> None:
+            if topic.startswith(RUNTIME_TOPIC_PREFIX):
+                raise GraphError(f"{producer}: topic {topic!r} uses the reserved prefix")
+            if topic in topics:
+                raise GraphError(f"topic {topic!r} has two producers: "
+                                 f"{topics[topic][1]!r} and {producer!r}")
+            if not (isinstance(msg_type, type) and issubclass(msg_type, Message)):
+                raise GraphError(f"{producer}: topic {topic!r} type {msg_type!r} is not a Message")
+            topics[topic] = (msg_type, producer)
+
+        for timer in self.timers.values():
+            add(timer.topic, Tick, timer.topic)
+        for src in self.sources.values():
+            add(src.topic, src.msg_type, src.name)
+        for spec in self.actors.values():
+            for topic, msg_type in spec.outputs.items():
+                add(topic, msg_type, spec.name)
+        return topics
+
+    def validate(self) -> None:
+        """Check capacities, policies, topics and factories; raise :class:`GraphError`."""
+        topics = self.topic_types()
+        for spec in self.actors.values():
+            _check_capacity(spec.name, spec.capacity)
+            if not spec.inputs:
+                raise GraphError(f"actor {spec.name!r} has no inputs")
+            for topic, policy in spec.inputs.items():
+                _check_edge(spec.name, topic, policy, topics)
+            _check_supervision(spec.name, spec.supervision)
+            resolve_factory(spec.factory)
+            try:
+                json.dumps(spec.config, sort_keys=True)
+            except TypeError as exc:
+                raise GraphError(f"actor {spec.name!r}: config is not JSON: {exc}") from exc
+        for sink in self.sinks.values():
+            _check_capacity(sink.name, sink.capacity)
+            _check_edge(sink.name, sink.topic, sink.policy, topics)
+        try:
+            json.dumps(self.config, sort_keys=True)
+        except TypeError as exc:
+            raise GraphError(f"graph config is not JSON: {exc}") from exc
+
+    def check_accepts(self, name: str, actor: Actor) -> None:
+        """Refuse an actor instance whose ``accepts`` misses one of its input types."""
+        accepts = getattr(actor, "accepts", None)
+        if not isinstance(accepts, tuple) or not accepts:
+            raise GraphError(f"actor {name!r}: 'accepts' must be a non-empty tuple of types")
+        if not callable(getattr(actor, "handle", None)):
+            raise GraphError(f"actor {name!r}: no handle(msg, now_ns) method")
+        topics = self.topic_types()
+        for topic in self.actors[name].inputs:
+            msg_type = topics[topic][0]
+            if not issubclass(msg_type, accepts):
+                raise GraphError(f"actor {name!r}: input {topic!r} carries {msg_type.__name__}, "
+                                 f"but it accepts {[t.__name__ for t in accepts]}")
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-able description, recorded in every run's metadata; replay reads it."""
+        topics = self.topic_types()
+        return {
+            "name": self.name,
+            "seed": self.seed,
+            "config": self.config,
+            "topics": {t: {"schema": schema_name(m), "producer": p}
+                       for t, (m, p) in sorted(topics.items())},
+            "actors": {a.name: {"factory": a.factory, "config": a.config,
+                                "capacity": a.capacity, "inputs": dict(a.inputs),
+                                "outputs": sorted(a.outputs),
+                                "supervision": vars(a.supervision)}
+                       for a in self.actors.values()},
+            "sources": {s.name: {"topic": s.topic} for s in self.sources.values()},
+            "timers": {t.topic: {"period_ns": t.period_ns, "phase_ns": t.phase_ns}
+                       for t in self.timers.values()},
+            "sinks": {s.name: {"topic": s.topic, "capacity": s.capacity, "policy": s.policy}
+                      for s in self.sinks.values()},
+        }
+
+
+def factory_ref(factory: Callable[..., Actor] | str) -> str:
+    """``"module:qualname"`` of a module-level factory, checked to resolve back to it."""
+    if isinstance(factory, str):
+        resolve_factory(factory)
+        return factory
+    ref = f"{factory.__module__}:{factory.__qualname__}"
+    if "<" in ref or resolve_factory(ref) is not factory:
+        raise GraphError(f"factory {ref} is not an importable module-level callable "
+                         "(replay must rebuild the actor from its name)")
+    return ref
+
+
+def resolve_factory(ref: str) -> Callable[..., Actor]:
+    """Import ``"module:qualname"``; raise :class:`GraphError` if it does not resolve."""
+    module_name, sep, qualname = ref.partition(":")
+    if not sep or not module_name or not qualname:
+        raise GraphError(f"factory {ref!r} is not 'module:qualname'")
+    try:
+        obj: Any = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise GraphError(f"factory {ref!r}: cannot import {module_name!r}: {exc}") from exc
+    for part in qualname.split("."):
+        obj = getattr(obj, part, None)
+    if not callable(obj):
+        raise GraphError(f"factory {ref!r} does not name a callable")
+    return obj
+
+
+def _check_capacity(name: str, capacity: int | None) -> None:
+    if capacity is None:
+        raise GraphError(f"{name!r}: inbox capacity is required")
+    if not isinstance(capacity, int) or not 1 <= capacity <= MAX_CAPACITY:
+        raise GraphError(f"{name!r}: capacity {capacity!r} not an int in 1..{MAX_CAPACITY}")
+
+
+def _check_edge(name: str, topic: str, policy: str,
+                topics: Mapping[str, tuple[type[Message], str]]) -> None:
+    if topic not in topics:
+        raise GraphError(f"{name!r}: input topic {topic!r} has no producer")
+    if policy not in POLICIES:
+        raise GraphError(f"{name!r}: policy {policy!r} for {topic!r} not one of {POLICIES}")
+
+
+def _check_supervision(name: str, sup: Supervision) -> None:
+    if sup.policy not in ("restart", "escalate"):
+        raise GraphError(f"actor {name!r}: supervision policy {sup.policy!r}")
+    if not 0 <= sup.max_restarts <= MAX_RESTARTS_LIMIT:
+        raise GraphError(f"actor {name!r}: max_restarts {sup.max_restarts} out of range")
+    if not 0 < sup.backoff_initial_s <= sup.backoff_max_s:
+        raise GraphError(f"actor {name!r}: need 0 < backoff_initial_s <= backoff_max_s")

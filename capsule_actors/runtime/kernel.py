@@ -1,0 +1,519 @@
+"""The runtime kernel: inboxes, overflow policies, supervision, recording.
+
+:func:`run_graph` validates a :class:`~capsule_actors.runtime.graph.Graph`,
+builds every actor from its factory, and runs actors, timers, sources, sinks
+and the recorder's flusher as tasks of one task group until ``duration_s`` of
+clock time has passed (or a fault). Each actor task takes one message at a
+time from its bounded inbox, records a
+:class:`~capsule_actors.runtime.records.Consumed` record, calls the synchronous
+handler and publishes what it returned. Every published message is recorded
+once on its topic's channel (MCAP ``sequence`` = the topic's counter).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import zlib
+from collections import deque
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import anyio
+import numpy as np
+
+from capsule_actors import __version__
+from capsule_actors.errors import CapsuleError, ChannelOverflow, SystemFault
+from capsule_actors.messages import Message
+from capsule_actors.runtime.clock import Clock, VirtualClock, WallClock, run_virtual, run_wall
+from capsule_actors.runtime.codec import encode
+from capsule_actors.runtime.graph import Actor, Graph, GraphError, resolve_factory
+from capsule_actors.runtime.recorder import Recorder, RecorderStats
+from capsule_actors.runtime.records import (
+    CONSUMED_TOPIC_PREFIX,
+    DROP_TOPIC,
+    SUPERVISION_TOPIC,
+    Consumed,
+    Drop,
+    SupervisionEvent,
+    Tick,
+)
+
+RUN_METADATA = "capsule_actors.run"
+RUN_END_METADATA = "capsule_actors.run_end"
+MAX_OUTPUTS_PER_MESSAGE = 1024  # a handler returning more is a bug, not a burst
+
+
+@dataclass
+class RunResult:
+    """Counters of one run; ``drops`` is keyed ``"topic->subscriber"``."""
+
+    start_ns: int
+    end_ns: int
+    published: dict[str, int]
+    consumed: dict[str, int]
+    drops: dict[str, int]
+    restarts: dict[str, int]
+    recorder: RecorderStats | None
+
+
+class _Inbox:
+    """A bounded FIFO with one consumer; waits are plain asyncio futures."""
+
+    __slots__ = ("capacity", "items", "loop", "owner", "putters", "waiter")
+
+    def __init__(self, owner: str, capacity: int) -> None:
+        import asyncio
+
+        self.owner = owner
+        self.capacity = capacity
+        self.items: deque[tuple[_Topic, int, Message]] = deque()
+        self.loop = asyncio.get_running_loop()
+        self.waiter: Any = None
+        self.putters: deque[Any] = deque()
+
+    def put_nowait(self, item: tuple[_Topic, int, Message]) -> None:
+        assert len(self.items) < self.capacity
+        self.items.append(item)
+        waiter = self.waiter
+        if waiter is not None:
+            self.waiter = None
+            if not waiter.done():
+                waiter.set_result(None)
+
+    async def put(self, item: tuple[_Topic, int, Message]) -> None:
+        """Wait for room (block policy), FIFO among blocked producers."""
+        while len(self.items) >= self.capacity:
+            fut = self.loop.create_future()
+            self.putters.append(fut)
+            try:
+                await fut
+            finally:
+                if fut in self.putters:
+                    self.putters.remove(fut)
+        self.put_nowait(item)
+
+    async def get(self) -> tuple[_Topic, int, Message]:
+        while not self.items:
+            fut = self.loop.create_future()
+            self.waiter = fut
+            try:
+                await fut
+            finally:
+                self.waiter = None
+        item = self.items.popleft()
+        while self.putters:
+            putter = self.putters.popleft()
+            if not putter.done():
+                putter.set_result(None)
+                break
+        return item
+
+
+@dataclass(eq=False)
+class _Edge:
+    subscriber: str
+    inbox: _Inbox
+    policy: str
+    dropped: int = 0
+
+
+@dataclass(eq=False)
+class _Topic:
+    name: str
+    msg_type: type[Message]
+    producer: str
+    channel_id: int = 0
+    seq: int = 0
+    edges: list[_Edge] = field(default_factory=list)
+
+
+@dataclass(eq=False)
+class _ActorState:
+    name: str
+    instance: Actor
+    inbox: _Inbox
+    outputs: dict[str, _Topic]
+    consumed_channel: int = 0
+    consumed: int = 0
+    restarts: int = 0
+
+
+class SourceContext:
+    """Handed to a source: publish on its topic, read the clock, draw random numbers."""
+
+    def __init__(self, kernel: _Kernel, name: str, topic: _Topic) -> None:
+        self.name = name
+        self.clock: Clock = kernel.clock
+        self.topic = topic.name
+        self.msg_type = topic.msg_type
+        # One generator per source, derived from the run seed and the source name.
+        self.rng = np.random.default_rng([kernel.graph.seed, zlib.crc32(name.encode())])
+        self._kernel = kernel
+        self._topic = topic
+
+    def now_ns(self) -> int:
+        return self.clock.now_ns()
+
+    async def publish(self, msg: Message) -> None:
+        """Record and deliver ``msg`` (must be the topic's type); may wait on a full inbox."""
+        if type(msg) is not self._topic.msg_type:
+            raise TypeError(f"source {self.name!r}: {type(msg).__name__} on {self.topic!r} "
+                            f"which carries {self._topic.msg_type.__name__}")
+        await self._kernel.publish(self._topic, msg)
+
+
+class SinkContext:
+    """Handed to a sink: receive messages of its topic in order."""
+
+    def __init__(self, kernel: _Kernel, name: str, topic: str, inbox: _Inbox) -> None:
+        self.name = name
+        self.clock: Clock = kernel.clock
+        self.topic = topic
+        self._inbox = inbox
+
+    async def receive(self) -> Message:
+        if self._inbox.items:
+            item = self._inbox.items.popleft()
+            while self._inbox.putters:
+                putter = self._inbox.putters.popleft()
+                if not putter.done():
+                    putter.set_result(None)
+                    break
+            return item[2]
+        return (await self._inbox.get())[2]
+
+    def __aiter__(self) -> SinkContext:
+        return self
+
+    async def __anext__(self) -> Message:
+        return await self.receive()
+
+
+class _Kernel:
+    def __init__(self, graph: Graph, clock: Clock, recorder: Recorder | None) -> None:
+        self.graph = graph
+        self.clock = clock
+        self.recorder = recorder
+        self.topics: dict[str, _Topic] = {}
+        self.actors: dict[str, _ActorState] = {}
+        self.sink_inboxes: dict[str, _Inbox] = {}
+        self.drop_channel = 0
+        self.supervision_channel = 0
+        self.start_ns = clock.now_ns()
+
+    # ------------------------------------------------------------- building
+
+    def build(self) -> None:
+        graph = self.graph
+        graph.validate()
+        for topic, (msg_type, producer) in sorted(graph.topic_types().items()):
+            self.topics[topic] = _Topic(topic, msg_type, producer)
+        for spec in graph.actors.values():
+            instance = resolve_factory(spec.factory)(**spec.config)
+            graph.check_accepts(spec.name, instance)
+            assert spec.capacity is not None
+            inbox = _Inbox(spec.name, spec.capacity)
+            outputs = {t: self.topics[t] for t in spec.outputs}
+            self.actors[spec.name] = _ActorState(spec.name, instance, inbox, outputs)
+            for topic, policy in spec.inputs.items():
+                self.topics[topic].edges.append(_Edge(spec.name, inbox, policy))
+        for sink in graph.sinks.values():
+            assert sink.capacity is not None
+            inbox = _Inbox(sink.name, sink.capacity)
+            self.sink_inboxes[sink.name] = inbox
+            self.topics[sink.topic].edges.append(_Edge(sink.name, inbox, sink.policy))
+        if self.recorder is not None:
+            self._register_channels(self.recorder)
+
+    def _register_channels(self, rec: Recorder) -> None:
+        rec.add_metadata(RUN_METADATA, run_metadata(self.graph, self.clock, self.start_ns))
+        for topic in self.topics.values():
+            topic.channel_id = rec.add_channel(topic.name, topic.msg_type,
+                                               {"producer": topic.producer})
+        for state in self.actors.values():
+            state.consumed_channel = rec.add_channel(CONSUMED_TOPIC_PREFIX + state.name,
+                                                     Consumed, {"actor": state.name})
+        self.drop_channel = rec.add_channel(DROP_TOPIC, Drop)
+        self.supervision_channel = rec.add_channel(SUPERVISION_TOPIC, SupervisionEvent)
+
+    # ------------------------------------------------------------- data path
+
+    async def publish(self, topic: _Topic, msg: Message) -> None:
+        seq = topic.seq
+        topic.seq = seq + 1
+        rec = self.recorder
+        if rec is not None:
+            rec.write(topic.channel_id, self.clock.now_ns(), seq, encode(msg))
+        for edge in topic.edges:
+            inbox = edge.inbox
+            if len(inbox.items) < inbox.capacity:
+                inbox.put_nowait((topic, seq, msg))
+            elif edge.policy == "block":
+                await inbox.put((topic, seq, msg))
+            else:
+                self._overflow(edge, topic, seq, msg)
+
+    def _overflow(self, edge: _Edge, topic: _Topic, seq: int, msg: Message) -> None:
+        lost_seq = seq
+        if edge.policy == "drop_oldest":
+            # Oldest queued message of the same topic; never one of another
+            # (possibly blocking) topic. None queued: the new one is dropped.
+            for i, queued in enumerate(edge.inbox.items):
+                if queued[0] is topic:
+                    lost_seq = queued[1]
+                    del edge.inbox.items[i]
+                    edge.inbox.put_nowait((topic, seq, msg))
+                    break
+        edge.dropped += 1
+        now_ns = self.clock.now_ns()
+        if self.recorder is not None:
+            drop = Drop(stamp_ns=now_ns, topic=topic.name, topic_seq=lost_seq,
+                        subscriber=edge.subscriber, policy=edge.policy,
+                        dropped_total=edge.dropped)
+            self.recorder.write(self.drop_channel, now_ns, edge.dropped - 1, encode(drop))
+        if edge.policy == "fault":
+            raise ChannelOverflow(
+                f"topic {topic.name!r} -> {edge.subscriber!r}: inbox full "
+                f"(capacity {edge.inbox.capacity}) under fault policy at t={now_ns} ns")
+
+    async def run_actor(self, state: _ActorState) -> None:
+        inbox = state.inbox
+        clock = self.clock
+        rec = self.recorder
+        while True:
+            if inbox.items:
+                topic, topic_seq, msg = inbox.items.popleft()
+                while inbox.putters:
+                    putter = inbox.putters.popleft()
+                    if not putter.done():
+                        putter.set_result(None)
+                        break
+            else:
+                topic, topic_seq, msg = await inbox.get()
+            now_ns = clock.now_ns()
+            cseq = state.consumed
+            state.consumed = cseq + 1
+            if rec is not None:
+                rec.write(state.consumed_channel, now_ns, cseq, encode(
+                    Consumed(stamp_ns=now_ns, seq=cseq, topic=topic.name, topic_seq=topic_seq)))
+            try:
+                outputs = collect_outputs(state.name, state.instance, state.outputs, msg, now_ns)
+            except Exception as exc:  # the handler failed: supervision decides
+                await self._supervise(state, exc, cseq)
+                continue
+            for out_topic, out_msg in outputs:
+                await self.publish(out_topic, out_msg)
+
+    async def _supervise(self, state: _ActorState, exc: Exception, cseq: int) -> None:
+        spec = self.graph.actors[state.name]
+        sup = spec.supervision
+        now_ns = self.clock.now_ns()
+        error = f"{type(exc).__name__}: {exc}"
+        if sup.policy == "restart" and state.restarts < sup.max_restarts:
+            attempt = state.restarts + 1
+            backoff_s = sup.backoff_s(attempt)
+            self._record_supervision(state.name, "restart", cseq, attempt, backoff_s, error, now_ns)
+            await self.clock.sleep(backoff_s)
+            state.instance = resolve_factory(spec.factory)(**spec.config)
+            state.restarts = attempt
+            return
+        self._record_supervision(state.name, "escalate", cseq, state.restarts + 1, 0.0, error,
+                                 now_ns)
+        raise SystemFault(f"actor {state.name!r} failed at consumption {cseq} "
+                          f"after {state.restarts} restart(s): {error}") from exc
+
+    def _record_supervision(self, actor: str, action: str, cseq: int, attempt: int,
+                            backoff_s: float, error: str, now_ns: int) -> None:
+        if self.recorder is None:
+            return
+        event = SupervisionEvent(stamp_ns=now_ns, actor=actor, action=action, consumed_seq=cseq,
+                                 attempt=attempt, backoff_s=backoff_s, error=error)
+        self.recorder.write(self.supervision_channel, now_ns, 0, encode(event))
+
+    async def run_timer(self, topic: _Topic, period_ns: int, phase_ns: int) -> None:
+        k = 0
+        while True:
+            t_ns = self.start_ns + phase_ns + k * period_ns
+            await self.clock.sleep_until(t_ns)
+            await self.publish(topic, Tick(stamp_ns=t_ns, seq=k, period_ns=period_ns))
+            k += 1
+
+    async def run_source(self, name: str) -> None:
+        spec = self.graph.sources[name]
+        await _escalating(name, spec.run(SourceContext(self, name, self.topics[spec.topic])))
+
+    async def run_sink(self, name: str) -> None:
+        spec = self.graph.sinks[name]
+        ctx = SinkContext(self, name, spec.topic, self.sink_inboxes[name])
+        await _escalating(name, spec.run(ctx))
+
+    def result(self, recorder_stats: RecorderStats | None) -> RunResult:
+        drops = {f"{t.name}->{e.subscriber}": e.dropped
+                 for t in self.topics.values() for e in t.edges}
+        return RunResult(
+            start_ns=self.start_ns, end_ns=self.clock.now_ns(),
+            published={t.name: t.seq for t in self.topics.values()},
+            consumed={a.name: a.consumed for a in self.actors.values()},
+            drops=drops, restarts={a.name: a.restarts for a in self.actors.values()},
+            recorder=recorder_stats)
+
+
+async def _escalating(name: str, coro: Any) -> None:
+    """Drivers have no restart policy: a raising source or sink is a system fault."""
+    try:
+        await coro
+    except CapsuleError:
+        raise
+    except Exception as exc:
+        raise SystemFault(f"driver {name!r} failed: {type(exc).__name__}: {exc}") from exc
+
+
+def collect_outputs(name: str, actor: Actor, outputs: dict[str, _Topic] | dict[str, Any],
+                    msg: Message, now_ns: int) -> list[tuple[Any, Message]]:
+    """Run the handler and check every output's topic and exact type.
+
+    Returns ``(outputs[topic], message)`` pairs; raises ``TypeError`` on an
+    undeclared topic or a wrong type (an actor bug, handled by supervision).
+    """
+    result: list[tuple[Any, Message]] = []
+    for topic_name, out in actor.handle(msg, now_ns) or ():
+        topic = outputs.get(topic_name)
+        if topic is None:
+            raise TypeError(f"actor {name!r} published on undeclared topic {topic_name!r}")
+        expected = topic.msg_type if isinstance(topic, _Topic) else topic
+        if type(out) is not expected:
+            raise TypeError(f"actor {name!r}: {type(out).__name__} on {topic_name!r}, "
+                            f"expected {expected.__name__}")
+        result.append((topic, out))
+        if len(result) > MAX_OUTPUTS_PER_MESSAGE:
+            raise TypeError(f"actor {name!r} returned more than {MAX_OUTPUTS_PER_MESSAGE} outputs")
+    return result
+
+
+def git_revision() -> str:
+    """The checkout's ``git rev-parse HEAD`` (with ``+dirty``), or "" when unknown."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=5, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+    return rev
+
+
+def run_metadata(graph: Graph, clock: Clock, start_ns: int) -> dict[str, str]:
+    """The ``capsule_actors.run`` metadata record: everything replay needs."""
+    return {
+        "graph": json.dumps(graph.describe(), sort_keys=True),
+        "seed": str(graph.seed),
+        "config": json.dumps(graph.config, sort_keys=True),
+        "package_version": __version__,
+        "git_revision": git_revision(),
+        "clock": "virtual" if clock.virtual else "wall",
+        "start_ns": str(start_ns),
+    }
+
+
+async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Path | None = None,
+                    clock: Clock | None = None, recorder_full_policy: str | None = None,
+                    flush_interval_s: float = 0.1) -> RunResult:
+    """Run ``graph`` for ``duration_s`` of clock time (None: until cancelled).
+
+    Must run under the asyncio backend (use :func:`simulate` / :func:`run_live`).
+    With ``record`` (a path that must not exist) every message goes to MCAP.
+    Raises :class:`GraphError` before starting on a bad graph,
+    :class:`~capsule_actors.errors.SystemFault` when supervision escalates, and
+    :class:`~capsule_actors.errors.ChannelOverflow` on a fault-policy overflow;
+    the recording is finished in every case.
+    """
+    if clock is None:
+        clock = VirtualClock() if _on_virtual_loop() else WallClock()
+    if duration_s is not None and duration_s <= 0:
+        raise GraphError(f"duration_s must be > 0, got {duration_s}")
+    graph.validate()
+    recorder = None
+    if record is not None:
+        policy = recorder_full_policy or ("block" if clock.virtual else "drop")
+        recorder = Recorder(record, full_policy=policy, flush_interval_s=flush_interval_s)
+    kernel = _Kernel(graph, clock, recorder)
+    try:
+        kernel.build()
+        await _run_tasks(kernel, duration_s)
+    finally:
+        stats = None
+        if recorder is not None:
+            result = kernel.result(None)
+            recorder.add_metadata(RUN_END_METADATA, {
+                "end_ns": str(clock.now_ns()), "published": json.dumps(result.published),
+                "drops": json.dumps(result.drops), "restarts": json.dumps(result.restarts),
+                "recorder_dropped_messages": str(recorder.stats.dropped_messages)})
+            stats = recorder.close()
+    return kernel.result(stats)
+
+
+async def _run_tasks(kernel: _Kernel, duration_s: float | None) -> None:
+    try:
+        async with anyio.create_task_group() as tg:
+            for state in kernel.actors.values():
+                tg.start_soon(kernel.run_actor, state, name=f"actor:{state.name}")
+            for name in kernel.graph.sinks:
+                tg.start_soon(kernel.run_sink, name, name=f"sink:{name}")
+            for spec in kernel.graph.timers.values():
+                tg.start_soon(kernel.run_timer, kernel.topics[spec.topic], spec.period_ns,
+                              spec.phase_ns, name=f"timer:{spec.topic}")
+            for name in kernel.graph.sources:
+                tg.start_soon(kernel.run_source, name, name=f"source:{name}")
+            if kernel.recorder is not None:
+                tg.start_soon(kernel.recorder.run_flusher, kernel.clock, name="recorder")
+            if duration_s is not None:
+                await kernel.clock.sleep_until(kernel.start_ns + round(duration_s * 1e9))
+                tg.cancel_scope.cancel()
+    except BaseExceptionGroup as group:
+        error = _first_capsule_error(group)
+        if error is None:
+            raise
+        raise error from group
+
+
+def _first_capsule_error(group: BaseExceptionGroup) -> CapsuleError | None:
+    for exc in _leaves(group):
+        if isinstance(exc, CapsuleError):
+            return exc
+    return None
+
+
+def _leaves(exc: BaseException) -> Iterator[BaseException]:
+    if isinstance(exc, BaseExceptionGroup):
+        for inner in exc.exceptions:
+            yield from _leaves(inner)
+    else:
+        yield exc
+
+
+def _on_virtual_loop() -> bool:
+    import asyncio
+
+    from capsule_actors.runtime.clock import VirtualEventLoop
+
+    return isinstance(asyncio.get_running_loop(), VirtualEventLoop)
+
+
+def simulate(graph: Graph, *, duration_s: float, record: str | Path | None = None,
+             start_ns: int = 0, **kwargs: Any) -> RunResult:
+    """Run ``graph`` on a fresh virtual-time loop (deterministic for a given seed)."""
+    async def main() -> RunResult:
+        return await run_graph(graph, duration_s=duration_s, record=record, **kwargs)
+
+    return run_virtual(main, start_ns=start_ns)
+
+
+def run_live(graph: Graph, *, duration_s: float | None, record: str | Path | None = None,
+             **kwargs: Any) -> RunResult:
+    """Run ``graph`` on wall-clock time (standard asyncio loop)."""
+    async def main() -> RunResult:
+        return await run_graph(graph, duration_s=duration_s, record=record, **kwargs)
+
+    return run_wall(main)

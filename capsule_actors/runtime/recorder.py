@@ -1,0 +1,271 @@
+"""The MCAP recorder: encode on the loop, write in a separate process.
+
+On the event loop, :meth:`Recorder.write` appends one ready-made MCAP Message
+record (header packed with :mod:`struct`, payload already MessagePack) to a
+batch; nothing else happens per message. A batch is handed to the writer
+process (:mod:`capsule_actors.runtime._writer`) through a pipe when it reaches
+``batch_bytes`` and at every flush tick (``flush_interval_s``, default 100 ms
+of the run's clock), which also makes the writer close and flush the chunk.
+So a crash of the run loses at most one flush interval of messages.
+
+Pipe writes are non-blocking. Bytes the pipe cannot take wait in a pending
+buffer bounded by ``buffer_limit_bytes``. When a batch would overflow it, the
+``full_policy`` decides: ``"block"`` waits for the writer (lossless; the
+default under the virtual clock, where waiting costs no simulated time) or
+``"drop"`` discards the batch and counts its messages in
+:attr:`RecorderStats.dropped_messages` (the default live, so a slow disk cannot
+stall control). Drops are also reported in the ``capsule_actors.run_end``
+metadata record.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import struct
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import msgspec
+
+from capsule_actors.errors import RecordingError
+from capsule_actors.messages import Message
+from capsule_actors.runtime import _writer
+from capsule_actors.runtime.codec import (
+    MESSAGE_ENCODING,
+    SCHEMA_ENCODING,
+    json_schema,
+    schema_name,
+)
+
+if TYPE_CHECKING:
+    from capsule_actors.runtime.clock import Clock
+
+# opcode, record length, channel id, sequence, log time, publish time
+_MESSAGE_HEADER = struct.Struct("<BQHIQQ")
+_MESSAGE_FIXED_BYTES = 2 + 4 + 8 + 8
+_OPCODE_MESSAGE = 0x05
+FLUSH_INTERVAL_S = 0.1  # the crash-loss bound the issue asks for
+BATCH_BYTES = 256 * 1024  # hand-off size between ticks: ~2k A-scans, ~4 ms of pipe time
+BUFFER_LIMIT_BYTES = 32 * 1024 * 1024  # ~1.5 s of the 5-stage bench at full rate
+PIPE_BYTES = 1024 * 1024  # Linux default max for F_SETPIPE_SZ without privileges
+WRITER_EXIT_TIMEOUT_S = 60.0
+MAX_CHANNELS = 65_535  # MCAP channel ids are u16
+assert BATCH_BYTES < BUFFER_LIMIT_BYTES
+assert BATCH_BYTES < _writer.MAX_FRAME_BYTES
+
+
+@dataclass
+class RecorderStats:
+    """What the recorder did; ``dropped_messages`` > 0 means the file is incomplete."""
+
+    messages: int = 0
+    bytes_sent: int = 0
+    batches: int = 0
+    dropped_messages: int = 0
+    dropped_batches: int = 0
+    blocked_waits: int = 0
+    max_pending_bytes: int = 0
+    writer_failed: bool = False
+    writer_exit_code: int | None = None
+
+
+class Recorder:
+    """Records to ``path`` (which must not exist) through a writer process."""
+
+    def __init__(self, path: str | Path, *, full_policy: str = "block",
+                 flush_interval_s: float = FLUSH_INTERVAL_S, batch_bytes: int = BATCH_BYTES,
+                 buffer_limit_bytes: int = BUFFER_LIMIT_BYTES) -> None:
+        if full_policy not in ("block", "drop"):
+            raise ValueError(f"full_policy {full_policy!r} is not 'block' or 'drop'")
+        assert 0 < flush_interval_s <= 10.0, flush_interval_s
+        assert 0 < batch_bytes < buffer_limit_bytes, (batch_bytes, buffer_limit_bytes)
+        self.path = Path(path)
+        if self.path.exists():
+            raise RecordingError(f"{self.path}: already exists; the recorder never overwrites")
+        if not self.path.parent.is_dir():
+            raise RecordingError(f"{self.path.parent}: no such directory")
+        self.full_policy = full_policy
+        self.flush_interval_s = flush_interval_s
+        self.stats = RecorderStats()
+        self._batch_bytes = batch_bytes
+        self._limit = buffer_limit_bytes
+        self._encoder = msgspec.msgpack.Encoder()
+        self._schemas: dict[type[Message], int] = {}
+        self._channels: dict[str, int] = {}
+        self._buf = bytearray()
+        self._n = 0
+        self._start_ns = 0
+        self._end_ns = 0
+        self._counts: list[int] = [0]
+        self._pending = bytearray()
+        self._closed = False
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "capsule_actors.runtime._writer", str(self.path)],
+            stdin=subprocess.PIPE, bufsize=0)
+        assert self._proc.stdin is not None
+        self._fd = self._proc.stdin.fileno()
+        with contextlib.suppress(OSError, AttributeError):
+            import fcntl
+
+            fcntl.fcntl(self._fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)  # type: ignore[attr-defined]
+        os.set_blocking(self._fd, False)
+        self._frame(_writer.K_START, {"library": "capsule-actors recorder"})
+
+    # ------------------------------------------------------------- set-up
+
+    def add_channel(self, topic: str, msg_type: type[Message],
+                    metadata: dict[str, str] | None = None) -> int:
+        """Register ``topic`` (once) with ``msg_type``'s JSON Schema; return its channel id."""
+        assert topic not in self._channels, topic
+        assert len(self._channels) < MAX_CHANNELS
+        schema_id = self._schemas.get(msg_type)
+        if schema_id is None:
+            schema_id = len(self._schemas) + 1
+            self._schemas[msg_type] = schema_id
+            self._frame(_writer.K_SCHEMA, {"id": schema_id, "name": schema_name(msg_type),
+                                           "encoding": SCHEMA_ENCODING}, json_schema(msg_type))
+        channel_id = len(self._channels) + 1
+        self._channels[topic] = channel_id
+        self._counts.append(0)
+        self._frame(_writer.K_CHANNEL, {"id": channel_id, "topic": topic,
+                                        "message_encoding": MESSAGE_ENCODING,
+                                        "schema_id": schema_id, "metadata": metadata or {}})
+        return channel_id
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """Write an MCAP Metadata record (between chunks)."""
+        self.flush(close_chunk=False)
+        self._frame(_writer.K_METADATA, {"name": name, "data": data})
+
+    # ------------------------------------------------------------- hot path
+
+    def write(self, channel_id: int, log_time_ns: int, sequence: int, data: bytes) -> None:
+        """Queue one message (already encoded). Never blocks except to hand off a full batch."""
+        buf = self._buf
+        buf += _MESSAGE_HEADER.pack(_OPCODE_MESSAGE, _MESSAGE_FIXED_BYTES + len(data),
+                                    channel_id, sequence & 0xFFFFFFFF, log_time_ns, log_time_ns)
+        buf += data
+        if self._n == 0:
+            self._start_ns = log_time_ns
+        self._n += 1
+        self._end_ns = log_time_ns
+        self._counts[channel_id] += 1
+        if len(buf) >= self._batch_bytes:
+            self._send_batch()
+
+    def flush(self, close_chunk: bool = True) -> None:
+        """Hand the batch to the writer; with ``close_chunk`` the writer also ends its chunk."""
+        if self._n:
+            self._send_batch()
+        if close_chunk:
+            self._frame(_writer.K_FLUSH, None)
+        self._pump()
+
+    async def run_flusher(self, clock: Clock) -> None:
+        """Task body: flush every ``flush_interval_s`` of ``clock`` time until cancelled."""
+        interval_ns = round(self.flush_interval_s * 1e9)
+        next_ns = clock.now_ns() + interval_ns
+        while True:
+            await clock.sleep_until(next_ns)
+            self.flush()
+            next_ns += interval_ns
+
+    def close(self) -> RecorderStats:
+        """Send everything, tell the writer to finish, wait for it; idempotent."""
+        if self._closed:
+            return self.stats
+        self._closed = True
+        if self._n:
+            self._send_batch()
+        self._frame(_writer.K_FINISH, None)
+        self._drain_blocking()
+        with contextlib.suppress(OSError):
+            os.close(self._fd)
+        self._proc.stdin = None  # fd closed above; keep Popen from closing it again
+        try:
+            self.stats.writer_exit_code = self._proc.wait(timeout=WRITER_EXIT_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self.stats.writer_exit_code = self._proc.wait()
+        if self.stats.writer_exit_code != 0:
+            self.stats.writer_failed = True
+        return self.stats
+
+    def kill_writer(self) -> None:
+        """Kill the writer process (tests of the crash bound); later writes are counted lost."""
+        self._proc.kill()
+        self._proc.wait()
+
+    # ------------------------------------------------------------- internals
+
+    def _send_batch(self) -> None:
+        counts = {i: c for i, c in enumerate(self._counts) if c}
+        meta = {"n": self._n, "start": self._start_ns, "end": self._end_ns, "counts": counts}
+        n = self._n
+        data = self._buf
+        self._buf = bytearray()
+        self._n = 0
+        self._counts = [0] * len(self._counts)
+        self.stats.batches += 1
+        if self._room_for(len(data)):
+            self.stats.messages += n
+            self._frame(_writer.K_MESSAGES, meta, data)
+        else:
+            self.stats.dropped_messages += n
+            self.stats.dropped_batches += 1
+
+    def _room_for(self, nbytes: int) -> bool:
+        if self.stats.writer_failed:
+            return False
+        if len(self._pending) + nbytes <= self._limit:
+            return True
+        self._pump()
+        if len(self._pending) + nbytes <= self._limit:
+            return True
+        if self.full_policy == "drop":
+            return False
+        self.stats.blocked_waits += 1
+        self._drain_blocking()
+        return not self.stats.writer_failed
+
+    def _frame(self, kind: int, meta: dict | None, data: bytes | bytearray = b"") -> None:
+        raw_meta = self._encoder.encode(meta) if meta is not None else b""
+        if self.stats.writer_failed:
+            return
+        self._pending += _writer.FRAME.pack(kind, len(raw_meta), len(data))
+        self._pending += raw_meta
+        self._pending += data
+        self.stats.max_pending_bytes = max(self.stats.max_pending_bytes, len(self._pending))
+        if len(self._pending) >= self._batch_bytes:
+            self._pump()
+
+    def _pump(self) -> None:
+        """Write what the pipe takes now, without blocking."""
+        while self._pending and not self.stats.writer_failed:
+            try:
+                written = os.write(self._fd, self._pending)
+            except BlockingIOError:
+                return
+            except OSError:  # BrokenPipeError and kin: the writer died
+                self._writer_died()
+                return
+            self.stats.bytes_sent += written
+            del self._pending[:written]
+
+    def _drain_blocking(self) -> None:
+        if self.stats.writer_failed or not self._pending:
+            return
+        os.set_blocking(self._fd, True)
+        try:
+            self._pump()
+        finally:
+            with contextlib.suppress(OSError):
+                os.set_blocking(self._fd, False)
+
+    def _writer_died(self) -> None:
+        self.stats.writer_failed = True
+        self._pending.clear()

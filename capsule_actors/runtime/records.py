@@ -1,0 +1,63 @@
+"""Runtime-internal messages: timer ticks and the records replay relies on.
+
+All derive from :class:`~capsule_actors.messages.Message` and are recorded on
+channels whose topics start with ``_rt/``.
+"""
+
+from __future__ import annotations
+
+from capsule_actors.messages import Message
+
+RUNTIME_TOPIC_PREFIX = "_rt/"
+CONSUMED_TOPIC_PREFIX = "_rt/consumed/"  # + actor name; one channel per actor
+DROP_TOPIC = "_rt/drops"
+SUPERVISION_TOPIC = "_rt/supervision"
+
+
+class Tick(Message, frozen=True):
+    """A timer firing; ``stamp_ns`` is the scheduled time, ``seq`` counts from 0."""
+
+    seq: int
+    period_ns: int
+
+
+class Consumed(Message, frozen=True):
+    """An actor took one message out of its inbox and ran its handler on it.
+
+    ``stamp_ns`` is the ``now_ns`` the handler saw; ``seq`` is the actor's
+    consumption counter (from 0); (``topic``, ``topic_seq``) identify the
+    message (its MCAP channel topic and sequence).
+    """
+
+    seq: int
+    topic: str
+    topic_seq: int
+
+
+class Drop(Message, frozen=True):
+    """A message that did not reach a subscriber's inbox because it was full.
+
+    ``policy`` is the edge's overflow policy; ``dropped_total`` counts drops on
+    this (topic, subscriber) edge including this one.
+    """
+
+    topic: str
+    topic_seq: int
+    subscriber: str
+    policy: str
+    dropped_total: int
+
+
+class SupervisionEvent(Message, frozen=True):
+    """An actor's handler raised; ``action`` is "restart" or "escalate".
+
+    ``consumed_seq`` is the consumption whose handler raised; ``attempt`` is the
+    restart number (1-based) or the failure count on escalation.
+    """
+
+    actor: str
+    action: str
+    consumed_seq: int
+    attempt: int
+    backoff_s: float
+    error: str
