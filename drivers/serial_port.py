@@ -132,8 +132,10 @@ class SerialLink:
         try:
             self._serial = await anyio.to_thread.run_sync(self._open_blocking)
         except (serial.SerialException, OSError) as exc:
-            self.stats.last_error = str(exc)
-            raise DeviceDisconnected(f"{self.name}: cannot open {self.port}: {exc}") from exc
+            # pyserial's message already names the port: "could not open port P: ..."
+            detail = str(exc.args[-1]) if exc.args else repr(exc)
+            self.stats.last_error = detail
+            raise DeviceDisconnected(f"{self.name}: {detail}") from exc
         self._lost = False
         self._framer.clear()
         self.stats.opens += 1
