@@ -242,11 +242,19 @@ class _Kernel:
     # ------------------------------------------------------------- data path
 
     async def publish(self, topic: _Topic, msg: Message) -> None:
+        await self.deliver(topic, self.stamp(topic, msg), msg)
+
+    def stamp(self, topic: _Topic, msg: Message) -> int:
+        """Give ``msg`` its topic sequence number and record it; return the number."""
         seq = topic.seq
         topic.seq = seq + 1
         rec = self.recorder
         if rec is not None:
             rec.write(topic.channel_id, self.clock.now_ns(), seq, encode(msg))
+        return seq
+
+    async def deliver(self, topic: _Topic, seq: int, msg: Message) -> None:
+        """Put ``msg`` in every subscriber's inbox under each edge's overflow policy."""
         for edge in topic.edges:
             inbox = edge.inbox
             if len(inbox.items) < inbox.capacity:
@@ -304,8 +312,11 @@ class _Kernel:
             except Exception as exc:  # the handler failed: supervision decides
                 await self._supervise(state, exc, cseq)
                 continue
-            for out_topic, out_msg in outputs:
-                await self.publish(out_topic, out_msg)
+            # Record every output before any delivery can wait, so a run stopped
+            # mid-delivery still has each consumption's outputs complete.
+            stamped = [(t, self.stamp(t, m), m) for t, m in outputs]
+            for out_topic, out_seq, out_msg in stamped:
+                await self.deliver(out_topic, out_seq, out_msg)
 
     async def _supervise(self, state: _ActorState, exc: Exception, cseq: int) -> None:
         spec = self.graph.actors[state.name]
@@ -371,22 +382,21 @@ async def _escalating(name: str, coro: Any) -> None:
         raise SystemFault(f"driver {name!r} failed: {type(exc).__name__}: {exc}") from exc
 
 
-def collect_outputs(name: str, actor: Actor, outputs: dict[str, _Topic] | dict[str, Any],
-                    msg: Message, now_ns: int) -> list[tuple[Any, Message]]:
+def collect_outputs(name: str, actor: Actor, outputs: dict[str, _Topic], msg: Message,
+                    now_ns: int) -> list[tuple[_Topic, Message]]:
     """Run the handler and check every output's topic and exact type.
 
     Returns ``(outputs[topic], message)`` pairs; raises ``TypeError`` on an
     undeclared topic or a wrong type (an actor bug, handled by supervision).
     """
-    result: list[tuple[Any, Message]] = []
+    result: list[tuple[_Topic, Message]] = []
     for topic_name, out in actor.handle(msg, now_ns) or ():
         topic = outputs.get(topic_name)
         if topic is None:
             raise TypeError(f"actor {name!r} published on undeclared topic {topic_name!r}")
-        expected = topic.msg_type if isinstance(topic, _Topic) else topic
-        if type(out) is not expected:
+        if type(out) is not topic.msg_type:
             raise TypeError(f"actor {name!r}: {type(out).__name__} on {topic_name!r}, "
-                            f"expected {expected.__name__}")
+                            f"expected {topic.msg_type.__name__}")
         result.append((topic, out))
         if len(result) > MAX_OUTPUTS_PER_MESSAGE:
             raise TypeError(f"actor {name!r} returned more than {MAX_OUTPUTS_PER_MESSAGE} outputs")
@@ -394,7 +404,7 @@ def collect_outputs(name: str, actor: Actor, outputs: dict[str, _Topic] | dict[s
 
 
 def git_revision() -> str:
-    """The checkout's ``git rev-parse HEAD`` (with ``+dirty``), or "" when unknown."""
+    """The checkout's ``git rev-parse HEAD``, or "" when unknown (not a checkout, no git)."""
     root = Path(__file__).resolve().parents[2]
     try:
         rev = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,

@@ -1,0 +1,33 @@
+"""``capsule-actors bench <target>``: benchmark targets, one module each.
+
+A target ``NAME`` lives in ``capsule_actors.commands.bench_NAME`` and exposes
+``add_target(subparsers)`` which adds a sub-parser and calls
+``set_defaults(func=run)``. Missing modules are skipped, as in cli.py; add a
+target by adding its module and its name to :data:`TARGETS`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+TARGETS: tuple[str, ...] = ("runtime",)
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("bench", help="run a benchmark target and print its figures")
+    targets = parser.add_subparsers(dest="target", metavar="TARGET")
+    for name in TARGETS:
+        try:
+            module = importlib.import_module(f"capsule_actors.commands.bench_{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"capsule_actors.commands.bench_{name}":
+                continue
+            raise
+        module.add_target(targets)
+    parser.set_defaults(func=_no_target, bench_parser=parser)
+
+
+def _no_target(args: argparse.Namespace) -> int:
+    args.bench_parser.print_help()
+    return 2

@@ -1,0 +1,41 @@
+"""``capsule-actors replay FILE --verify [--speed X]``: exact replay of a recording."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "replay", help="re-run every recorded actor on its recorded inbox",
+        description="Re-feed every recorded actor its recorded inbox in recorded order; with "
+                    "--verify compare each output with the recorded one byte for byte "
+                    "(exit 0 all match, 1 on the first divergence, 2 on a bad file).")
+    parser.add_argument("file", help="MCAP recording")
+    parser.add_argument("--verify", action="store_true",
+                        help="compare outputs with the recording (exit 1 on divergence)")
+    parser.add_argument("--speed", type=float, default=None, metavar="X",
+                        help="pace at X times recorded time (default: as fast as possible)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from capsule_actors.errors import BadInput, VerificationFailed
+    from capsule_actors.runtime.reading import read_recording
+    from capsule_actors.runtime.replay import replay_recording
+
+    if args.speed is not None and not args.speed > 0:
+        raise BadInput(f"--speed must be > 0, got {args.speed}")
+    report = replay_recording(read_recording(args.file), speed=args.speed)
+    consumed = sum(report.consumed.values())
+    compared = sum(report.outputs_compared.values())
+    if report.divergence is not None:
+        if args.verify:
+            raise VerificationFailed(report.divergence.describe())
+        print(f"replayed {consumed} consumptions; {report.divergence.describe()}")
+        return 0
+    verb = "verified" if args.verify else "replayed"
+    restarts = sum(report.restarts.values())
+    print(f"{verb}: {len(report.consumed)} actors, {consumed} consumptions, "
+          f"{compared} outputs identical, {restarts} restarts re-enacted")
+    return 0

@@ -1,0 +1,217 @@
+"""Validated reading of recordings, and salvage of a recording whose writer died.
+
+Every failure of the file itself (not MCAP, truncated, CRC mismatch, torn
+record, unknown channel) becomes :class:`~capsule_actors.errors.RecordingError`
+with a one-line message, never a library traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zstandard
+from mcap.exceptions import EndOfFile, McapError
+from mcap.records import Channel, Footer, Metadata, Schema
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from capsule_actors.errors import RecordingError
+
+# A single record larger than this is corruption (our chunks are <= ~4 MiB).
+RECORD_SIZE_LIMIT_BYTES = 256 * 1024 * 1024
+RECOVERED_METADATA = "capsule_actors.recovered"
+# What a damaged file can make the mcap library raise while parsing.
+_PARSE_ERRORS = (McapError, struct.error, ValueError, zstandard.ZstdError, KeyError,
+                 UnicodeDecodeError, IndexError, MemoryError, OverflowError)
+
+
+@dataclass(frozen=True)
+class RecordedMessage:
+    topic: str
+    channel_id: int
+    sequence: int
+    log_time_ns: int
+    data: bytes
+
+
+@dataclass
+class Recording:
+    """Everything in a recording, in file order."""
+
+    path: Path
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    messages: list[RecordedMessage] = field(default_factory=list)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    has_footer: bool = False
+
+    def schema_of(self, topic: str) -> str:
+        for channel in self.channels.values():
+            if channel.topic == topic:
+                return self.schemas[channel.schema_id].name
+        raise RecordingError(f"{self.path}: no channel {topic!r}")
+
+    def run_metadata(self) -> dict[str, str]:
+        meta = self.metadata.get("capsule_actors.run")
+        if meta is None or "graph" not in meta:
+            raise RecordingError(f"{self.path}: not a capsule-actors recording "
+                                 "(no capsule_actors.run metadata)")
+        return meta
+
+    def graph(self) -> dict[str, Any]:
+        try:
+            graph = json.loads(self.run_metadata()["graph"])
+        except json.JSONDecodeError as exc:
+            raise RecordingError(f"{self.path}: run metadata 'graph' is not JSON: {exc}") from exc
+        if not isinstance(graph, dict):
+            raise RecordingError(f"{self.path}: run metadata 'graph' is not an object")
+        return graph
+
+
+def _open(path: str | Path) -> Any:
+    try:
+        return open(path, "rb")
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot open: {exc.strerror or exc}") from exc
+
+
+def _records(stream: Any) -> Iterator[Any]:
+    reader = StreamReader(stream, validate_crcs=True, record_size_limit=RECORD_SIZE_LIMIT_BYTES)
+    yield from reader.records
+
+
+class _Collector:
+    """Applies records to a :class:`Recording`, checking references."""
+
+    def __init__(self, rec: Recording) -> None:
+        self.rec = rec
+
+    def add(self, record: Any) -> None:
+        rec = self.rec
+        if isinstance(record, Schema):
+            rec.schemas[record.id] = record
+        elif isinstance(record, Channel):
+            if record.schema_id not in rec.schemas:
+                raise RecordingError(f"{rec.path}: channel {record.topic!r} names unknown "
+                                     f"schema {record.schema_id}")
+            rec.channels[record.id] = record
+        elif isinstance(record, McapMessage):
+            channel = rec.channels.get(record.channel_id)
+            if channel is None:
+                raise RecordingError(f"{rec.path}: message on unknown channel {record.channel_id}")
+            rec.messages.append(RecordedMessage(channel.topic, record.channel_id,
+                                                record.sequence, record.log_time, record.data))
+        elif isinstance(record, Metadata):
+            rec.metadata[record.name] = dict(record.metadata)
+        elif isinstance(record, Footer):
+            rec.has_footer = True
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Read and validate a complete recording (CRCs checked, footer required).
+
+    Raises
+    ------
+    RecordingError
+        Not MCAP, truncated (no footer), a CRC mismatch or a torn record.
+    """
+    rec = Recording(Path(path))
+    collector = _Collector(rec)
+    with _open(path) as stream:
+        try:
+            for record in _records(stream):
+                collector.add(record)
+        except EndOfFile as exc:
+            raise RecordingError(f"{path}: truncated (no footer); the writer may have died: "
+                                 "try 'capsule-actors recover'") from exc
+        except _PARSE_ERRORS as exc:
+            raise RecordingError(f"{path}: corrupt or not MCAP: {_one_line(exc)}") from exc
+    if not rec.has_footer:
+        raise RecordingError(f"{path}: truncated (no footer)")
+    return rec
+
+
+@dataclass(frozen=True)
+class RecoverReport:
+    kept_messages: int
+    had_footer: bool
+    stopped_because: str
+
+
+def recover_recording(src: str | Path, dst: str | Path) -> RecoverReport:
+    """Copy every intact record of ``src`` into a new, finished MCAP file ``dst``.
+
+    Reading stops at the first torn or CRC-failing record (a torn last chunk is
+    dropped whole). ``dst`` must not exist and must not be ``src``.
+    """
+    src_path, dst_path = Path(src), Path(dst)
+    if dst_path.exists():
+        raise RecordingError(f"{dst}: already exists; recover never overwrites a file")
+    if src_path.resolve() == dst_path.resolve():
+        raise RecordingError(f"{dst}: is the input; recover never writes over its input")
+    rec = Recording(src_path)
+    collector = _Collector(rec)
+    stopped = "complete"
+    with _open(src) as stream:
+        try:
+            for record in _records(stream):
+                collector.add(record)
+        except EndOfFile:
+            stopped = "end of data (no footer)"
+        except _PARSE_ERRORS as exc:
+            stopped = f"damaged record: {_one_line(exc)}"
+            if not rec.schemas and not rec.channels:
+                raise RecordingError(f"{src}: corrupt or not MCAP: {_one_line(exc)}") from exc
+    if not rec.schemas and not rec.channels and not rec.messages:
+        raise RecordingError(f"{src}: nothing recoverable ({stopped})")
+    _write_recovered(rec, dst_path, stopped)
+    return RecoverReport(len(rec.messages), rec.has_footer, stopped)
+
+
+def _write_recovered(rec: Recording, dst: Path, stopped: str) -> None:
+    tmp = dst.with_name(dst.name + ".partial")
+    try:
+        with open(tmp, "xb") as out:
+            write_recording(rec, out, extra_metadata={RECOVERED_METADATA: {
+                "source": rec.path.name, "kept_messages": str(len(rec.messages)),
+                "stopped_because": stopped}})
+        if dst.exists():
+            raise RecordingError(f"{dst}: appeared while recovering; not overwriting")
+        os.link(tmp, dst)  # fails rather than replace an existing file
+    except FileExistsError as exc:
+        raise RecordingError(f"{exc.filename}: already exists; not overwriting") from exc
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_recording(rec: Recording, out: Any,
+                    extra_metadata: dict[str, dict[str, str]] | None = None) -> None:
+    """Write ``rec`` as a new finished MCAP (zstd chunks, CRCs) to the open stream ``out``."""
+    writer = Writer(out, compression=CompressionType.ZSTD, enable_data_crcs=True)
+    writer.start(profile="", library="capsule-actors recover")
+    schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data)
+                  for sid, s in sorted(rec.schemas.items())}
+    channel_ids = {cid: writer.register_channel(c.topic, c.message_encoding,
+                                                schema_ids[c.schema_id], dict(c.metadata))
+                   for cid, c in sorted(rec.channels.items())}
+    for name, data in rec.metadata.items():
+        writer.add_metadata(name, data)
+    for name, data in (extra_metadata or {}).items():
+        writer.add_metadata(name, data)
+    for msg in rec.messages:
+        writer.add_message(channel_ids[msg.channel_id], msg.log_time_ns, msg.data,
+                           msg.log_time_ns, msg.sequence)
+    writer.finish()
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc) or type(exc).__name__
+    return " ".join(text.split())[:200]
