@@ -1,0 +1,73 @@
+"""Fibre-offset (d_tip) fit against a point cloud (paper Sec. IV-C, Eq. 8)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from capsule_actors.fiber_calibration import fit_fiber_offset, tissue_points
+from capsule_actors.geometry import Ellipsoid
+
+
+def _bowl_cloud(rng: np.random.Generator, spacing_m: float = 25e-6, noise_m: float = 5e-6):
+    """Posterior-capsule-like cap of an ellipsoid sampled on a lateral grid."""
+    e = Ellipsoid(np.array([0.0, 0.0, 0.0]), np.array([4e-3, 4.2e-3, 2.75e-3]))
+    g = np.arange(-2.5e-3, 2.5e-3, spacing_m)
+    x, y = np.meshgrid(g, g)
+    inside = (x / 4e-3) ** 2 + (y / 4.2e-3) ** 2 < 1
+    z = -2.75e-3 * np.sqrt(1 - (x / 4e-3) ** 2 - (y / 4.2e-3) ** 2)
+    cloud = np.stack([x[inside], y[inside], z[inside]], axis=1)
+    return e, cloud + rng.normal(0, noise_m, cloud.shape)
+
+
+def _poses(e: Ellipsoid, rng: np.random.Generator, n: int = 20):
+    polar = np.deg2rad(180 - rng.uniform(0, 25, n))
+    az = rng.uniform(0, 2 * np.pi, n)
+    surf = e.surface_point(polar, az)
+    axis = rng.normal(0, 0.15, (n, 3)) + np.array([0.0, 0.0, -1.0])
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    standoff = rng.uniform(0.8e-3, 1.5e-3, n)
+    tip = surf - axis * standoff[:, None]
+    # Distance along the (tilted) axis to the true surface from the tip.
+    t_near, t_far = e.ray_intersect(tip, axis)
+    return tip, axis, t_far
+
+
+@pytest.mark.parametrize("d_tip", [-0.35e-3, 0.0, 0.6e-3])
+def test_recovers_the_offset(d_tip: float) -> None:
+    rng = np.random.default_rng(20)
+    e, cloud = _bowl_cloud(rng)
+    tip, axis, dist_from_tip = _poses(e, rng)
+    # The fibre end sits d_tip ahead of the tooltip: it measures d - d_tip.
+    measured = dist_from_tip - d_tip + rng.normal(0, 5e-6, dist_from_tip.size)
+    fit = fit_fiber_offset(tip, axis, measured, cloud)
+    assert fit.ok, fit.reason
+    assert fit.fiber_offset_m == pytest.approx(d_tip, abs=10e-6)
+    assert fit.mean_distance_m < 15e-6
+    if d_tip != 0.0:
+        assert fit.mean_distance_before_m > 0.5 * abs(d_tip)
+    p = tissue_points(tip, axis, measured, fit.fiber_offset_m)
+    assert np.sqrt(np.mean(e.signed_distance(p) ** 2)) < 15e-6
+
+
+def test_offset_beyond_the_bound_is_reported() -> None:
+    rng = np.random.default_rng(21)
+    e, cloud = _bowl_cloud(rng, spacing_m=50e-6)
+    tip, axis, d = _poses(e, rng)
+    fit = fit_fiber_offset(tip, axis, d - 1.0e-3, cloud, bound_m=0.5e-3)
+    assert not fit.ok
+    assert "border" in fit.reason
+
+
+def test_bad_inputs_are_rejected() -> None:
+    tip = np.zeros((5, 3))
+    axis = np.tile([0.0, 0.0, 1.0], (5, 1))
+    cloud = np.zeros((10, 3))
+    with pytest.raises(ValueError, match="axis"):
+        fit_fiber_offset(tip, axis * 2, np.ones(5), cloud)
+    with pytest.raises(ValueError, match="distance_m"):
+        fit_fiber_offset(tip, axis, np.ones(4), cloud)
+    with pytest.raises(ValueError, match="tip_m"):
+        fit_fiber_offset(tip[:2], axis[:2], np.ones(2), cloud)
+    with pytest.raises(ValueError, match="reference_points_m"):
+        fit_fiber_offset(tip, axis, np.ones(5), np.zeros((10, 2)))
