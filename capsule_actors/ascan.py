@@ -119,7 +119,7 @@ def noise_floor(samples: ArrayLike, tail_fraction: float = NOISE_TAIL_FRACTION) 
     a = as_ascan(samples)
     if not 0.0 < tail_fraction < 1.0:
         raise ValueError(f"tail_fraction: expected in (0, 1), got {tail_fraction}")
-    n_tail = max(1, int(round(a.size * tail_fraction)))
+    n_tail = max(1, round(a.size * tail_fraction))
     return float(np.mean(a[-n_tail:]))
 
 

@@ -150,8 +150,8 @@ def _positive_finite(name: str, value: float) -> None:
 
 
 def _index_range(lo_m: float, hi_m: float, spacing_m: float, n_max: int) -> tuple[int, int]:
-    lo = max(0, int(math.floor(lo_m / spacing_m)))
-    hi = min(n_max, int(math.ceil(hi_m / spacing_m)) + 1)
+    lo = max(0, math.floor(lo_m / spacing_m))
+    hi = min(n_max, math.ceil(hi_m / spacing_m) + 1)
     return lo, hi
 
 
@@ -181,7 +181,7 @@ def track(
     slope = ascan.slope(filtered, sample_spacing_m)
     threshold = ascan.noise_floor(raw, config.tail_fraction) * config.gain
     # Search only the working range: the tail is noise by definition.
-    n_work = raw.size - max(1, int(round(raw.size * config.tail_fraction)))
+    n_work = raw.size - max(1, round(raw.size * config.tail_fraction))
     centre = state.optical_distance_m
     half = state.window_half_width_m
     lo, hi = _index_range(centre - half, centre + half, sample_spacing_m, n_work)

@@ -29,7 +29,7 @@ def _poses(e: Ellipsoid, rng: np.random.Generator, n: int = 20):
     standoff = rng.uniform(0.8e-3, 1.5e-3, n)
     tip = surf - axis * standoff[:, None]
     # Distance along the (tilted) axis to the true surface from the tip.
-    t_near, t_far = e.ray_intersect(tip, axis)
+    _t_near, t_far = e.ray_intersect(tip, axis)
     return tip, axis, t_far
 
 

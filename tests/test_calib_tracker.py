@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_calib_ascan import SPACING_M, N, synthetic
 
 from capsule_actors.tracker import TrackerConfig, TrackerState, track, track_many
-from test_calib_ascan import N, SPACING_M, synthetic
 
 
 def test_tracks_a_moving_surface_and_converts_with_the_index() -> None:
