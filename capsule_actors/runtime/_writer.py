@@ -1,4 +1,4 @@
-"""The recorder's writer process: ``python -m capsule_actors.runtime._writer OUT.mcap``.
+"""The recorder's writer process: ``python -P .../runtime/_writer.py OUT.mcap``.
 
 It reads frames from stdin (see :mod:`capsule_actors.runtime.recorder`),
 builds zstd-compressed MCAP chunks with CRCs from pre-encoded Message records,
@@ -233,7 +233,7 @@ def serve(inp: BinaryIO, out: BinaryIO) -> int:
 
 
 def main(argv: list[str]) -> int:
-    assert len(argv) == 1, "usage: python -m capsule_actors.runtime._writer OUT.mcap"
+    assert len(argv) == 1, "usage: python -P _writer.py OUT.mcap"
     with open(argv[0], "xb") as out:
         return serve(sys.stdin.buffer, out)
 

@@ -125,3 +125,15 @@ def build_demo_graph(seed: int = 7, gain: float = 1000.0, fail_at_seq: int = -1)
                 inputs={"scaled": "block", "tick": "block"}, outputs={"summary": Summary})
     graph.sink("robot", topic="summary", capacity=SINK_CAPACITY, policy="block", run=summary_sink)
     return graph
+
+
+GOLDEN_DURATION_S = 5.0
+GOLDEN_FAIL_AT_SEQ = 123  # the scaler fails once, so the golden file holds a restart
+
+
+def write_golden(path: str) -> None:
+    """Write the golden recording: 5 s of the demo graph, seed 7, one scaler restart."""
+    from capsule_actors.runtime.kernel import simulate
+
+    simulate(build_demo_graph(fail_at_seq=GOLDEN_FAIL_AT_SEQ), duration_s=GOLDEN_DURATION_S,
+             record=path)

@@ -429,8 +429,8 @@ def run_metadata(graph: Graph, clock: Clock, start_ns: int) -> dict[str, str]:
 
 async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Path | None = None,
                     clock: Clock | None = None, recorder_full_policy: str | None = None,
-                    flush_interval_s: float = 0.1) -> RunResult:
-    """Run ``graph`` for ``duration_s`` of clock time (None: until cancelled).
+                    flush_interval_s: float = 0.1, stop: anyio.Event | None = None) -> RunResult:
+    """Run ``graph`` for ``duration_s`` of clock time (None: until ``stop`` is set or cancelled).
 
     Must run under the asyncio backend (use :func:`simulate` / :func:`run_live`).
     With ``record`` (a path that must not exist) every message goes to MCAP.
@@ -451,7 +451,7 @@ async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Pat
     kernel = _Kernel(graph, clock, recorder)
     try:
         kernel.build()
-        await _run_tasks(kernel, duration_s)
+        await _run_tasks(kernel, duration_s, stop)
     finally:
         stats = None
         if recorder is not None:
@@ -464,7 +464,7 @@ async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Pat
     return kernel.result(stats)
 
 
-async def _run_tasks(kernel: _Kernel, duration_s: float | None) -> None:
+async def _run_tasks(kernel: _Kernel, duration_s: float | None, stop: anyio.Event | None) -> None:
     try:
         async with anyio.create_task_group() as tg:
             for state in kernel.actors.values():
@@ -478,6 +478,8 @@ async def _run_tasks(kernel: _Kernel, duration_s: float | None) -> None:
                 tg.start_soon(kernel.run_source, name, name=f"source:{name}")
             if kernel.recorder is not None:
                 tg.start_soon(kernel.recorder.run_flusher, kernel.clock, name="recorder")
+            if stop is not None:
+                tg.start_soon(_stop_on, stop, tg.cancel_scope, name="stop")
             if duration_s is not None:
                 await kernel.clock.sleep_until(kernel.start_ns + round(duration_s * 1e9))
                 tg.cancel_scope.cancel()
@@ -486,6 +488,11 @@ async def _run_tasks(kernel: _Kernel, duration_s: float | None) -> None:
         if error is None:
             raise
         raise error from group
+
+
+async def _stop_on(stop: anyio.Event, scope: anyio.CancelScope) -> None:
+    await stop.wait()
+    scope.cancel()
 
 
 def _first_capsule_error(group: BaseExceptionGroup) -> CapsuleError | None:

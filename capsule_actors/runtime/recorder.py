@@ -103,8 +103,10 @@ class Recorder:
         self._counts: list[int] = [0]
         self._pending = bytearray()
         self._closed = False
+        # Run the writer as a script (-P: no script dir on sys.path): it then
+        # imports only mcap/zstandard/msgspec, not this package, and starts fast.
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "capsule_actors.runtime._writer", str(self.path)],
+            [sys.executable, "-P", _writer.__file__, str(self.path)],
             stdin=subprocess.PIPE, bufsize=0)
         assert self._proc.stdin is not None
         self._fd = self._proc.stdin.fileno()

@@ -1,0 +1,50 @@
+"""``capsule-actors bench runtime [--json]``: the runtime kernel's figures."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+# Targets from issue #2 (benchmark figures, not tests).
+TARGET_RATIO = 0.5
+TARGET_P99_US = 1000.0
+
+
+def add_target(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "runtime", help="5-actor chain: recorded vs bare throughput, 1 kHz latency")
+    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    parser.add_argument("--messages", type=int, default=20_000,
+                        help="messages per throughput run (default 20000)")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="throughput runs per chain; the median is reported (default 3)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from capsule_actors.errors import BadInput
+    from capsule_actors.runtime.bench import run_runtime_bench
+
+    if args.messages < 1 or args.repeats < 1:
+        raise BadInput("--messages and --repeats must be >= 1")
+    bench = run_runtime_bench(messages=args.messages, repeats=args.repeats)
+    if args.json:
+        print(json.dumps(bench.as_dict(), indent=2))
+        return 0
+    lat, bare = bench.latency_recorded, bench.latency_bare
+    print(f"{bench.chain_length}-actor chain, {bench.messages} messages x {bench.repeats} runs "
+          f"(median)")
+    print(f"  bare anyio streams, no recording: {bench.bare_median_msgs_per_s:10.0f} msg/s")
+    print(f"  runtime, recording on:            {bench.recorded_median_msgs_per_s:10.0f} msg/s "
+          f"({bench.recorded_messages_per_run} records/run, {bench.recording_bytes} bytes)")
+    print(f"  ratio recorded/bare: {bench.ratio:.2f} (target >= {TARGET_RATIO})")
+    print(f"latency at {bench.latency_rate_hz:.0f} Hz, {bench.latency_messages} messages, "
+          f"recording on: p50 {lat['p50_us']:.0f} us, p99 {lat['p99_us']:.0f} us, "
+          f"max {lat['max_us']:.0f} us (target p99 <= {TARGET_P99_US:.0f} us)")
+    print(f"  bare reference: p50 {bare['p50_us']:.0f} us, p99 {bare['p99_us']:.0f} us, "
+          f"max {bare['max_us']:.0f} us")
+    print(f"loss: {bench.lost_messages} messages lost, {bench.channel_drops} channel drops, "
+          f"{bench.recorder_dropped_messages + bench.latency_recorder_dropped_messages} "
+          f"recorder drops")
+    print(f"(bench took {bench.wall_s:.1f} s)")
+    return 0
