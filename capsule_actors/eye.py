@@ -1,0 +1,686 @@
+"""The simulated eye: the true scene both OCTs look at, in the OCT frame.
+
+Anatomy follows the paper's phantom (Sec. II-C): an acrylic cornea (two
+spherical surfaces), an opaque polypropylene iris, and a white polypropylene
+capsular bag machined as an ellipsoid of 8 mm equatorial diameter and 5.5 mm
+thickness, open anteriorly (capsulotomy). The pig eye (Sec. VI) uses the same
+geometry with tissue indices and a thin, transparent capsule carrying a
+residual-lens layer.
+
+Eye frame
+---------
+Origin at the cornea front apex, ``+z`` along the eye axis into the eye. At
+zero rotation it is parallel to the OCT frame ``{o}`` (``+z`` = OCT beam).
+``oct_from_eye`` places the eye: ``p_o = R p_e + eye_position_m``.
+
+Surfaces (eye frame)
+--------------------
+* cornea outer sphere, radius ``cornea_outer_radius_m``, apex at ``z = 0``;
+* cornea inner sphere, radius ``cornea_inner_radius_m``, apex at
+  ``z = cornea_thickness_m``;
+* iris: an opaque annular slab, front face at ``z = cornea_thickness_m +
+  anterior_chamber_depth_m``, ``iris_thickness_m`` thick, inner radius the
+  pupil, outer radius where the iris plane meets the inner cornea (the angle);
+* capsule: ellipsoid ``(D/2, D/2, T/2)`` centred at ``z =
+  capsule_equator_depth_m``; modelled where ``z >= equator`` (posterior
+  capsule) plus the equatorial band in front of the equator but behind the
+  iris and outside the capsulotomy;
+* residual lens: a layer of ``residual_lens_thickness_m`` on the inner side of
+  the capsule (inner surface = the capsule ellipsoid shrunk by the thickness).
+
+All hits are found analytically (quadrics and planes), vectorised over rays.
+:meth:`EyeModel.trace` follows rays surface to surface with vector Snell
+refraction (paper Eq. 2) and accumulates optical path ``sum n_i L_i`` (Eq. 1):
+the one tracer both the A-scan and V-scan forward models use.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from capsule_actors.geometry import Ellipsoid, apply_rotation, apply_transform, transform_from_euler
+from capsule_actors.optics import fresnel_reflectance, plane_intersect, refract, sphere_intersect
+
+# Surface codes used in traces; index into SURFACE_NAMES.
+SURFACE_NONE = 0
+SURFACE_CORNEA_OUTER = 1
+SURFACE_CORNEA_INNER = 2
+SURFACE_IRIS = 3
+SURFACE_RESIDUAL_LENS = 4
+SURFACE_CAPSULE = 5
+SURFACE_TOOL = 6
+SURFACE_NAMES: tuple[str, ...] = (
+    "none", "cornea_outer", "cornea_inner", "iris", "residual_lens", "capsule", "tool",
+)
+AIR_INDEX = 1.0
+# Refractive index of (residual) lens material: paper Table II nominal value.
+LENS_INDEX = 1.40
+# Self-intersection guard after a hit (1 nm, far below any feature size).
+_T_MIN_M = 1e-9
+MAX_TRACE_EVENTS = 12
+EYE_KINDS = ("phantom", "pig")
+
+
+@dataclass(frozen=True)
+class EyeParameters:
+    """Anatomy of the eye in its own frame (SI). Defaults: the paper's phantom.
+
+    Dimensions the paper gives: capsule 8 mm x 5.5 mm (Sec. II-C), cornea
+    index 1.45 acrylic / 1.38 tissue (Sec. IV-B). The other defaults
+    (cornea radii 7.8/6.5 mm, thickness 0.55 mm, chamber depth 3.0 mm, iris
+    0.4 mm, pupil 6 mm) are typical human values chosen for the phantom; a
+    scenario overrides them.
+    """
+
+    kind: str = "phantom"
+    capsule_equatorial_diameter_m: float = 8.0e-3
+    capsule_thickness_m: float = 5.5e-3
+    cornea_index: float = 1.45
+    cornea_thickness_m: float = 0.55e-3
+    cornea_outer_radius_m: float = 7.8e-3
+    cornea_inner_radius_m: float = 6.5e-3
+    anterior_chamber_depth_m: float = 3.0e-3
+    iris_thickness_m: float = 0.4e-3
+    capsule_equator_depth_m: float = 6.2e-3
+    pupil_diameter_m: float = 6.0e-3
+    medium: str = "air"
+    medium_index: float = 1.0
+    residual_lens_thickness_m: float = 0.0
+    residual_lens_index: float = LENS_INDEX
+    # None: the capsulotomy is as wide as the pupil.
+    capsulotomy_diameter_m: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in EYE_KINDS:
+            raise ValueError(f"kind: expected one of {EYE_KINDS}, got {self.kind!r}")
+        positive = (
+            "capsule_equatorial_diameter_m", "capsule_thickness_m", "cornea_thickness_m",
+            "cornea_outer_radius_m", "cornea_inner_radius_m", "anterior_chamber_depth_m",
+            "iris_thickness_m", "capsule_equator_depth_m", "pupil_diameter_m",
+        )
+        for name in positive:
+            v = getattr(self, name)
+            if not (np.isfinite(v) and 0.0 < v < 0.1):
+                raise ValueError(f"{name}: expected a finite length in (0, 0.1) m, got {v}")
+        for name in ("cornea_index", "medium_index", "residual_lens_index"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and 1.0 <= v <= 2.0):
+                raise ValueError(f"{name}: expected an index in [1, 2], got {v}")
+        t = self.residual_lens_thickness_m
+        half_t = 0.5 * self.capsule_thickness_m
+        if not (np.isfinite(t) and 0.0 <= t < 0.5 * half_t):
+            raise ValueError(f"residual_lens_thickness_m: expected in [0, {0.5 * half_t}), got {t}")
+        if self.pupil_diameter_m >= 2.0 * self.cornea_inner_radius_m:
+            raise ValueError("pupil_diameter_m: must be smaller than the inner cornea diameter")
+        c = self.capsulotomy_diameter_m
+        if c is not None and not (np.isfinite(c) and 0.0 < c <= self.capsule_equatorial_diameter_m):
+            raise ValueError(f"capsulotomy_diameter_m: expected in (0, D], got {c}")
+        if self.capsule_equator_depth_m <= self.iris_back_depth_m:
+            raise ValueError("capsule_equator_depth_m: the equator must lie behind the iris")
+
+    @property
+    def iris_front_depth_m(self) -> float:
+        return self.cornea_thickness_m + self.anterior_chamber_depth_m
+
+    @property
+    def iris_back_depth_m(self) -> float:
+        return self.iris_front_depth_m + self.iris_thickness_m
+
+    @property
+    def capsulotomy_radius_m(self) -> float:
+        d = self.pupil_diameter_m if self.capsulotomy_diameter_m is None else (
+            self.capsulotomy_diameter_m)
+        return 0.5 * d
+
+    @property
+    def angle_radius_m(self) -> float:
+        """Radius where the iris front plane meets the inner cornea (iris root, limbus)."""
+        r_i = self.cornea_inner_radius_m
+        sag = self.iris_front_depth_m - self.cornea_thickness_m  # depth below inner apex
+        if sag >= r_i:
+            return r_i
+        return float(np.sqrt(r_i * r_i - (r_i - sag) ** 2))
+
+
+@dataclass(frozen=True)
+class TissueOptics:
+    """Backscatter and attenuation of each tissue (relative, dimensionless).
+
+    ``*_backscatter`` is the mean backscattered intensity of a layer relative
+    to the instrument's reference reflector (the one that gives the
+    scenario's ``snr_db``); ``*_decay_length_m`` is the optical-path length
+    over which the backscattered intensity falls by 1/e (round trip);
+    ``*_thickness_m`` is the layer's optical thickness. The paper gives only
+    the materials (white / black polypropylene, acrylic); these numbers are
+    modelling assumptions chosen so the relative brightness matches the
+    paper's description (bright capsule, dark shadowing iris, faint cornea).
+    """
+
+    capsule_backscatter: float = 0.5
+    capsule_decay_length_m: float = 150e-6
+    capsule_thickness_m: float = 600e-6
+    capsule_opaque: bool = True
+    iris_backscatter: float = 0.05
+    iris_decay_length_m: float = 40e-6
+    cornea_diffuse_backscatter: float = 3e-4
+    cornea_bulk_backscatter: float = 0.0
+    cornea_decay_length_m: float = 1e-3
+    residual_lens_backscatter: float = 0.02
+    residual_lens_decay_length_m: float = 400e-6
+
+    @classmethod
+    def for_kind(cls, kind: str) -> TissueOptics:
+        if kind == "phantom":
+            return cls()
+        if kind == "pig":
+            # Thin transparent capsule (~20 um) behind residual lens; scattering stroma.
+            return cls(capsule_backscatter=0.1, capsule_decay_length_m=30e-6,
+                       capsule_thickness_m=28e-6, capsule_opaque=False,
+                       iris_backscatter=0.1, iris_decay_length_m=60e-6,
+                       cornea_diffuse_backscatter=3e-4, cornea_bulk_backscatter=2e-3,
+                       cornea_decay_length_m=1.5e-3)
+        raise ValueError(f"kind: expected one of {EYE_KINDS}, got {kind!r}")
+
+
+class Occluder(Protocol):
+    """Anything else in the scene a ray can hit (e.g. the tool): opaque."""
+
+    def intersect(
+        self, origins_m: NDArray[np.float64], directions: NDArray[np.float64], t_min_m: float
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """First hit distance beyond ``t_min_m`` (NaN if none) and the unit normal there."""
+        ...
+
+
+@dataclass(frozen=True)
+class RayTrace:
+    """Result of :meth:`EyeModel.trace`: per ray, per event (surface crossing).
+
+    Arrays are ``(N, E)`` (or ``(N, E, 3)``); unused events have
+    ``kind == SURFACE_NONE`` and NaN geometry. ``optical_path_m`` and
+    ``path_m`` are cumulative from the ray origin to the hit;
+    ``transmission`` is the one-way power transmission (Fresnel losses)
+    accumulated *before* the hit; ``n_before``/``n_after`` the indices either
+    side (``n_after`` is NaN for an opaque surface, which ends the ray).
+    """
+
+    origins_m: NDArray[np.float64]
+    directions: NDArray[np.float64]
+    point_m: NDArray[np.float64]
+    normal: NDArray[np.float64]
+    kind: NDArray[np.int8]
+    cos_incidence: NDArray[np.float64]
+    n_before: NDArray[np.float64]
+    n_after: NDArray[np.float64]
+    path_m: NDArray[np.float64]
+    optical_path_m: NDArray[np.float64]
+    transmission: NDArray[np.float64]
+    direction_before: NDArray[np.float64]
+
+    def first(self, kind: int) -> NDArray[np.int64]:
+        """Event index of the first hit of ``kind`` on each ray (-1 if none)."""
+        m = self.kind == kind
+        return np.where(m.any(axis=1), np.argmax(m, axis=1), -1)
+
+
+def _vec3(value: ArrayLike, name: str) -> NDArray[np.float64]:
+    v = np.asarray(value, dtype=np.float64)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise ValueError(f"{name}: expected a finite (3,) vector, got {value!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class EyeModel:
+    """The true scene in the OCT frame: construct with :meth:`from_parameters`.
+
+    Attributes set at construction: ``parameters`` (anatomy, eye frame),
+    ``oct_from_eye`` (4x4), ``tissue`` (optics). Derived, OCT frame:
+    ``capsule`` (:class:`Ellipsoid`), ``cornea_outer_center_m``,
+    ``cornea_inner_center_m``, ``iris_center_m`` (front face on the axis),
+    ``axis`` (unit eye axis, into the eye).
+    """
+
+    parameters: EyeParameters
+    oct_from_eye: NDArray[np.float64]
+    tissue: TissueOptics
+    capsule: Ellipsoid = field(init=False)
+    residual_lens_surface: Ellipsoid | None = field(init=False)
+    cornea_outer_center_m: NDArray[np.float64] = field(init=False)
+    cornea_inner_center_m: NDArray[np.float64] = field(init=False)
+    iris_center_m: NDArray[np.float64] = field(init=False)
+    axis: NDArray[np.float64] = field(init=False)
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.oct_from_eye, dtype=np.float64)
+        if t.shape != (4, 4) or not np.all(np.isfinite(t)):
+            raise ValueError("oct_from_eye: expected a finite 4x4 transform")
+        rot = t[:3, :3]
+        if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-9):
+            raise ValueError("oct_from_eye: rotation part is not orthonormal")
+        p = self.parameters
+        object.__setattr__(self, "oct_from_eye", t)
+        centre = apply_transform(t, [0.0, 0.0, p.capsule_equator_depth_m])
+        half_d = 0.5 * p.capsule_equatorial_diameter_m
+        radii = np.array([half_d, half_d, 0.5 * p.capsule_thickness_m])
+        object.__setattr__(self, "capsule", Ellipsoid(centre, radii, rot))
+        rl = None
+        if p.residual_lens_thickness_m > 0:
+            rl = Ellipsoid(centre, radii - p.residual_lens_thickness_m, rot)
+        object.__setattr__(self, "residual_lens_surface", rl)
+        object.__setattr__(self, "cornea_outer_center_m",
+                           apply_transform(t, [0.0, 0.0, p.cornea_outer_radius_m]))
+        object.__setattr__(self, "cornea_inner_center_m", apply_transform(
+            t, [0.0, 0.0, p.cornea_thickness_m + p.cornea_inner_radius_m]))
+        object.__setattr__(self, "iris_center_m",
+                           apply_transform(t, [0.0, 0.0, p.iris_front_depth_m]))
+        object.__setattr__(self, "axis", rot[:, 2].copy())
+
+    # ------------------------------------------------------------ construction
+
+    @classmethod
+    def from_parameters(
+        cls,
+        parameters: EyeParameters | None = None,
+        eye_position_m: ArrayLike = (0.0, 0.0, 0.0),
+        eye_rotation_rad: ArrayLike = (0.0, 0.0, 0.0),
+        tissue: TissueOptics | None = None,
+    ) -> EyeModel:
+        """Place an eye (anatomy ``parameters``) with its cornea apex at ``eye_position_m``.
+
+        ``eye_rotation_rad`` is the extrinsic x-y-z Euler rotation of the eye
+        frame in the OCT frame. ``tissue`` defaults to the kind's optics.
+        """
+        params = EyeParameters() if parameters is None else parameters
+        pos = _vec3(eye_position_m, "eye_position_m")
+        rot = _vec3(eye_rotation_rad, "eye_rotation_rad")
+        optics = TissueOptics.for_kind(params.kind) if tissue is None else tissue
+        return cls(params, transform_from_euler(rot, pos), optics)
+
+    @classmethod
+    def from_scenario(cls, scenario: Any) -> EyeModel:
+        """Build the true eye from ``scenario.eye`` (see ``capsule_actors.scenario``)."""
+        e = scenario.eye
+        params = EyeParameters(
+            kind=str(e.kind),
+            capsule_equatorial_diameter_m=float(e.capsule_equatorial_diameter_m),
+            capsule_thickness_m=float(e.capsule_thickness_m),
+            cornea_index=float(e.cornea_index),
+            cornea_thickness_m=float(e.cornea_thickness_m),
+            cornea_outer_radius_m=float(e.cornea_outer_radius_m),
+            cornea_inner_radius_m=float(e.cornea_inner_radius_m),
+            anterior_chamber_depth_m=float(e.anterior_chamber_depth_m),
+            iris_thickness_m=float(e.iris_thickness_m),
+            capsule_equator_depth_m=float(e.capsule_equator_depth_m),
+            pupil_diameter_m=float(e.pupil_diameter_m),
+            medium=str(e.medium),
+            medium_index=float(e.medium_index),
+            residual_lens_thickness_m=float(e.residual_lens_thickness_m),
+        )
+        return cls.from_parameters(params, e.eye_position_m, e.eye_rotation_rad)
+
+    def translated(self, offset_m: ArrayLike) -> EyeModel:
+        """The same eye moved rigidly by ``offset_m`` (3,) in the OCT frame."""
+        off = _vec3(offset_m, "offset_m")
+        t = self.oct_from_eye.copy()
+        t[:3, 3] += off
+        return replace(self, oct_from_eye=t)
+
+    def with_medium(self, medium: str, medium_index: float) -> EyeModel:
+        """The same eye with another fluid in the chamber and the bag."""
+        return replace(self, parameters=replace(self.parameters, medium=medium,
+                                                medium_index=float(medium_index)))
+
+    # ------------------------------------------------------------ properties
+
+    @property
+    def medium_index(self) -> float:
+        return self.parameters.medium_index
+
+    @property
+    def cornea_index(self) -> float:
+        return self.parameters.cornea_index
+
+    @property
+    def cornea_outer_radius_m(self) -> float:
+        return self.parameters.cornea_outer_radius_m
+
+    @property
+    def cornea_inner_radius_m(self) -> float:
+        return self.parameters.cornea_inner_radius_m
+
+    @property
+    def apex_m(self) -> NDArray[np.float64]:
+        """Cornea front apex in the OCT frame (= ``eye_position_m``)."""
+        return self.oct_from_eye[:3, 3].copy()
+
+    @property
+    def pupil_center_m(self) -> NDArray[np.float64]:
+        """Centre of the pupil (iris front face, on the eye axis), OCT frame."""
+        return self.iris_center_m.copy()
+
+    @property
+    def pupil_radius_m(self) -> float:
+        return 0.5 * self.parameters.pupil_diameter_m
+
+    @property
+    def iris_outer_radius_m(self) -> float:
+        return self.parameters.angle_radius_m
+
+    @property
+    def equator_center_m(self) -> NDArray[np.float64]:
+        return self.capsule.center_m.copy()
+
+    # ------------------------------------------------------------ frames
+
+    def _to_eye(self, points_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        r = self.oct_from_eye[:3, :3]
+        return (points_m - self.oct_from_eye[:3, 3]) @ r
+
+    def _dir_to_eye(self, directions: NDArray[np.float64]) -> NDArray[np.float64]:
+        return directions @ self.oct_from_eye[:3, :3]
+
+    def _dir_to_oct(self, directions: NDArray[np.float64]) -> NDArray[np.float64]:
+        return apply_rotation(self.oct_from_eye, directions)
+
+    # ------------------------------------------------------------ ground truth
+
+    def capsule_mask_eye(self, points_eye_m: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """True where an eye-frame point on the capsule ellipsoid belongs to the model."""
+        p = self.parameters
+        z = points_eye_m[..., 2]
+        rho = np.hypot(points_eye_m[..., 0], points_eye_m[..., 1])
+        posterior = z >= p.capsule_equator_depth_m
+        band = (z >= p.iris_back_depth_m) & (rho >= p.capsulotomy_radius_m)
+        return posterior | band
+
+    def posterior_capsule_points(self, spacing_m: float) -> NDArray[np.float64]:
+        """Dense ground-truth points (N, 3), OCT frame, on the modelled capsule.
+
+        The posterior capsule plus the equatorial band up to the iris, sampled
+        on rings of constant polar angle about the posterior pole, about
+        ``spacing_m`` apart along and across the meridians.
+        """
+        if not (np.isfinite(spacing_m) and 1e-6 <= spacing_m <= 1e-3):
+            raise ValueError(f"spacing_m: expected in [1e-6, 1e-3] m, got {spacing_m}")
+        p = self.parameters
+        a = 0.5 * p.capsule_equatorial_diameter_m
+        c = 0.5 * p.capsule_thickness_m
+        # Polar angle from the posterior pole; the band ends at the iris back face.
+        cos_end = np.clip((p.iris_back_depth_m - p.capsule_equator_depth_m) / c, -1.0, 1.0)
+        theta_end = float(np.arccos(cos_end))  # measured from +z (posterior pole)
+        fine = np.linspace(0.0, theta_end, 20001)
+        ds = np.hypot(a * np.cos(fine), c * np.sin(fine))
+        arc = np.concatenate([[0.0], np.cumsum(0.5 * (ds[1:] + ds[:-1]) * np.diff(fine))])
+        rings = np.interp(np.arange(0.0, arc[-1], spacing_m), arc, fine)
+        n_phi = np.maximum(1, np.round(2 * np.pi * a * np.sin(rings) / spacing_m)).astype(np.int64)
+        theta = np.repeat(rings, n_phi)
+        ring_start = np.cumsum(n_phi) - n_phi
+        k = np.arange(theta.size) - np.repeat(ring_start, n_phi)
+        phi = 2 * np.pi * k / np.repeat(n_phi, n_phi)
+        local = np.stack([a * np.sin(theta) * np.cos(phi), a * np.sin(theta) * np.sin(phi),
+                          c * np.cos(theta)], axis=1)
+        eye_pts = local + np.array([0.0, 0.0, p.capsule_equator_depth_m])
+        eye_pts = eye_pts[self.capsule_mask_eye(eye_pts)]
+        return apply_transform(self.oct_from_eye, eye_pts)
+
+    def index_at(self, points_m: ArrayLike) -> NDArray[np.float64]:
+        """Refractive index of the material at OCT-frame points (N, 3)."""
+        pts = np.asarray(points_m, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
+            raise ValueError(f"points_m: expected finite (N, 3), got {pts.shape}")
+        p = self.parameters
+        e = self._to_eye(pts)
+        rho = np.hypot(e[:, 0], e[:, 1])
+        d_out = np.linalg.norm(e - [0.0, 0.0, p.cornea_outer_radius_m], axis=1)
+        d_in = np.linalg.norm(e - [0.0, 0.0, p.cornea_thickness_m + p.cornea_inner_radius_m],
+                              axis=1)
+        front = e[:, 2] < p.iris_front_depth_m
+        air = front & (d_out > p.cornea_outer_radius_m)
+        cornea = front & ~air & (d_in > p.cornea_inner_radius_m) & (
+            rho <= p.angle_radius_m)
+        out = np.full(pts.shape[0], p.medium_index)
+        out[air | (front & (rho > p.angle_radius_m) & ~cornea)] = AIR_INDEX
+        out[cornea] = p.cornea_index
+        if self.residual_lens_surface is not None:
+            inside_bag = self.capsule.implicit(pts) < 0
+            in_layer = inside_bag & (self.residual_lens_surface.implicit(pts) > 0)
+            out[in_layer & self.capsule_mask_eye(e)] = p.residual_lens_index
+        return out
+
+    # ------------------------------------------------------------ ray hits
+
+    def _sphere_cap_hit(
+        self, o: NDArray, d: NDArray, apex_z: float, radius: float, t_min: float
+    ) -> tuple[NDArray, NDArray]:
+        """First hit with the front cap of a cornea sphere (eye frame), and outward normal."""
+        p = self.parameters
+        centre = np.array([0.0, 0.0, apex_z + radius])
+        t0, t1 = sphere_intersect(o, d, centre, radius)
+        best = np.full(o.shape[0], np.nan)
+        for t in (t1, t0):  # t0 last so it wins when both valid
+            pt = o + np.nan_to_num(t)[:, None] * d
+            rho = np.hypot(pt[:, 0], pt[:, 1])
+            ok = (t > t_min) & (pt[:, 2] < min(centre[2], p.iris_front_depth_m)) & (
+                rho <= p.angle_radius_m)
+            best = np.where(ok, t, best)
+        pt = o + np.nan_to_num(best)[:, None] * d
+        return best, (pt - centre) / radius
+
+    def _iris_hit(self, o: NDArray, d: NDArray, t_min: float) -> tuple[NDArray, NDArray]:
+        p = self.parameters
+        r_p = 0.5 * p.pupil_diameter_m
+        r_out = p.angle_radius_m
+        z_f, z_b = p.iris_front_depth_m, p.iris_back_depth_m
+        ez = np.array([0.0, 0.0, 1.0])
+        cands, normals = [], []
+        for z_plane, nz in ((z_f, -1.0), (z_b, 1.0)):
+            t = plane_intersect(o, d, np.array([0.0, 0.0, z_plane]), ez)
+            pt = o + np.nan_to_num(t)[:, None] * d
+            rho = np.hypot(pt[:, 0], pt[:, 1])
+            cands.append(np.where((t > t_min) & (rho >= r_p) & (rho <= r_out), t, np.nan))
+            normals.append(np.broadcast_to([0.0, 0.0, nz], o.shape))
+        # Pupil margin: the cylinder rho = r_p between the faces (normal towards the axis).
+        a = d[:, 0] ** 2 + d[:, 1] ** 2
+        b = o[:, 0] * d[:, 0] + o[:, 1] * d[:, 1]
+        c = o[:, 0] ** 2 + o[:, 1] ** 2 - r_p * r_p
+        disc = b * b - a * c
+        with np.errstate(invalid="ignore", divide="ignore"):
+            root = np.sqrt(np.where((disc >= 0) & (a > 1e-15), disc, np.nan))
+            for t in ((-b - root) / a, (-b + root) / a):
+                pt = o + np.nan_to_num(t)[:, None] * d
+                ok = (t > t_min) & (pt[:, 2] >= z_f) & (pt[:, 2] <= z_b)
+                cands.append(np.where(ok, t, np.nan))
+                rad = np.stack([pt[:, 0], pt[:, 1], np.zeros(len(t))], axis=1)
+                nrm = np.linalg.norm(rad, axis=1, keepdims=True)
+                normals.append(-rad / np.where(nrm > 0, nrm, 1.0))
+        return _pick_first(np.stack(cands), np.stack(normals))
+
+    def _ellipsoid_hit(
+        self, o: NDArray, d: NDArray, radii: NDArray, t_min: float
+    ) -> tuple[NDArray, NDArray]:
+        """First hit with the modelled part of an eye-frame ellipsoid, and outward normal."""
+        centre = np.array([0.0, 0.0, self.parameters.capsule_equator_depth_m])
+        ell = Ellipsoid(centre, radii)
+        t0, t1 = ell.ray_intersect(o, d)
+        best = np.full(o.shape[0], np.nan)
+        for t in (t1, t0):
+            pt = o + np.nan_to_num(t)[:, None] * d
+            ok = (t > t_min) & self.capsule_mask_eye(pt)
+            best = np.where(ok, t, best)
+        pt = o + np.nan_to_num(best)[:, None] * d
+        return best, ell.normal(pt)
+
+    def surface_hits(
+        self, origins_m: NDArray[np.float64], directions: NDArray[np.float64],
+        t_min_m: float = _T_MIN_M,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Distances ``(S, N)`` to each eye surface and OCT-frame outward normals ``(S, N, 3)``.
+
+        Row ``s`` is surface code ``s + 1`` (cornea outer, cornea inner, iris,
+        residual lens, capsule). NaN where a ray misses that surface.
+        """
+        p = self.parameters
+        o = self._to_eye(origins_m)
+        d = self._dir_to_eye(directions)
+        hits = [
+            self._sphere_cap_hit(o, d, 0.0, p.cornea_outer_radius_m, t_min_m),
+            self._sphere_cap_hit(o, d, p.cornea_thickness_m, p.cornea_inner_radius_m, t_min_m),
+            self._iris_hit(o, d, t_min_m),
+        ]
+        if self.residual_lens_surface is not None:
+            hits.append(self._ellipsoid_hit(o, d, self.residual_lens_surface.radii_m, t_min_m))
+        else:
+            hits.append((np.full(o.shape[0], np.nan), np.full(o.shape, np.nan)))
+        hits.append(self._ellipsoid_hit(o, d, self.capsule.radii_m, t_min_m))
+        t = np.stack([h[0] for h in hits])
+        n = np.stack([self._dir_to_oct(np.nan_to_num(h[1])) for h in hits])
+        return t, n
+
+    def _index_after(self, code: NDArray, entering: NDArray) -> NDArray[np.float64]:
+        """Index on the far side of a surface; NaN for opaque surfaces."""
+        p = self.parameters
+        lens = p.residual_lens_index if self.residual_lens_surface is not None else p.medium_index
+        out = np.full(code.shape, np.nan)
+        out = np.where(code == SURFACE_CORNEA_OUTER,
+                       np.where(entering, p.cornea_index, AIR_INDEX), out)
+        out = np.where(code == SURFACE_CORNEA_INNER,
+                       np.where(entering, p.medium_index, p.cornea_index), out)
+        out = np.where(code == SURFACE_RESIDUAL_LENS,
+                       np.where(entering, p.medium_index, p.residual_lens_index), out)
+        if not self.tissue.capsule_opaque:
+            out = np.where(code == SURFACE_CAPSULE,
+                           np.where(entering, lens, p.medium_index), out)
+        return out
+
+    def trace(
+        self,
+        origins_m: ArrayLike,
+        directions: ArrayLike,
+        start_index: ArrayLike | None = None,
+        max_events: int = 6,
+        occluders: Sequence[Occluder] = (),
+    ) -> RayTrace:
+        """Follow rays through the eye, refracting at every interface (Snell, Eq. 2).
+
+        Parameters
+        ----------
+        origins_m : (N, 3) float
+            Ray starts, OCT frame.
+        directions : (N, 3) float
+            Directions (normalised here).
+        start_index : float or (N,) float, optional
+            Index of the material at the origins; default :meth:`index_at`.
+        max_events : int
+            Surface crossings recorded per ray (1..MAX_TRACE_EVENTS).
+        occluders : sequence of :class:`Occluder`
+            Extra opaque objects (e.g. the tool).
+
+        Returns
+        -------
+        RayTrace
+            Hits in order along each ray with cumulative optical path
+            ``sum n_i L_i`` (Fermat, Eq. 1) and Fresnel transmission.
+        """
+        o = np.asarray(origins_m, dtype=np.float64)
+        d = np.asarray(directions, dtype=np.float64)
+        if o.ndim != 2 or o.shape[1] != 3 or not np.all(np.isfinite(o)):
+            raise ValueError(f"origins_m: expected finite (N, 3), got {o.shape}")
+        if d.shape != o.shape or not np.all(np.isfinite(d)):
+            raise ValueError(f"directions: expected finite {o.shape}, got {d.shape}")
+        norm = np.linalg.norm(d, axis=1, keepdims=True)
+        if np.any(norm == 0):
+            raise ValueError("directions: zero vector")
+        if not 1 <= max_events <= MAX_TRACE_EVENTS:
+            raise ValueError(f"max_events: expected 1..{MAX_TRACE_EVENTS}, got {max_events}")
+        d = d / norm
+        n_rays = o.shape[0]
+        if start_index is None:
+            n_cur = self.index_at(o)
+        else:
+            n_cur = np.broadcast_to(np.asarray(start_index, dtype=np.float64), (n_rays,)).copy()
+            if not np.all((n_cur >= 1.0) & (n_cur <= 2.0)):
+                raise ValueError("start_index: expected indices in [1, 2]")
+        return _trace_loop(self, o, d, n_cur, max_events, occluders)
+
+
+def _pick_first(t: NDArray, normals: NDArray) -> tuple[NDArray, NDArray]:
+    """Smallest finite t over candidates (K, N) and its normal (K, N, 3)."""
+    tt = np.where(np.isnan(t), np.inf, t)
+    k = np.argmin(tt, axis=0)
+    cols = np.arange(t.shape[1])
+    best = tt[k, cols]
+    return np.where(np.isinf(best), np.nan, best), normals[k, cols]
+
+
+def _trace_loop(
+    eye: EyeModel, o: NDArray, d: NDArray, n_cur: NDArray, max_events: int,
+    occluders: Sequence[Occluder],
+) -> RayTrace:
+    n_rays = o.shape[0]
+    shape = (n_rays, max_events)
+    rec = {
+        "point_m": np.full(shape + (3,), np.nan), "normal": np.full(shape + (3,), np.nan),
+        "direction_before": np.full(shape + (3,), np.nan),
+        "kind": np.zeros(shape, dtype=np.int8), "cos_incidence": np.full(shape, np.nan),
+        "n_before": np.full(shape, np.nan), "n_after": np.full(shape, np.nan),
+        "path_m": np.full(shape, np.nan), "optical_path_m": np.full(shape, np.nan),
+        "transmission": np.full(shape, np.nan),
+    }
+    origins = o.copy()
+    directions0 = d.copy()
+    alive = np.ones(n_rays, dtype=bool)
+    opl = np.zeros(n_rays)
+    geo = np.zeros(n_rays)
+    trans = np.ones(n_rays)
+    for ev in range(max_events):
+        t_eye, n_eye = eye.surface_hits(o, d)
+        t_list, n_list = [t_eye], [n_eye]
+        for occ in occluders:
+            t_o, n_o = occ.intersect(o, d, _T_MIN_M)
+            t_list.append(t_o[None])
+            n_list.append(n_o[None])
+        t_all = np.concatenate(t_list)
+        n_all = np.concatenate(n_list)
+        t_best, normal = _pick_first(t_all, n_all)
+        code = np.argmin(np.where(np.isnan(t_all), np.inf, t_all), axis=0) + 1
+        code = np.minimum(code, SURFACE_TOOL)  # every occluder reports as the tool
+        hit = alive & np.isfinite(t_best)
+        if not np.any(hit):
+            break
+        t_safe = np.where(hit, t_best, 0.0)
+        point = o + t_safe[:, None] * d
+        geo = geo + t_safe
+        opl = opl + n_cur * t_safe
+        cos_dn = np.sum(d * normal, axis=1)
+        n_next = eye._index_after(code, cos_dn < 0)
+        n_next = np.where(code == SURFACE_TOOL, np.nan, n_next)
+        r = fresnel_reflectance(np.abs(cos_dn), n_cur, np.where(np.isnan(n_next), n_cur, n_next))
+        for key, val in (("point_m", point), ("normal", normal), ("direction_before", d)):
+            rec[key][hit, ev] = val[hit]
+        rec["kind"][hit, ev] = code[hit]
+        rec["cos_incidence"][hit, ev] = np.abs(cos_dn[hit])
+        rec["n_before"][hit, ev] = n_cur[hit]
+        rec["n_after"][hit, ev] = n_next[hit]
+        rec["path_m"][hit, ev] = geo[hit]
+        rec["optical_path_m"][hit, ev] = opl[hit]
+        rec["transmission"][hit, ev] = trans[hit]
+        passing = hit & np.isfinite(n_next)
+        new_d = d.copy()
+        if np.any(passing):
+            out, tir = refract(d[passing], normal[passing], n_cur[passing], n_next[passing])
+            new_d[passing] = out
+            tir_full = np.zeros(n_rays, dtype=bool)
+            tir_full[passing] = tir
+            passing &= ~tir_full
+        trans = np.where(passing, trans * (1.0 - r), trans)
+        alive = passing
+        o = np.where(passing[:, None], point, o)
+        d = np.where(passing[:, None], new_d, d)
+        n_cur = np.where(passing, n_next, n_cur)
+    return RayTrace(origins_m=origins, directions=directions0, **rec)
