@@ -3,7 +3,7 @@
 Anatomy follows the paper's phantom (Sec. II-C): an acrylic cornea (two
 spherical surfaces), an opaque polypropylene iris, and a white polypropylene
 capsular bag machined as an ellipsoid of 8 mm equatorial diameter and 5.5 mm
-thickness, open anteriorly (capsulotomy). The pig eye (Sec. VI) uses the same
+thickness, open anteriorly (capsulorhexis). The pig eye (Sec. VI) uses the same
 geometry with tissue indices and a thin, transparent capsule carrying a
 residual-lens layer.
 
@@ -18,13 +18,14 @@ Surfaces (eye frame)
 * cornea outer sphere, radius ``cornea_outer_radius_m``, apex at ``z = 0``;
 * cornea inner sphere, radius ``cornea_inner_radius_m``, apex at
   ``z = cornea_thickness_m``;
+* both cornea surfaces end at the limbus (``limbus_diameter_m``);
 * iris: an opaque annular slab, front face at ``z = cornea_thickness_m +
-  anterior_chamber_depth_m``, ``iris_thickness_m`` thick, inner radius the
-  pupil, outer radius where the iris plane meets the inner cornea (the angle);
+  anterior_chamber_depth_m``, ``iris_thickness_m`` thick, from the pupil to
+  the limbus;
 * capsule: ellipsoid ``(D/2, D/2, T/2)`` centred at ``z =
   capsule_equator_depth_m``; modelled where ``z >= equator`` (posterior
-  capsule) plus the equatorial band in front of the equator but behind the
-  iris and outside the capsulotomy;
+  capsule) and, in front of the equator, outside the capsulorhexis
+  (the anterior opening the probe enters through);
 * residual lens: a layer of ``residual_lens_thickness_m`` on the inner side of
   the capsule (inner surface = the capsule ellipsoid shrunk by the thickness).
 
@@ -68,40 +69,41 @@ EYE_KINDS = ("phantom", "pig")
 
 @dataclass(frozen=True)
 class EyeParameters:
-    """Anatomy of the eye in its own frame (SI). Defaults: the paper's phantom.
+    """Anatomy of the eye in its own frame (SI). Defaults: the built-in phantom.
 
     Dimensions the paper gives: capsule 8 mm x 5.5 mm (Sec. II-C), cornea
-    index 1.45 acrylic / 1.38 tissue (Sec. IV-B). The other defaults
-    (cornea radii 7.8/6.5 mm, thickness 0.55 mm, chamber depth 3.0 mm, iris
-    0.4 mm, pupil 6 mm) are typical human values chosen for the phantom; a
-    scenario overrides them.
+    index 1.45 acrylic / 1.38 tissue (Sec. IV-B), lens index 1.40 (Table II).
+    The other defaults follow ``capsule_actors/data/phantom.toml`` (chosen
+    there to make the geometry consistent). Field names match
+    ``scenario.eye``.
     """
 
     kind: str = "phantom"
     capsule_equatorial_diameter_m: float = 8.0e-3
     capsule_thickness_m: float = 5.5e-3
+    capsulorhexis_diameter_m: float = 5.0e-3
     cornea_index: float = 1.45
-    cornea_thickness_m: float = 0.55e-3
+    cornea_thickness_m: float = 0.8e-3
     cornea_outer_radius_m: float = 7.8e-3
-    cornea_inner_radius_m: float = 6.5e-3
-    anterior_chamber_depth_m: float = 3.0e-3
+    cornea_inner_radius_m: float = 6.8e-3
+    limbus_diameter_m: float = 11.0e-3
+    anterior_chamber_depth_m: float = 2.8e-3
     iris_thickness_m: float = 0.4e-3
-    capsule_equator_depth_m: float = 6.2e-3
+    capsule_equator_depth_m: float = 6.0e-3
     pupil_diameter_m: float = 6.0e-3
     medium: str = "air"
     medium_index: float = 1.0
     residual_lens_thickness_m: float = 0.0
     residual_lens_index: float = LENS_INDEX
-    # None: the capsulotomy is as wide as the pupil.
-    capsulotomy_diameter_m: float | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in EYE_KINDS:
             raise ValueError(f"kind: expected one of {EYE_KINDS}, got {self.kind!r}")
         positive = (
             "capsule_equatorial_diameter_m", "capsule_thickness_m", "cornea_thickness_m",
-            "cornea_outer_radius_m", "cornea_inner_radius_m", "anterior_chamber_depth_m",
-            "iris_thickness_m", "capsule_equator_depth_m", "pupil_diameter_m",
+            "cornea_outer_radius_m", "cornea_inner_radius_m", "limbus_diameter_m",
+            "anterior_chamber_depth_m", "iris_thickness_m", "capsule_equator_depth_m",
+            "pupil_diameter_m",
         )
         for name in positive:
             v = getattr(self, name)
@@ -115,11 +117,15 @@ class EyeParameters:
         half_t = 0.5 * self.capsule_thickness_m
         if not (np.isfinite(t) and 0.0 <= t < 0.5 * half_t):
             raise ValueError(f"residual_lens_thickness_m: expected in [0, {0.5 * half_t}), got {t}")
-        if self.pupil_diameter_m >= 2.0 * self.cornea_inner_radius_m:
-            raise ValueError("pupil_diameter_m: must be smaller than the inner cornea diameter")
-        c = self.capsulotomy_diameter_m
-        if c is not None and not (np.isfinite(c) and 0.0 < c <= self.capsule_equatorial_diameter_m):
-            raise ValueError(f"capsulotomy_diameter_m: expected in (0, D], got {c}")
+        r_limbus = 0.5 * self.limbus_diameter_m
+        if r_limbus >= min(self.cornea_outer_radius_m, self.cornea_inner_radius_m):
+            raise ValueError("limbus_diameter_m: the limbus radius must be smaller than both "
+                             "cornea radii")
+        if self.pupil_diameter_m >= self.limbus_diameter_m:
+            raise ValueError("pupil_diameter_m: must be smaller than limbus_diameter_m")
+        c = self.capsulorhexis_diameter_m
+        if not (np.isfinite(c) and 0.0 <= c < self.capsule_equatorial_diameter_m):
+            raise ValueError(f"capsulorhexis_diameter_m: expected in [0, D), got {c}")
         if self.capsule_equator_depth_m <= self.iris_back_depth_m:
             raise ValueError("capsule_equator_depth_m: the equator must lie behind the iris")
 
@@ -132,19 +138,13 @@ class EyeParameters:
         return self.iris_front_depth_m + self.iris_thickness_m
 
     @property
-    def capsulotomy_radius_m(self) -> float:
-        d = self.pupil_diameter_m if self.capsulotomy_diameter_m is None else (
-            self.capsulotomy_diameter_m)
-        return 0.5 * d
+    def capsulorhexis_radius_m(self) -> float:
+        return 0.5 * self.capsulorhexis_diameter_m
 
     @property
-    def angle_radius_m(self) -> float:
-        """Radius where the iris front plane meets the inner cornea (iris root, limbus)."""
-        r_i = self.cornea_inner_radius_m
-        sag = self.iris_front_depth_m - self.cornea_thickness_m  # depth below inner apex
-        if sag >= r_i:
-            return r_i
-        return float(np.sqrt(r_i * r_i - (r_i - sag) ** 2))
+    def limbus_radius_m(self) -> float:
+        """Lateral extent of the cornea and outer radius of the iris."""
+        return 0.5 * self.limbus_diameter_m
 
 
 @dataclass(frozen=True)
@@ -310,10 +310,12 @@ class EyeModel:
             kind=str(e.kind),
             capsule_equatorial_diameter_m=float(e.capsule_equatorial_diameter_m),
             capsule_thickness_m=float(e.capsule_thickness_m),
+            capsulorhexis_diameter_m=float(e.capsulorhexis_diameter_m),
             cornea_index=float(e.cornea_index),
             cornea_thickness_m=float(e.cornea_thickness_m),
             cornea_outer_radius_m=float(e.cornea_outer_radius_m),
             cornea_inner_radius_m=float(e.cornea_inner_radius_m),
+            limbus_diameter_m=float(e.limbus_diameter_m),
             anterior_chamber_depth_m=float(e.anterior_chamber_depth_m),
             iris_thickness_m=float(e.iris_thickness_m),
             capsule_equator_depth_m=float(e.capsule_equator_depth_m),
@@ -321,6 +323,7 @@ class EyeModel:
             medium=str(e.medium),
             medium_index=float(e.medium_index),
             residual_lens_thickness_m=float(e.residual_lens_thickness_m),
+            residual_lens_index=float(e.residual_lens_index),
         )
         return cls.from_parameters(params, e.eye_position_m, e.eye_rotation_rad)
 
@@ -370,7 +373,7 @@ class EyeModel:
 
     @property
     def iris_outer_radius_m(self) -> float:
-        return self.parameters.angle_radius_m
+        return self.parameters.limbus_radius_m
 
     @property
     def equator_center_m(self) -> NDArray[np.float64]:
@@ -396,8 +399,8 @@ class EyeModel:
         z = points_eye_m[..., 2]
         rho = np.hypot(points_eye_m[..., 0], points_eye_m[..., 1])
         posterior = z >= p.capsule_equator_depth_m
-        band = (z >= p.iris_back_depth_m) & (rho >= p.capsulotomy_radius_m)
-        return posterior | band
+        # Open anteriorly inside the capsulorhexis (the probe enters through it).
+        return posterior | (rho >= p.capsulorhexis_radius_m)
 
     def posterior_capsule_points(self, spacing_m: float) -> NDArray[np.float64]:
         """Dense ground-truth points (N, 3), OCT frame, on the modelled capsule.
@@ -443,9 +446,9 @@ class EyeModel:
         front = e[:, 2] < p.iris_front_depth_m
         air = front & (d_out > p.cornea_outer_radius_m)
         cornea = front & ~air & (d_in > p.cornea_inner_radius_m) & (
-            rho <= p.angle_radius_m)
+            rho <= p.limbus_radius_m)
         out = np.full(pts.shape[0], p.medium_index)
-        out[air | (front & (rho > p.angle_radius_m) & ~cornea)] = AIR_INDEX
+        out[air | (front & (rho > p.limbus_radius_m) & ~cornea)] = AIR_INDEX
         out[cornea] = p.cornea_index
         if self.residual_lens_surface is not None:
             inside_bag = self.capsule.implicit(pts) < 0
@@ -466,8 +469,7 @@ class EyeModel:
         for t in (t1, t0):  # t0 last so it wins when both valid
             pt = o + np.nan_to_num(t)[:, None] * d
             rho = np.hypot(pt[:, 0], pt[:, 1])
-            ok = (t > t_min) & (pt[:, 2] < min(centre[2], p.iris_front_depth_m)) & (
-                rho <= p.angle_radius_m)
+            ok = (t > t_min) & (pt[:, 2] < centre[2]) & (rho <= p.limbus_radius_m)
             best = np.where(ok, t, best)
         pt = o + np.nan_to_num(best)[:, None] * d
         return best, (pt - centre) / radius
@@ -475,7 +477,7 @@ class EyeModel:
     def _iris_hit(self, o: NDArray, d: NDArray, t_min: float) -> tuple[NDArray, NDArray]:
         p = self.parameters
         r_p = 0.5 * p.pupil_diameter_m
-        r_out = p.angle_radius_m
+        r_out = p.limbus_radius_m
         z_f, z_b = p.iris_front_depth_m, p.iris_back_depth_m
         ez = np.array([0.0, 0.0, 1.0])
         cands, normals = [], []
