@@ -1,0 +1,271 @@
+"""Safety interlock rules (pure): what the supervisor checks and how it reacts.
+
+Every rule is a function of the latest observations, the limits and ``now``
+returning :class:`Finding` s. A finding has a level:
+
+======== ==========================================================================
+level    supervisor reaction
+======== ==========================================================================
+info     recorded only
+warn     *hold*: motion commands that move the tip further in (d3 up) or sideways
+         are refused; the arm holds its measured position; clears by itself
+retract  back out along the shaft (d3 down by ``retract_distance_m``, angles
+         kept, so the shaft stays in the incision); motion is refused until the
+         condition has been clear for ``retract_hold_s``
+fault    retract, halt, and end the run as unsafe (CLI exit 1)
+======== ==========================================================================
+
+Rules: minimum tool-to-tissue distance, stale A-scan and stale joint-state
+deadlines, filter gating (a second tissue or garbage in the window), joint
+position and velocity limits of commands, following error, robot-reported
+faults, the IOP band, the optical-switch echo, and channel overflows.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from capsule_actors.kinematics import JointLimits
+from capsule_actors.messages import JointCommand, JointState
+
+PA_PER_MMHG = 133.322387415
+LEVELS: tuple[str, ...] = ("info", "warn", "retract", "fault")
+_RANK = {name: i for i, name in enumerate(LEVELS)}
+ASCAN_PERIOD_S = 0.05  # ~20 Hz A-scans (paper Sec. VI-D)
+JOINT_PERIOD_S = 0.01  # joint states are polled at 100 Hz
+
+
+def rank(level: str) -> int:
+    """Order of a level (info < warn < retract < fault); -1 for "" (nothing)."""
+    if level == "":
+        return -1
+    return _RANK[level]
+
+
+def worst(levels: list[str] | tuple[str, ...]) -> str:
+    """The most severe of ``levels`` ("" when empty)."""
+    out = ""
+    for level in levels:
+        if rank(level) > rank(out):
+            out = level
+    return out
+
+
+@dataclass(frozen=True)
+class Finding:
+    level: str
+    reason: str  # a stable identifier: "distance_min", "ascan_stale", ...
+    detail: str = ""
+
+    def __post_init__(self) -> None:
+        if self.level not in _RANK:
+            raise ValueError(f"level: expected one of {LEVELS}, got {self.level!r}")
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Every interlock threshold, SI. Defaults derive from the paper's numbers."""
+
+    # The distance loop holds 1 mm; 0.5 mm means it lost 50 % of its margin
+    # (more than 10x the 47 µm tracking error the paper reports) -> hold; at
+    # 0.25 mm (well under the 0.64 mm tool diameter) the tip is backed out.
+    hold_distance_m: float = 0.5e-3
+    min_distance_m: float = 0.25e-3
+    # A-scans arrive every 50 ms: 3 missing periods -> hold, 10 -> retract.
+    ascan_hold_s: float = 3 * ASCAN_PERIOD_S
+    ascan_retract_s: float = 10 * ASCAN_PERIOD_S
+    # 4 consecutive gated estimates (200 ms of ambiguity) -> hold.
+    gated_hold_count: int = 4
+    # Joint states every 10 ms: 10 missing periods is a dead encoder link -> fault.
+    joint_stale_s: float = 10 * JOINT_PERIOD_S
+    joint_limits: JointLimits = field(default_factory=JointLimits)
+    velocity_margin: float = 1.05  # 5 % over the speed limit is a planning bug
+    following_error_max_m: float = 200e-6  # scenario robot.following_error_limit_um
+    # Encoder freeze: commanded motion but no measured motion for this long.
+    frozen_encoder_s: float = 0.2
+    frozen_min_command_m: float = 50e-6  # commanded-vs-measured gap that must show motion
+    iop_target_pa: float = 15.0 * PA_PER_MMHG
+    iop_hold_band_pa: float = 5.0 * PA_PER_MMHG
+    iop_retract_band_pa: float = 8.0 * PA_PER_MMHG
+    switch_echo_timeout_s: float = 0.1
+    retract_distance_m: float = 2.0e-3
+    retract_hold_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.min_distance_m < self.hold_distance_m:
+            raise ValueError("need 0 < min_distance_m < hold_distance_m")
+        if not 0 < self.ascan_hold_s < self.ascan_retract_s:
+            raise ValueError("need 0 < ascan_hold_s < ascan_retract_s")
+        if not 0 < self.iop_hold_band_pa < self.iop_retract_band_pa:
+            raise ValueError("need 0 < iop_hold_band_pa < iop_retract_band_pa")
+        for name in ("joint_stale_s", "following_error_max_m", "switch_echo_timeout_s",
+                     "retract_distance_m", "retract_hold_s", "frozen_encoder_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: expected finite > 0, got {v!r}")
+        if self.gated_hold_count < 1:
+            raise ValueError("gated_hold_count must be >= 1")
+
+
+def _age_s(now_ns: int, stamp_ns: int | None) -> float:
+    return math.inf if stamp_ns is None else (now_ns - stamp_ns) * 1e-9
+
+
+def check_distance(distance_m: float | None, consecutive_gated: int, ascan_stamp_ns: int | None,
+                   now_ns: int, limits: SafetyLimits) -> list[Finding]:
+    """Distance interlocks, used while the probe is in the eye and distance-guarded."""
+    out: list[Finding] = []
+    age = _age_s(now_ns, ascan_stamp_ns)
+    if age > limits.ascan_retract_s:
+        out.append(Finding("retract", "ascan_stale", f"last A-scan {age:.3f} s ago"))
+    elif age > limits.ascan_hold_s:
+        out.append(Finding("warn", "ascan_stale", f"last A-scan {age:.3f} s ago"))
+    if distance_m is not None and math.isfinite(distance_m):
+        if distance_m < limits.min_distance_m:
+            out.append(Finding("retract", "distance_min",
+                               f"{distance_m * 1e6:.0f} um < {limits.min_distance_m * 1e6:.0f} um"))
+        elif distance_m < limits.hold_distance_m:
+            out.append(Finding("warn", "distance_low", f"{distance_m * 1e6:.0f} um < "
+                               f"{limits.hold_distance_m * 1e6:.0f} um"))
+    if consecutive_gated >= limits.gated_hold_count:
+        out.append(Finding("warn", "distance_gated",
+                           f"{consecutive_gated} consecutive estimates rejected by the gate"))
+    return out
+
+
+def check_joint_state(state: JointState | None, now_ns: int, limits: SafetyLimits,
+                      frozen_since_ns: int | None = None) -> list[Finding]:
+    """Stale encoders, reported faults, following error, position outside limits."""
+    if state is None:
+        return [Finding("fault", "joint_stale", "no joint state received")]
+    out: list[Finding] = []
+    age = _age_s(now_ns, state.stamp_ns)
+    if age > limits.joint_stale_s:
+        out.append(Finding("fault", "joint_stale", f"last joint state {age:.3f} s ago"))
+    if state.fault:
+        out.append(Finding("fault", "robot_fault", state.fault))
+    if abs(state.following_error_m) > limits.following_error_max_m:
+        out.append(Finding("fault", "following_error",
+                           f"{state.following_error_m * 1e6:.0f} um > "
+                           f"{limits.following_error_max_m * 1e6:.0f} um"))
+    q = joints_of(state)
+    if not np.all(np.isfinite(q)):
+        out.append(Finding("fault", "joint_invalid", "non-finite encoder reading"))
+    elif not bool(limits.joint_limits.contains(q)):
+        out.append(Finding("retract", "joint_limit", "measured position outside the joint limits"))
+    if frozen_since_ns is not None and _age_s(now_ns, frozen_since_ns) > limits.frozen_encoder_s:
+        out.append(Finding("fault", "encoder_frozen",
+                           f"commanded motion, encoders unchanged for "
+                           f"{_age_s(now_ns, frozen_since_ns):.3f} s"))
+    return out
+
+
+def encoder_frozen(previous: JointState | None, current: JointState,
+                   last_command: JointCommand | None, limits: SafetyLimits) -> bool:
+    """True when the arm should be moving (command far from the reading) but
+    the reading is bit-identical to the previous one."""
+    if previous is None or last_command is None:
+        return False
+    gap = np.abs(joints_of_command(last_command) - joints_of(current))
+    moving_expected = gap[2] > limits.frozen_min_command_m or \
+        np.any(gap[[0, 1, 3]] > limits.frozen_min_command_m / 10e-3)  # ~rad at 10 mm lever
+    unchanged = bool(np.array_equal(joints_of(previous), joints_of(current)))
+    return bool(moving_expected) and unchanged
+
+
+def check_command(cmd: JointCommand, previous: JointCommand | None, limits: SafetyLimits
+                  ) -> list[Finding]:
+    """A motion command outside the joint limits or faster than the velocity limits
+    is refused (``warn``): it is never forwarded."""
+    q = joints_of_command(cmd)
+    if not np.all(np.isfinite(q)):
+        return [Finding("warn", "command_invalid", f"non-finite command from {cmd.source!r}")]
+    out: list[Finding] = []
+    if not bool(limits.joint_limits.contains(q)):
+        out.append(Finding("warn", "command_limit",
+                           f"command from {cmd.source!r} outside the joint limits"))
+    if previous is not None:
+        dt_s = (cmd.stamp_ns - previous.stamp_ns) * 1e-9
+        dq = np.abs(q - joints_of_command(previous))
+        if dt_s <= 0:
+            if np.any(dq > 0):
+                out.append(Finding("warn", "command_velocity",
+                                   f"command from {cmd.source!r} moves with no time elapsed"))
+        else:
+            speed = dq / dt_s
+            over = speed > limits.joint_limits.velocity * limits.velocity_margin
+            if np.any(over):
+                j = int(np.argmax(over))
+                out.append(Finding("warn", "command_velocity",
+                                   f"command from {cmd.source!r}: joint {j} at "
+                                   f"{speed[j]:.4g} > {limits.joint_limits.velocity[j]:.4g}/s"))
+    return out
+
+
+def check_iop(iop_pa: float | None, limits: SafetyLimits) -> list[Finding]:
+    if iop_pa is None:
+        return []
+    if not math.isfinite(iop_pa):
+        return [Finding("retract", "iop_invalid", "non-finite pressure reading")]
+    dev = iop_pa - limits.iop_target_pa
+    text = f"{iop_pa / PA_PER_MMHG:.1f} mmHg (target {limits.iop_target_pa / PA_PER_MMHG:.1f})"
+    if abs(dev) > limits.iop_retract_band_pa:
+        return [Finding("retract", "iop_band", text)]
+    if abs(dev) > limits.iop_hold_band_pa:
+        return [Finding("warn", "iop_band", text)]
+    return []
+
+
+def check_switch(requested: int | None, echoed: int | None, requested_ns: int | None,
+                 now_ns: int, limits: SafetyLimits) -> list[Finding]:
+    """The switch must echo the requested channel within its timeout; reading the
+    wrong OCT head makes every distance meaningless."""
+    if requested is None or echoed == requested:
+        return []
+    age = _age_s(now_ns, requested_ns)
+    if age > limits.switch_echo_timeout_s:
+        return [Finding("fault", "switch_echo",
+                        f"channel {requested} requested {age:.3f} s ago, echo {echoed}")]
+    return []
+
+
+def overflow_finding(topic: str, subscriber: str, policy: str) -> Finding:
+    """A dropped message: expected on latest-value channels, a fault on safety ones."""
+    if policy == "fault":
+        return Finding("fault", "channel_overflow", f"{topic} -> {subscriber}")
+    return Finding("info", "channel_drop", f"{topic} -> {subscriber} ({policy})")
+
+
+def joints_of(state: JointState) -> np.ndarray:
+    return np.array([state.theta1_rad, state.theta2_rad, state.d3_m, state.theta4_rad])
+
+
+def joints_of_command(cmd: JointCommand) -> np.ndarray:
+    return np.array([cmd.theta1_rad, cmd.theta2_rad, cmd.d3_m, cmd.theta4_rad])
+
+
+def retract_command(state: JointState, limits: SafetyLimits, stamp_ns: int) -> JointCommand:
+    """Back out along the shaft: d3 down by ``retract_distance_m`` (not below the
+    lower limit), angles kept, so the tip moves only along the tool axis."""
+    d3 = max(state.d3_m - limits.retract_distance_m, float(limits.joint_limits.lower[2]))
+    return JointCommand(stamp_ns=stamp_ns, theta1_rad=state.theta1_rad,
+                        theta2_rad=state.theta2_rad, d3_m=d3, theta4_rad=state.theta4_rad,
+                        source="supervisor:retract")
+
+
+def hold_command(state: JointState, stamp_ns: int) -> JointCommand:
+    """Stay at the measured position."""
+    return JointCommand(stamp_ns=stamp_ns, theta1_rad=state.theta1_rad,
+                        theta2_rad=state.theta2_rad, d3_m=state.d3_m,
+                        theta4_rad=state.theta4_rad, source="supervisor:hold")
+
+
+def allowed_while_holding(cmd: JointCommand, state: JointState, tolerance_m: float = 1e-6
+                          ) -> bool:
+    """While holding, only a pure withdrawal is let through: same angles, d3 not deeper."""
+    q, m = joints_of_command(cmd), joints_of(state)
+    same_angles = bool(np.all(np.abs(q[[0, 1, 3]] - m[[0, 1, 3]]) < 1e-6))
+    return same_angles and q[2] <= m[2] + tolerance_m

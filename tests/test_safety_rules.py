@@ -1,0 +1,154 @@
+"""Pure interlock rules: each threshold, just inside and just outside."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from capsule_actors.messages import JointCommand, JointState
+from capsule_actors.safety import (
+    PA_PER_MMHG,
+    Finding,
+    SafetyLimits,
+    allowed_while_holding,
+    check_command,
+    check_distance,
+    check_iop,
+    check_joint_state,
+    check_switch,
+    encoder_frozen,
+    overflow_finding,
+    retract_command,
+    worst,
+)
+
+L = SafetyLimits()
+MS = 1_000_000
+
+
+def _js(t_ns=0, d3=5e-3, **kw):
+    base = dict(stamp_ns=t_ns, theta1_rad=-0.8, theta2_rad=0.1, d3_m=d3, theta4_rad=0.0)
+    base.update(kw)
+    return JointState(**base)
+
+
+def _cmd(t_ns=0, d3=5e-3, t1=-0.8, source="controller"):
+    return JointCommand(stamp_ns=t_ns, theta1_rad=t1, theta2_rad=0.1, d3_m=d3, theta4_rad=0.0,
+                        source=source)
+
+
+def _levels(findings):
+    return {(f.level, f.reason) for f in findings}
+
+
+def test_distance_thresholds():
+    now = 1000 * MS
+    assert check_distance(1e-3, 0, now, now, L) == []
+    assert _levels(check_distance(0.49e-3, 0, now, now, L)) == {("warn", "distance_low")}
+    assert _levels(check_distance(0.51e-3, 0, now, now, L)) == set()
+    assert _levels(check_distance(0.24e-3, 0, now, now, L)) == {("retract", "distance_min")}
+
+
+def test_stale_ascan_holds_then_retracts():
+    t0 = 0
+    assert check_distance(1e-3, 0, t0, t0 + 140 * MS, L) == []
+    assert _levels(check_distance(1e-3, 0, t0, t0 + 160 * MS, L)) == {("warn", "ascan_stale")}
+    assert _levels(check_distance(1e-3, 0, t0, t0 + 510 * MS, L)) == {("retract", "ascan_stale")}
+    assert _levels(check_distance(None, 0, None, 0, L)) == {("retract", "ascan_stale")}
+
+
+def test_gated_estimates_hold():
+    assert _levels(check_distance(1e-3, 3, 0, 0, L)) == set()
+    assert _levels(check_distance(1e-3, 4, 0, 0, L)) == {("warn", "distance_gated")}
+
+
+def test_joint_state_rules():
+    now = 50 * MS
+    assert check_joint_state(_js(now), now, L) == []
+    assert _levels(check_joint_state(_js(0), 101 * MS, L)) == {("fault", "joint_stale")}
+    assert _levels(check_joint_state(None, now, L)) == {("fault", "joint_stale")}
+    assert _levels(check_joint_state(_js(now, following_error_m=201e-6), now, L)) == \
+        {("fault", "following_error")}
+    assert check_joint_state(_js(now, following_error_m=199e-6), now, L) == []
+    assert _levels(check_joint_state(_js(now, fault="E-STOP"), now, L)) == \
+        {("fault", "robot_fault")}
+    assert _levels(check_joint_state(_js(now, d3=0.026), now, L)) == {("retract", "joint_limit")}
+    assert _levels(check_joint_state(_js(now, d3=math.nan), now, L)) == \
+        {("fault", "joint_invalid")}
+
+
+def test_encoder_freeze_detection():
+    prev, cur = _js(0, d3=5e-3), _js(10 * MS, d3=5e-3)
+    assert not encoder_frozen(prev, cur, _cmd(d3=5.01e-3), L)  # 10 µm gap: could be settled
+    assert encoder_frozen(prev, cur, _cmd(d3=5.2e-3), L)
+    assert not encoder_frozen(prev, _js(10 * MS, d3=5.001e-3), _cmd(d3=5.2e-3), L)
+    assert not encoder_frozen(None, cur, _cmd(d3=5.2e-3), L)
+    findings = check_joint_state(cur, 300 * MS, L, frozen_since_ns=0)
+    assert ("fault", "encoder_frozen") in _levels(findings)
+    assert ("fault", "encoder_frozen") not in _levels(
+        check_joint_state(_js(300 * MS), 300 * MS, L, frozen_since_ns=150 * MS))
+
+
+def test_command_limits_and_velocity():
+    prev = _cmd(0, d3=5e-3)
+    vmax = L.joint_limits.velocity[2]
+    ok = _cmd(10 * MS, d3=5e-3 + vmax * 0.01)
+    assert check_command(ok, prev, L) == []
+    fast = _cmd(10 * MS, d3=5e-3 + vmax * 0.01 * 1.1)
+    assert _levels(check_command(fast, prev, L)) == {("warn", "command_velocity")}
+    assert _levels(check_command(_cmd(10 * MS, d3=0.03), None, L)) == {("warn", "command_limit")}
+    assert _levels(check_command(_cmd(10 * MS, d3=math.inf), None, L)) == \
+        {("warn", "command_invalid")}
+    assert _levels(check_command(_cmd(0, d3=5.1e-3), prev, L)) == {("warn", "command_velocity")}
+
+
+def test_iop_band():
+    target = 15 * PA_PER_MMHG
+    assert check_iop(target + 4.9 * PA_PER_MMHG, L) == []
+    assert _levels(check_iop(target + 5.1 * PA_PER_MMHG, L)) == {("warn", "iop_band")}
+    assert _levels(check_iop(target - 8.1 * PA_PER_MMHG, L)) == {("retract", "iop_band")}
+    assert _levels(check_iop(math.nan, L)) == {("retract", "iop_invalid")}
+    assert check_iop(None, L) == []
+
+
+def test_switch_echo():
+    assert check_switch(2, 2, 0, 10**9, L) == []
+    assert check_switch(2, 1, 0, 99 * MS, L) == []  # still within the timeout
+    assert _levels(check_switch(2, 1, 0, 101 * MS, L)) == {("fault", "switch_echo")}
+    assert check_switch(None, 1, None, 0, L) == []
+
+
+def test_overflow_and_worst():
+    assert overflow_finding("safety", "supervisor", "fault").level == "fault"
+    assert overflow_finding("ascan", "tracker", "drop_oldest").level == "info"
+    assert worst(["info", "retract", "warn"]) == "retract"
+    assert worst([]) == ""
+    with pytest.raises(ValueError, match="level"):
+        Finding("panic", "x")
+
+
+def test_retract_backs_out_along_the_shaft():
+    js = _js(0, d3=1.5e-3)
+    cmd = retract_command(js, L, 7)
+    assert (cmd.theta1_rad, cmd.theta2_rad, cmd.theta4_rad) == (js.theta1_rad, js.theta2_rad,
+                                                                 js.theta4_rad)
+    assert cmd.d3_m == 0.0  # clipped at the lower limit, 1.5 mm < 2 mm retract
+    assert retract_command(_js(0, d3=5e-3), L, 7).d3_m == pytest.approx(3e-3)
+    assert cmd.source == "supervisor:retract"
+
+
+def test_hold_allows_only_withdrawal():
+    js = _js(0, d3=5e-3)
+    assert allowed_while_holding(_cmd(d3=4.9e-3), js)
+    assert not allowed_while_holding(_cmd(d3=5.1e-3), js)
+    assert not allowed_while_holding(_cmd(d3=4.9e-3, t1=-0.79), js)
+
+
+def test_limits_validation():
+    with pytest.raises(ValueError):
+        SafetyLimits(min_distance_m=1e-3, hold_distance_m=0.5e-3)
+    with pytest.raises(ValueError):
+        SafetyLimits(ascan_hold_s=1.0, ascan_retract_s=0.5)
+    assert np.all(L.joint_limits.velocity > 0)
