@@ -142,6 +142,9 @@ def test_serial_cli_bad_port_and_bad_arguments(emulators: dict[str, PtyEmulator]
                         "read")
     assert code == 2
     assert "--timeout" in _one_line_error(err)
+    code, _, err = _run(capsys, "iop", "--port", emulators["iop"].port, "--baud", "0", "read")
+    assert code == 2
+    assert "--baud" in _one_line_error(err)
 
 
 def _capsule_actors_command() -> list[str]:

@@ -109,6 +109,8 @@ def _emulate(args: argparse.Namespace) -> int:
 def _driver_options(args: argparse.Namespace) -> dict[str, float | int]:
     options: dict[str, float | int] = {}
     if args.baud is not None:
+        if args.baud <= 0:
+            raise ValueError(f"--baud {args.baud} must be a positive line rate")
         options["baud"] = args.baud
     if args.timeout is not None:
         if not (math.isfinite(args.timeout) and args.timeout > 0):
