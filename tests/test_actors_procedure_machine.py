@@ -1,0 +1,88 @@
+"""The pure procedure state machine."""
+
+from __future__ import annotations
+
+import pytest
+
+from capsule_actors.procedure import (
+    MAX_STEP_ATTEMPTS,
+    STEPS,
+    initial_state,
+    operator,
+    safety,
+    start,
+    step_finished,
+)
+
+ALL = set(STEPS)
+
+
+def _run_all(state):
+    while not state.finished:
+        state = step_finished(state, state.current_step, True)
+    return state
+
+
+def test_runs_every_step_in_the_paper_order():
+    state = start(initial_state(ALL))
+    seen = []
+    while not state.finished:
+        seen.append(state.current_step)
+        state = step_finished(state, state.current_step, True, "ok")
+    assert tuple(seen) == STEPS
+    assert state.phase == "done"
+    assert all(s == "done" for s in state.steps)
+
+
+def test_missing_algorithm_skips_it_and_its_dependants():
+    state = _run_all(start(initial_state(ALL - {"pc_modelling"})))
+    assert state.phase == "done"
+    assert state.step_state("pc_modelling") == "skipped"
+    for dependant in ("fiber_offset", "equatorial_scan", "model_update", "cleaning"):
+        assert state.step_state(dependant) == "skipped"
+        assert "pc_modelling" in state.reasons[STEPS.index(dependant)] or \
+            "equatorial_scan" in state.reasons[STEPS.index(dependant)]
+    assert state.step_state("refractive_calibration") == "done"
+
+
+def test_failure_aborts():
+    state = start(initial_state(ALL))
+    state = step_finished(state, "registration", False, "residual 2 mm")
+    assert state.phase == "aborted"
+    assert "residual" in state.abort_reason
+    assert state.step_state("registration") == "failed"
+
+
+def test_stale_report_is_ignored():
+    state = start(initial_state(ALL))
+    assert step_finished(state, "cleaning", True) == state
+
+
+def test_retract_pauses_and_clear_restarts_the_step_up_to_a_limit():
+    state = start(initial_state(ALL))
+    for attempt in range(1, MAX_STEP_ATTEMPTS):
+        state = safety(state, "retract", "distance")
+        assert state.phase == "paused"
+        state = safety(state, "clear")
+        assert state.phase == "running"
+        assert state.attempts == attempt + 1
+    state = safety(safety(state, "retract"), "clear")
+    assert state.phase == "aborted"
+
+
+def test_fault_aborts_and_operator_commands():
+    state = start(initial_state(ALL))
+    assert safety(state, "fault", "encoder").phase == "aborted"
+    assert safety(state, "warn").phase == "running"
+    paused = operator(state, "pause")
+    assert paused.phase == "paused"
+    assert operator(paused, "resume").phase == "running"
+    assert operator(state, "abort").abort_reason == "operator abort"
+    idle = initial_state(ALL)
+    assert idle.phase == "idle"
+    assert operator(idle, "start").current_step == "registration"
+
+
+def test_unknown_step_rejected():
+    with pytest.raises(ValueError, match="unknown"):
+        initial_state({"teleport"})
