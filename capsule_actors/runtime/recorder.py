@@ -25,6 +25,7 @@ import os
 import struct
 import subprocess
 import sys
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -60,7 +61,12 @@ assert BATCH_BYTES < _writer.MAX_FRAME_BYTES
 
 @dataclass
 class RecorderStats:
-    """What the recorder did; ``dropped_messages`` > 0 means the file is incomplete."""
+    """What the recorder did; ``dropped_messages`` > 0 means the file is incomplete.
+
+    ``messages`` counts messages handed to the writer's pipe; if the writer is
+    killed, what it had not written yet (at most one flush interval plus the
+    pipe's contents) is lost with it.
+    """
 
     messages: int = 0
     bytes_sent: int = 0
@@ -102,6 +108,9 @@ class Recorder:
         self._end_ns = 0
         self._counts: list[int] = [0]
         self._pending = bytearray()
+        self._queued_bytes = 0  # total bytes ever appended to _pending
+        # (end of frame in queued bytes, messages in it) for frames not fully sent yet
+        self._unsent: deque[tuple[int, int]] = deque()
         self._closed = False
         # Run the writer as a script (-P: no script dir on sys.path): it then
         # imports only mcap/zstandard/msgspec, not this package, and starts fast.
@@ -216,6 +225,7 @@ class Recorder:
         if self._room_for(len(data)):
             self.stats.messages += n
             self._frame(_writer.K_MESSAGES, meta, data)
+            self._unsent.append((self._queued_bytes, n))
         else:
             self.stats.dropped_messages += n
             self.stats.dropped_batches += 1
@@ -241,6 +251,7 @@ class Recorder:
         self._pending += _writer.FRAME.pack(kind, len(raw_meta), len(data))
         self._pending += raw_meta
         self._pending += data
+        self._queued_bytes += _writer.FRAME.size + len(raw_meta) + len(data)
         self.stats.max_pending_bytes = max(self.stats.max_pending_bytes, len(self._pending))
         if len(self._pending) >= self._batch_bytes:
             self._pump()
@@ -257,6 +268,8 @@ class Recorder:
                 return
             self.stats.bytes_sent += written
             del self._pending[:written]
+            while self._unsent and self._unsent[0][0] <= self.stats.bytes_sent:
+                self._unsent.popleft()
 
     def _drain_blocking(self) -> None:
         if self.stats.writer_failed or not self._pending:
@@ -269,5 +282,10 @@ class Recorder:
                 os.set_blocking(self._fd, False)
 
     def _writer_died(self) -> None:
+        """Messages not yet in the pipe are lost: move them from ``messages`` to dropped."""
         self.stats.writer_failed = True
         self._pending.clear()
+        lost = sum(n for _end, n in self._unsent)
+        self._unsent.clear()
+        self.stats.messages -= lost
+        self.stats.dropped_messages += lost

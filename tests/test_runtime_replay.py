@@ -1,0 +1,148 @@
+"""replay --verify on the golden file, divergence after one flipped byte, bad files."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+
+from capsule_actors.cli import main
+from capsule_actors.runtime.reading import RecordedMessage, read_recording, write_recording
+
+
+def _cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _rewrite(src: Path, dst: Path, topic: str, index: int,
+             field: bytes | None = None) -> RecordedMessage:
+    """Copy ``src`` to a valid MCAP ``dst`` with one byte of one message flipped.
+
+    The flipped byte is the last one (part of ``stamp_ns``, encoded last), or
+    with ``field`` a middle byte of that float64 field's value.
+    """
+    rec = read_recording(src)
+    on_topic = [i for i, m in enumerate(rec.messages) if m.topic == topic]
+    pos = on_topic[index]
+    old = rec.messages[pos]
+    data = bytearray(old.data)
+    offset = -1 if field is None else old.data.index(field) + len(field) + 1 + 4
+    data[offset] ^= 0x01
+    flipped = bytes(data)
+    rec.messages[pos] = dataclasses.replace(old, data=flipped)
+    with open(dst, "wb") as out:
+        write_recording(rec, out)
+    return old
+
+
+def test_golden_recording_verifies(capsys: pytest.CaptureFixture[str],
+                                   runtime_golden: Path) -> None:
+    code, out, err = _cli(capsys, "replay", str(runtime_golden), "--verify")
+    assert (code, err) == (0, "")
+    assert "548 outputs identical" in out
+    assert "1 restarts re-enacted" in out
+
+
+@pytest.mark.parametrize(("topic", "index"), [("summary", -1), ("summary", 7), ("scaled", 200)])
+def test_one_flipped_output_byte_fails_naming_channel_seq_and_time(
+        capsys: pytest.CaptureFixture[str], runtime_golden: Path, tmp_path: Path,
+        topic: str, index: int) -> None:
+    bad = tmp_path / "flipped.mcap"
+    old = _rewrite(runtime_golden, bad, topic, index)
+    code, _out, err = _cli(capsys, "replay", str(bad), "--verify")
+    assert code == 1
+    assert err.count("\n") == 1
+    assert (f"channel {topic!r} sequence {old.sequence} at log time {old.log_time_ns} ns"
+            in err)
+    assert "bytes differ" in err
+
+
+def test_flipped_source_input_diverges_downstream(capsys: pytest.CaptureFixture[str],
+                                                  runtime_golden: Path, tmp_path: Path) -> None:
+    """Changing a recorded input changes what the scaler must output: caught too."""
+    bad = tmp_path / "input.mcap"
+    old = _rewrite(runtime_golden, bad, "sample", 10, field=b"value_m")
+    code, _out, err = _cli(capsys, "replay", str(bad), "--verify")
+    assert code == 1
+    assert "channel 'scaled' sequence 10" in err
+    assert old.sequence == 10
+
+
+def test_speed_paces_replay_in_recorded_time(runtime_golden: Path) -> None:
+    from capsule_actors.runtime.replay import verify_recording
+
+    now = [0.0]
+    waits: list[float] = []
+
+    def sleep(delay_s: float) -> None:
+        waits.append(delay_s)
+        now[0] += delay_s
+
+    report = verify_recording(runtime_golden, speed=10.0, sleep=sleep,
+                              monotonic=lambda: now[0])
+    assert report.ok
+    # 5 s recorded at 10x: the fake clock ends at ~0.5 s (last consumption at 5 s).
+    assert now[0] == pytest.approx(0.5, abs=0.011)
+
+
+def test_info_lists_channels_counts_drops_and_metadata(capsys: pytest.CaptureFixture[str],
+                                                       runtime_golden: Path) -> None:
+    code, out, _ = _cli(capsys, "info", str(runtime_golden), "--json")
+    assert code == 0
+    info = json.loads(out)
+    counts = {c["topic"]: c["messages"] for c in info["channels"]}
+    assert counts["sample"] == 500
+    assert counts["_rt/supervision"] == 1
+    assert info["messages"] == sum(counts.values())
+    assert info["duration_s"] == 5.0
+    assert info["drops_total"] == 0
+    run = info["metadata"]["capsule_actors.run"]
+    assert run["seed"] == "7"
+    assert run["package_version"] == "0.1.0"
+    assert json.loads(run["graph"])["name"] == "demo"
+    code, out, _ = _cli(capsys, "info", str(runtime_golden))
+    assert code == 0
+    assert "capsule_actors.runtime.demo.Sample/v1" in out
+
+
+def _damaged(kind: str, golden: Path, tmp_path: Path) -> Path:
+    data = golden.read_bytes()
+    path = tmp_path / f"{kind}.mcap"
+    if kind == "truncated":
+        path.write_bytes(data[: len(data) * 2 // 3])
+    elif kind == "corrupt":
+        # Flip a byte in the middle of the data section: inside a compressed chunk.
+        middle = len(data) // 2
+        path.write_bytes(data[:middle] + bytes([data[middle] ^ 0xFF]) + data[middle + 1:])
+    elif kind == "not-mcap":
+        path.write_text("hello, I am not an MCAP file\n")
+    elif kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "missing":
+        pass
+    return path
+
+
+@pytest.mark.parametrize("kind", ["truncated", "corrupt", "not-mcap", "empty", "missing"])
+@pytest.mark.parametrize("command", ["info", "replay", "recover"])
+def test_bad_files_give_one_line_and_exit_2(capsys: pytest.CaptureFixture[str],
+                                            runtime_golden: Path, tmp_path: Path,
+                                            kind: str, command: str) -> None:
+    path = _damaged(kind, runtime_golden, tmp_path)
+    argv = [command, str(path)]
+    if command == "recover":
+        argv += ["-o", str(tmp_path / "out.mcap")]
+    elif command == "replay":
+        argv.append("--verify")
+    code, _out, err = _cli(capsys, *argv)
+    if command == "recover" and kind in ("truncated", "corrupt"):
+        assert code == 0  # salvageable: recover is for exactly these
+        return
+    assert code == 2
+    assert err.count("\n") == 1
+    assert err.startswith(f"capsule-actors {command}: error: ")
+    assert "Traceback" not in err
