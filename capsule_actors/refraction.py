@@ -1,0 +1,332 @@
+"""Spatial calibration of transpupillary V-scans (paper, Sec. IV, Step 2).
+
+The transpupillary OCT draws an interface at the galvo's lateral position and
+at a depth equal to the optical path length (OPL) accumulated along the real,
+refracted beam. Through the curved cornea the picture is therefore distorted
+twice: the beam bends at each interface (Snell's law, Eq. snells_law) and
+every geometric length is stretched by its medium's index (Fermat's
+principle, Eq. fermats_principle, ``n1 d1 = n2 d1'``).
+
+The correction follows the paper and Tan et al. (2022), segment by segment
+along each A-scan:
+
+1. the cornea's outer boundary is seen undistorted (air above it): fit a
+   sphere to its points (:func:`fit_sphere`);
+2. each inner-boundary point is corrected through the fitted outer surface
+   (refract air -> cornea, walk its OPL / ``cornea_index``) and a sphere is
+   fitted to the corrected points (:func:`fit_cornea`);
+3. every deeper point (posterior capsule, iris) is corrected by refracting at
+   the outer surface, walking to the fitted inner surface, refracting
+   cornea -> medium and walking the remaining OPL / ``medium_index``
+   (:func:`correct_vscan_points`).
+
+``medium_index`` comes from the in-situ refractive calibration (Step 1) and is
+an argument here. :func:`simple_depth_correction` is the paper's depth-only
+formula ``z' = z_e + n (z - z_e)`` (no refraction), kept as the baseline, and
+:func:`apparent_points` is the forward model that the correction inverts.
+
+The incident beam is taken along the OCT's +z axis at every lateral
+position (telecentric scanning, as the OCT model draws it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import least_squares
+
+from capsule_actors.geometry import Ellipsoid
+
+BEAM_DIRECTION = np.array([0.0, 0.0, 1.0])
+# A sphere needs 4 points; a fit from a handful is too fragile to trust.
+MIN_SPHERE_POINTS = 10
+_OUTLIER_SIGMAS = 3.0
+_MAX_REFITS = 5
+# Refractive indices below 1 or absurdly high are programmer errors.
+_INDEX_RANGE = (1.0, 3.0)
+
+
+@dataclass(frozen=True)
+class SphereFit:
+    """A fitted sphere: ``center_m`` (3,), ``radius_m``; ``residual_rms_m`` of the
+    ``n_points`` inliers' radial distances; ``inliers`` over the input points."""
+
+    ok: bool
+    reason: str
+    center_m: NDArray[np.float64] = field(default_factory=lambda: np.full(3, np.nan))
+    radius_m: float = float("nan")
+    residual_rms_m: float = float("nan")
+    n_points: int = 0
+    inliers: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+
+    def surface(self) -> Ellipsoid:
+        """The sphere as an :class:`~capsule_actors.geometry.Ellipsoid`."""
+        if not self.ok:
+            raise ValueError("surface: the fit failed, there is no surface")
+        return Ellipsoid(self.center_m, np.full(3, self.radius_m))
+
+
+def _as_points(name: str, value: ArrayLike) -> NDArray[np.float64]:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name}: expected shape (N, 3), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains non-finite values")
+    return arr
+
+
+def _check_index(name: str, value: float) -> float:
+    if not (np.isfinite(value) and _INDEX_RANGE[0] <= value <= _INDEX_RANGE[1]):
+        raise ValueError(f"{name}: expected a refractive index in {_INDEX_RANGE}, got {value}")
+    return float(value)
+
+
+def _algebraic_sphere(p: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+    # |p|^2 = 2 c.p + (R^2 - |c|^2): linear in (c, k).
+    a = np.concatenate([2.0 * p, np.ones((p.shape[0], 1))], axis=1)
+    b = np.sum(p * p, axis=1)
+    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+    c = sol[:3]
+    r2 = sol[3] + c @ c
+    return c, float(np.sqrt(r2)) if r2 > 0 else float("nan")
+
+
+def fit_sphere(points_m: ArrayLike) -> SphereFit:
+    """Geometric least-squares sphere through ``points_m`` (N, 3).
+
+    Algebraic (linear) fit for the start, then Levenberg-Marquardt on the
+    radial distances ``|p - c| - R``; points beyond ``_OUTLIER_SIGMAS`` RMS
+    are dropped and the fit repeated (segmentation outliers).
+    """
+    p = _as_points("points_m", points_m)
+    n = p.shape[0]
+    if n < MIN_SPHERE_POINTS:
+        return SphereFit(False, f"need at least {MIN_SPHERE_POINTS} points, got {n}", n_points=n)
+    sv = np.linalg.svd(p - p.mean(axis=0), compute_uv=False)
+    if sv[2] < 1e-9 * sv[0]:
+        return SphereFit(False, "points are coplanar or collinear: no unique sphere", n_points=n)
+    keep = np.ones(n, dtype=bool)
+    c, r = _algebraic_sphere(p)
+    if not np.isfinite(r):
+        return SphereFit(False, "algebraic sphere fit failed", n_points=n)
+    rms = float("nan")
+    for _ in range(_MAX_REFITS):
+        sol = least_squares(
+            lambda x, q=p[keep]: np.linalg.norm(q - x[:3], axis=1) - x[3],
+            np.concatenate([c, [r]]), method="lm", xtol=1e-15, ftol=1e-15)
+        c, r = sol.x[:3], float(sol.x[3])
+        res = np.linalg.norm(p - c, axis=1) - r
+        rms = float(np.sqrt(np.mean(res[keep] ** 2)))
+        new_keep = np.abs(res) <= max(_OUTLIER_SIGMAS * rms, 1e-9)
+        if new_keep.sum() < MIN_SPHERE_POINTS or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    if not (np.isfinite(r) and r > 0):
+        return SphereFit(False, "sphere fit diverged", n_points=n)
+    return SphereFit(True, "", c, abs(r), rms, int(keep.sum()), keep)
+
+
+# ---------------------------------------------------------------- ray optics
+
+
+def refract(directions: NDArray[np.float64], normals: NDArray[np.float64],
+            n1: float, n2: float) -> NDArray[np.float64]:
+    """Vector form of Snell's law (Eq. snells_law), rows of unit vectors.
+
+    ``normals`` may point either way; they are flipped to face the incoming
+    ray. Total internal reflection gives NaN rows.
+    """
+    d = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
+    nrm = normals / np.linalg.norm(normals, axis=-1, keepdims=True)
+    cos_i = -np.sum(nrm * d, axis=-1)
+    nrm = np.where((cos_i < 0)[..., None], -nrm, nrm)
+    cos_i = np.abs(cos_i)
+    eta = n1 / n2
+    k = 1.0 - eta**2 * (1.0 - cos_i**2)
+    with np.errstate(invalid="ignore"):
+        t = eta * d + (eta * cos_i - np.sqrt(np.where(k >= 0, k, np.nan)))[..., None] * nrm
+    return t
+
+
+def _first_hit(surface: Ellipsoid, origins: NDArray[np.float64],
+               directions: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Distance to the first intersection in front of each ray (NaN if none)."""
+    t_near, t_far = surface.ray_intersect(origins, directions)
+    eps = 1e-12
+    return np.where(t_near > eps, t_near, np.where(t_far > eps, t_far, np.nan))
+
+
+def _entry_points(surface: Ellipsoid, xy: NDArray[np.float64],
+                  z_top_m: float) -> NDArray[np.float64]:
+    origins = np.column_stack([xy, np.full(xy.shape[0], z_top_m)])
+    t = _first_hit(surface, origins, np.broadcast_to(BEAM_DIRECTION, origins.shape))
+    return origins + t[:, None] * BEAM_DIRECTION
+
+
+@dataclass(frozen=True)
+class CorneaModel:
+    """The fitted cornea: ``outer`` fitted to the apparent outer boundary,
+    ``inner`` fitted to the inner boundary corrected through ``outer``, and
+    the ``cornea_index`` used for that correction."""
+
+    ok: bool
+    reason: str
+    outer: SphereFit
+    inner: SphereFit
+    cornea_index: float
+
+
+def _top_of(points: NDArray[np.float64], surface: Ellipsoid) -> float:
+    """A plane above every point and the whole ``surface``: the beam starts there, in air."""
+    half_height = float(np.linalg.norm(surface.rotation[2, :] * surface.radii_m))
+    return min(float(np.min(points[:, 2])), float(surface.center_m[2]) - half_height) - 1e-3
+
+
+def correct_inner_points(points_apparent_m: ArrayLike, outer: Ellipsoid,
+                         cornea_index: float) -> NDArray[np.float64]:
+    """Correct apparent inner-cornea points through the outer surface (NaN where
+    the beam misses it): refract air -> cornea, walk OPL / cornea_index."""
+    p = _as_points("points_apparent_m", points_apparent_m)
+    n_c = _check_index("cornea_index", cornea_index)
+    p1 = _entry_points(outer, p[:, :2], _top_of(p, outer))
+    d1 = refract(np.broadcast_to(BEAM_DIRECTION, p.shape), outer.normal(p1), 1.0, n_c)
+    opl = p[:, 2] - p1[:, 2]
+    return p1 + (opl / n_c)[:, None] * d1
+
+
+def fit_cornea(outer_points_m: ArrayLike, inner_points_apparent_m: ArrayLike,
+               cornea_index: float) -> CorneaModel:
+    """Fit the cornea's outer and (corrected) inner surfaces (Step 2).
+
+    Parameters
+    ----------
+    outer_points_m : array_like, shape (N, 3)
+        Segmented outer-boundary points (apparent = true: air above).
+    inner_points_apparent_m : array_like, shape (M, 3)
+        Segmented inner-boundary points as the OCT drew them.
+    cornea_index : float
+        Group refractive index of the cornea (paper: 1.38 human, 1.45 acrylic).
+    """
+    outer_pts = _as_points("outer_points_m", outer_points_m)
+    inner_pts = _as_points("inner_points_apparent_m", inner_points_apparent_m)
+    n_c = _check_index("cornea_index", cornea_index)
+    outer = fit_sphere(outer_pts)
+    if not outer.ok:
+        return CorneaModel(False, f"outer surface: {outer.reason}", outer, SphereFit(False, ""),
+                           n_c)
+    corrected = correct_inner_points(inner_pts, outer.surface(), n_c)
+    good = np.all(np.isfinite(corrected), axis=1)
+    inner = fit_sphere(corrected[good])
+    if not inner.ok:
+        return CorneaModel(False, f"inner surface: {inner.reason}", outer, inner, n_c)
+    return CorneaModel(True, "", outer, inner, n_c)
+
+
+@dataclass(frozen=True)
+class CorrectedPoints:
+    """Output of :func:`correct_vscan_points`: ``points_m`` (N, 3) in the true
+    OCT frame, ``valid`` (N,) False where the beam missed a surface or was
+    totally reflected (those rows are NaN)."""
+
+    points_m: NDArray[np.float64]
+    valid: NDArray[np.bool_]
+
+
+def correct_vscan_points(points_apparent_m: ArrayLike, cornea: CorneaModel,
+                         medium_index: float) -> CorrectedPoints:
+    """Correct apparent V-scan points segment by segment (Step 2, Tan et al.).
+
+    For each point ``(x, y, z_app)``: the beam enters the fitted outer surface
+    at ``(x, y)``, refracts (1 -> ``cornea_index``), travels to the fitted
+    inner surface (its OPL there is ``cornea_index`` times the geometric
+    length), refracts (``cornea_index`` -> ``medium_index``) and walks the
+    remaining OPL ``z_app - z_inner_app`` divided by ``medium_index``. Points
+    above the cornea are returned unchanged; points inside it are walked
+    within the cornea.
+
+    Parameters
+    ----------
+    points_apparent_m : array_like, shape (N, 3)
+        Apparent points (m) in the OCT frame, depth = optical path length.
+    cornea : CorneaModel
+        From :func:`fit_cornea`.
+    medium_index : float
+        Refractive index of the chamber's medium (in-situ calibration).
+    """
+    p = _as_points("points_apparent_m", points_apparent_m)
+    n_m = _check_index("medium_index", medium_index)
+    if not cornea.ok:
+        raise ValueError(f"cornea: the cornea fit failed ({cornea.reason})")
+    n_c = cornea.cornea_index
+    outer, inner = cornea.outer.surface(), cornea.inner.surface()
+    d0 = np.broadcast_to(BEAM_DIRECTION, p.shape)
+    p1 = _entry_points(outer, p[:, :2], _top_of(p, outer))
+    d1 = refract(d0, outer.normal(p1), 1.0, n_c)
+    s1 = _first_hit(inner, p1, d1)
+    p2 = p1 + s1[:, None] * d1
+    d2 = refract(d1, inner.normal(p2), n_c, n_m)
+    opl_cornea = n_c * s1
+    opl = p[:, 2] - p1[:, 2]
+    out = p2 + ((opl - opl_cornea) / n_m)[:, None] * d2
+    in_cornea = opl < opl_cornea
+    out = np.where(in_cornea[:, None], p1 + (opl / n_c)[:, None] * d1, out)
+    above = opl <= 0
+    out = np.where(above[:, None], p, out)
+    missed = ~np.isfinite(p1[:, 2])
+    out = np.where(missed[:, None], np.nan, out)
+    valid = np.all(np.isfinite(out), axis=1)
+    return CorrectedPoints(out, valid)
+
+
+def simple_depth_correction(points_apparent_m: ArrayLike, outer: Ellipsoid,
+                            medium_index: float) -> CorrectedPoints:
+    """The paper's depth-only correction, ``z' = z_e + n (z - z_e)`` for ``z >= z_e``.
+
+    ``z_e`` is the outer cornea surface in each point's column (from the
+    fitted ``outer`` surface) and ``n = 1 / medium_index`` the ratio of the
+    air's index over the medium's. No refraction and no cornea index: the
+    baseline that full Snell correction is compared with.
+    """
+    p = _as_points("points_apparent_m", points_apparent_m)
+    n_m = _check_index("medium_index", medium_index)
+    z_e = _entry_points(outer, p[:, :2], _top_of(p, outer))[:, 2]
+    z = p[:, 2]
+    below = np.isfinite(z_e) & (z >= z_e)
+    z_new = np.where(below, z_e + (z - z_e) / n_m, z)
+    out = p.copy()
+    out[:, 2] = z_new
+    return CorrectedPoints(out, np.ones(p.shape[0], dtype=bool))
+
+
+def apparent_points(
+    lateral_xy_m: ArrayLike, outer: Ellipsoid, inner: Ellipsoid, target: Ellipsoid,
+    cornea_index: float, medium_index: float, z_top_m: float, hit: str = "far",
+) -> NDArray[np.float64]:
+    """Forward model: where the OCT draws ``target`` in each A-scan column.
+
+    The beam starts at ``(x, y, z_top_m)`` along +z, refracts at ``outer``
+    and ``inner`` and hits ``target``; the apparent point is ``(x, y, z_top_m
+    + OPL)``. ``hit`` "far" takes the target's exit intersection (the
+    posterior capsule of a capsule ellipsoid), "near" its entry. NaN rows
+    where the beam misses.
+    """
+    xy = np.asarray(lateral_xy_m, dtype=np.float64)
+    if xy.ndim != 2 or xy.shape[1] != 2 or not np.all(np.isfinite(xy)):
+        raise ValueError(f"lateral_xy_m: expected finite (N, 2), got {xy.shape}")
+    if hit not in ("far", "near"):
+        raise ValueError(f"hit: expected 'far' or 'near', got {hit!r}")
+    n_c = _check_index("cornea_index", cornea_index)
+    n_m = _check_index("medium_index", medium_index)
+    p1 = _entry_points(outer, xy, z_top_m)
+    d0 = np.broadcast_to(BEAM_DIRECTION, p1.shape)
+    d1 = refract(d0, outer.normal(p1), 1.0, n_c)
+    s1 = _first_hit(inner, p1, d1)
+    p2 = p1 + s1[:, None] * d1
+    d2 = refract(d1, inner.normal(p2), n_c, n_m)
+    t_near, t_far = target.ray_intersect(p2, d2)
+    s2 = t_far if hit == "far" else t_near
+    s2 = np.where(s2 > 0, s2, np.nan)
+    opl = (p1[:, 2] - z_top_m) + n_c * s1 + n_m * s2
+    return np.column_stack([xy, z_top_m + opl])

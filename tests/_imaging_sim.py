@@ -1,0 +1,47 @@
+"""Tiny forward renderers used by the imaging tests (test-side, not product code).
+
+Independent of ``capsule_actors.vscan_model`` so the algorithms can be tested
+with a known answer even where the optics module is absent.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+def render_tool_volume(
+    tip_m: NDArray[np.float64], axis: NDArray[np.float64], radius_m: float,
+    shape: tuple[int, int, int], voxel_size_m: tuple[float, float, float],
+    origin_m: tuple[float, float, float], rng: np.random.Generator,
+    noise_level: float = 8.0, peak: float = 200.0, psf_voxels: float = 1.0,
+) -> NDArray[np.uint8]:
+    """An opaque flat-ended cylinder seen from above: one Gaussian peak per A-scan
+    at the first hit of the vertical beam with the shaft (behind the tip),
+    speckle-like Rayleigh background."""
+    nx, ny, nz = shape
+    dx, dy, dz = voxel_size_m
+    x = origin_m[0] + dx * np.arange(nx)
+    y = origin_m[1] + dy * np.arange(ny)
+    xx, yy = np.meshgrid(x, y, indexing="ij")
+    o = np.stack([xx, yy, np.full_like(xx, origin_m[2])], axis=-1).reshape(-1, 3)
+    d = np.array([0.0, 0.0, 1.0])
+    a = axis / np.linalg.norm(axis)
+    w = o - tip_m
+    dp = d - (d @ a) * a
+    wp = w - (w @ a)[:, None] * a
+    qa = dp @ dp
+    qb = 2 * wp @ dp
+    qc = np.sum(wp * wp, axis=1) - radius_m**2
+    disc = qb * qb - 4 * qa * qc
+    t = np.where(disc >= 0, (-qb - np.sqrt(np.maximum(disc, 0))) / (2 * qa), np.nan)
+    hit = o + t[:, None] * d
+    along = (hit - tip_m) @ a
+    t = np.where(along <= 0, t, np.nan)
+    depth_vox = (t.reshape(nx, ny)) / dz
+    k = np.arange(nz)
+    vol = rng.rayleigh(noise_level, size=shape)
+    with np.errstate(invalid="ignore"):
+        prof = peak * np.exp(-0.5 * ((k[None, None, :] - depth_vox[..., None]) / psf_voxels) ** 2)
+    vol += np.nan_to_num(prof)
+    return np.clip(vol, 0, 255).astype(np.uint8)
