@@ -146,3 +146,32 @@ def test_bad_files_give_one_line_and_exit_2(capsys: pytest.CaptureFixture[str],
     assert err.count("\n") == 1
     assert err.startswith(f"capsule-actors {command}: error: ")
     assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("fraction", [0.4, 0.9])
+def test_a_recovered_recording_still_verifies(capsys: pytest.CaptureFixture[str],
+                                              runtime_golden: Path, tmp_path: Path,
+                                              fraction: float) -> None:
+    data = runtime_golden.read_bytes()
+    (tmp_path / "torn.mcap").write_bytes(data[: int(len(data) * fraction)])
+    code, out, _ = _cli(capsys, "recover", str(tmp_path / "torn.mcap"),
+                        "-o", str(tmp_path / "ok.mcap"))
+    assert code == 0
+    assert "recovered" in out
+    code, out, err = _cli(capsys, "replay", str(tmp_path / "ok.mcap"), "--verify")
+    assert (code, err) == (0, "")
+    assert "verified" in out
+
+
+def test_a_live_wall_clock_recording_replays_exactly(tmp_path: Path) -> None:
+    """The same graph on the wall clock: timing differs, replay still matches byte for byte."""
+    from capsule_actors.runtime import run_live, verify_recording
+    from capsule_actors.runtime.demo import build_demo_graph
+
+    result = run_live(build_demo_graph(), duration_s=0.3, record=tmp_path / "live.mcap")
+    assert result.recorder is not None
+    assert result.recorder.dropped_messages == 0
+    rec = read_recording(tmp_path / "live.mcap")
+    assert rec.metadata["capsule_actors.run"]["clock"] == "wall"
+    report = verify_recording(tmp_path / "live.mcap")
+    assert report.consumed["scaler"] == result.consumed["scaler"] > 0

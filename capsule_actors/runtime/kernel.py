@@ -90,10 +90,20 @@ class _Inbox:
             self.putters.append(fut)
             try:
                 await fut
-            finally:
+            except BaseException:
                 if fut in self.putters:
                     self.putters.remove(fut)
+                elif fut.done() and not fut.cancelled():
+                    self._wake_putter()  # pass on the wake-up we were given
+                raise
         self.put_nowait(item)
+
+    def _wake_putter(self) -> None:
+        while self.putters:
+            putter = self.putters.popleft()
+            if not putter.done():
+                putter.set_result(None)
+                return
 
     async def get(self) -> tuple[_Topic, int, Message]:
         while not self.items:
@@ -104,11 +114,8 @@ class _Inbox:
             finally:
                 self.waiter = None
         item = self.items.popleft()
-        while self.putters:
-            putter = self.putters.popleft()
-            if not putter.done():
-                putter.set_result(None)
-                break
+        if self.putters:
+            self._wake_putter()
         return item
 
 
@@ -177,11 +184,8 @@ class SinkContext:
     async def receive(self) -> Message:
         if self._inbox.items:
             item = self._inbox.items.popleft()
-            while self._inbox.putters:
-                putter = self._inbox.putters.popleft()
-                if not putter.done():
-                    putter.set_result(None)
-                    break
+            if self._inbox.putters:
+                self._inbox._wake_putter()
             return item[2]
         return (await self._inbox.get())[2]
 
@@ -292,13 +296,10 @@ class _Kernel:
         clock = self.clock
         rec = self.recorder
         while True:
-            if inbox.items:
+            if inbox.items:  # fast path: no await, no checkpoint (bounded by capacity)
                 topic, topic_seq, msg = inbox.items.popleft()
-                while inbox.putters:
-                    putter = inbox.putters.popleft()
-                    if not putter.done():
-                        putter.set_result(None)
-                        break
+                if inbox.putters:
+                    inbox._wake_putter()
             else:
                 topic, topic_seq, msg = await inbox.get()
             now_ns = clock.now_ns()

@@ -71,7 +71,8 @@ class _ActorReplay:
 
     def __init__(self, name: str, spec: dict[str, Any], outputs: list[RecordedMessage],
                  failures: dict[int, SupervisionEvent],
-                 out_types: dict[str, type[Message]]) -> None:
+                 out_types: dict[str, type[Message]], recovered: bool) -> None:
+        self.recovered = recovered
         self.out_topics = {t: _Topic(t, m, name) for t, m in out_types.items()}
         self.name = name
         self.factory = resolve_factory(str(spec.get("factory", "")))
@@ -105,6 +106,8 @@ class _ActorReplay:
             topic = out_topic.name
             data = encode(out)
             if self.next_output >= len(self.outputs):
+                if self.recovered:
+                    return  # the salvaged file ends inside this actor's last outputs
                 self._diverge(topic, -1, log_time_ns, c.seq,
                               "replay produced an output the recording does not have")
                 return
@@ -122,8 +125,8 @@ class _ActorReplay:
                               f"{len(data)} replayed)")
                 return
 
-    def finish(self, recovered: bool) -> None:
-        if self.divergence is None and self.next_output < len(self.outputs) and not recovered:
+    def finish(self) -> None:
+        if self.divergence is None and self.next_output < len(self.outputs):
             want = self.outputs[self.next_output]
             self._diverge(want.topic, want.sequence, want.log_time_ns, self.consumed,
                           "recorded output was not produced by replay")
@@ -160,8 +163,8 @@ def replay_recording(rec: Recording, *, speed: float | None = None,
     by_topic = _index_by_topic(rec)
     types = {ch.topic: type_from_schema_name(rec.schemas[ch.schema_id].name)
              for ch in rec.channels.values()}
-    replays, queues = _build_replays(rec, actors_spec, types)
     recovered = RECOVERED_METADATA in rec.metadata
+    replays, queues = _build_replays(rec, actors_spec, types, recovered)
     report = ReplayReport()
     start_wall = monotonic()
     first_ns: int | None = None
@@ -182,7 +185,7 @@ def replay_recording(rec: Recording, *, speed: float | None = None,
                                  " which the recording does not contain")
         actor.step(c, decode(types[c.topic], source.data), log_time_ns)
     for name, actor in replays.items():
-        actor.finish(recovered)
+        actor.finish()
         report.consumed[name] = actor.consumed
         report.outputs_compared[name] = actor.next_output
         report.restarts[name] = actor.restarts
@@ -203,7 +206,7 @@ def _index_by_topic(rec: Recording) -> dict[str, dict[int, RecordedMessage]]:
 
 
 def _build_replays(rec: Recording, actors_spec: dict[str, Any],
-                   types: dict[str, type[Message]]
+                   types: dict[str, type[Message]], recovered: bool
                    ) -> tuple[dict[str, _ActorReplay], dict[str, list[tuple[Consumed, int]]]]:
     producers = {t: str(info.get("producer")) for t, info in rec.graph().get("topics", {}).items()}
     outputs: dict[str, list[RecordedMessage]] = {name: [] for name in actors_spec}
@@ -230,7 +233,8 @@ def _build_replays(rec: Recording, actors_spec: dict[str, Any],
     replays: dict[str, _ActorReplay] = {}
     for name, spec in actors_spec.items():
         out_types = {t: types[t] for t in spec.get("outputs", []) if t in types}
-        replays[name] = _ActorReplay(name, spec, outputs[name], failures[name], out_types)
+        replays[name] = _ActorReplay(name, spec, outputs[name], failures[name], out_types,
+                                     recovered)
     return replays, consumed
 
 
