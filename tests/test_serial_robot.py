@@ -323,3 +323,44 @@ async def test_serial_robot_read_is_cancellable(emulator: PtyEmulator) -> None:
         await robot.read_state()  # the late nothing did not wedge the link
     finally:
         await robot.close()
+
+
+async def test_serial_robot_wait_does_not_block_the_event_loop(emulator: PtyEmulator) -> None:
+    robot = _robot(emulator.port, timeout_s=SHORT_TIMEOUT_S)
+    await robot.open()
+    ticks = 0
+
+    async def ticker() -> None:
+        nonlocal ticks
+        while True:
+            await anyio.sleep(0.01)
+            ticks += 1
+
+    try:
+        emulator.inject(Fault.NO_REPLY)
+        async with anyio.create_task_group() as tg:
+            tg.start_soon(ticker)
+            with pytest.raises(DeviceTimeout):
+                await robot.read_state()
+            ticks_during_wait = ticks
+            tg.cancel_scope.cancel()
+        # ~30 ticks fit in the 0.3 s wait; a read blocking the loop would allow at most 1.
+        assert ticks_during_wait >= 5
+    finally:
+        await robot.close()
+
+
+def test_serial_drivers_implement_the_base_protocols() -> None:
+    from capsule_actors.drivers.base import IOPDriver, OpticalSwitchDriver, RobotDriver
+    from capsule_actors.drivers.serial_iop import SerialIOP
+    from capsule_actors.drivers.serial_switch import SerialSwitch
+
+    assert isinstance(SerialRobot("/dev/null", int), RobotDriver)
+    assert isinstance(SerialSwitch("/dev/null", int), OpticalSwitchDriver)
+    assert isinstance(SerialIOP("/dev/null", int), IOPDriver)
+
+
+def test_serial_reconnect_backoff_is_bounded_and_exponential() -> None:
+    delays_s = ReconnectPolicy().delays_s()
+    assert delays_s == [0.05, 0.1, 0.2, 0.4, 0.8, 1.0]  # docs/protocols.md: 2.55 s in all
+    assert sum(delays_s) == pytest.approx(2.55)
