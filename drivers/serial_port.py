@@ -226,7 +226,8 @@ class SerialLink:
             waiting = ser.read(READ_CHUNK_BYTES) if ser.in_waiting else b""
         except (serial.SerialException, OSError):
             return  # the transaction that follows reports the loss
-        self.stats.drained_bytes += len(waiting) + self._framer.clear()
+        self.stats.drained_bytes += len(waiting)
+        self._framer.clear()  # a partial frame left by an abandoned request (framer counts it)
 
     async def transact(self, request: bytes, accept: Callable[[bytes], T | None],
                        what: str) -> T:

@@ -364,3 +364,28 @@ def test_serial_reconnect_backoff_is_bounded_and_exponential() -> None:
     delays_s = ReconnectPolicy().delays_s()
     assert delays_s == [0.05, 0.1, 0.2, 0.4, 0.8, 1.0]  # docs/protocols.md: 2.55 s in all
     assert sum(delays_s) == pytest.approx(2.55)
+
+
+class _TruncatingServer(RobotServer):
+    """Sends only the first 10 bytes of its first STA reply (a cable glitch)."""
+
+    def handle(self, frame: bytes, now_s: float) -> Reply | None:
+        reply = super().handle(frame, now_s)
+        if reply is None or b" STA " not in reply.data or getattr(self, "_done", False):
+            return reply
+        self._done = True
+        return Reply(reply.data[:10], reply.delay_s)
+
+
+async def test_serial_robot_partial_reply_times_out_then_is_discarded_once(
+        tmp_path: Path) -> None:
+    with PtyEmulator(_TruncatingServer(), link_path=str(tmp_path / "robot0")) as emu:
+        robot = _robot(emu.port, timeout_s=SHORT_TIMEOUT_S)
+        await robot.open()
+        try:
+            with pytest.raises(DeviceTimeout):
+                await robot.read_state()
+            await robot.read_state()
+            assert robot.stats.discarded_bytes == 10  # counted once, not twice
+        finally:
+            await robot.close()
