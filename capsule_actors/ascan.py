@@ -37,11 +37,15 @@ from scipy import signal
 NOISE_TAIL_FRACTION = 0.2
 # Zero-phase Butterworth low-pass used before differentiating. The cutoff is
 # given as a length: structures shorter than ``cutoff_length_m`` (optical) are
-# attenuated. 25 um is about 2.5x the probe's 9.4 um axial resolution: the
-# surface edge (one resolution cell wide) passes, sample-to-sample speckle
-# and shot noise do not.
-DEFAULT_CUTOFF_LENGTH_M = 25e-6
-DEFAULT_FILTER_ORDER = 4
+# attenuated. 40 um is about 4x the probe's 9.2 um axial resolution: speckle
+# grains (one resolution cell) are smoothed, and the edge, widened to a few
+# cells, is located by a smooth derivative peak that a parabola fits well.
+# Order 2 because a sharper filter rings on the near-step surface edge
+# (order 4 at a 25 um cutoff rang at 5 % of the edge height ahead of it).
+# Checked on the optics model at 4.7 and 9.4 um sample spacing and 0 / 25 deg
+# incidence: max-slope error std 2-3.5 um, bias <= 1 um (tests/test_calib_ascan*.py).
+DEFAULT_CUTOFF_LENGTH_M = 40e-6
+DEFAULT_FILTER_ORDER = 2
 MAX_FILTER_ORDER = 10
 MIN_SAMPLES = 16
 MAX_SAMPLES = 1 << 20

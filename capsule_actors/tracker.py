@@ -12,8 +12,8 @@ Per A-scan (paper Sec. III-C, Fig. 8):
 2. threshold = mean of the last 20 % of the raw signal (noise beyond the
    working distance) x ``gain``;
 3. search window: centred on the previous distance, half-width
-   ``window_half_width_m``; the first upward threshold crossing in it is the
-   coarse estimate;
+   ``window_half_width_m``; the first upward crossing of the threshold by the
+   raw averaged signal in it is the coarse estimate;
 4. a narrow edge window around the coarse estimate is searched for the
    maximum slope; if an edge is found it becomes the distance, otherwise the
    coarse (threshold) estimate is kept;
@@ -177,16 +177,19 @@ def track(
         The next state and what this A-scan produced.
     """
     raw = ascan.as_ascan(samples)
-    filtered = ascan.low_pass(raw, sample_spacing_m, config.cutoff_length_m, config.filter_order)
-    slope = ascan.slope(filtered, sample_spacing_m)
+    slope = ascan.slope(
+        ascan.low_pass(raw, sample_spacing_m, config.cutoff_length_m, config.filter_order),
+        sample_spacing_m)
     threshold = ascan.noise_floor(raw, config.tail_fraction) * config.gain
     # Search only the working range: the tail is noise by definition.
     n_work = raw.size - max(1, round(raw.size * config.tail_fraction))
     centre = state.optical_distance_m
     half = state.window_half_width_m
     lo, hi = _index_range(centre - half, centre + half, sample_spacing_m, n_work)
+    # Threshold the raw averaged signal: the low-pass rings slightly ahead of a
+    # near-step edge, which a threshold a few noise floors high would catch.
     coarse = (
-        ascan.detect_threshold(filtered, sample_spacing_m, threshold, lo, hi)
+        ascan.detect_threshold(raw, sample_spacing_m, threshold, lo, hi)
         if lo < hi and threshold > 0
         else ascan.Detection.missed("empty window or non-positive noise floor")
     )
