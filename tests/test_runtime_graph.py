@@ -111,3 +111,58 @@ def test_demo_graph_is_valid_and_described() -> None:
     assert desc["actors"]["scaler"]["factory"] == "capsule_actors.runtime.demo:make_scaler"
     assert desc["topics"]["tick"] == {"schema": "capsule_actors.runtime.records.Tick/v1",
                                       "producer": "tick"}
+
+
+class Echo:
+    """Answers each Sample with a Scaled of the same seq (stands in for a controller)."""
+
+    accepts = (Sample,)
+
+    def handle(self, msg, now_ns):  # type: ignore[no-untyped-def]
+        return [("cmd", Scaled(stamp_ns=now_ns, seq=msg.seq, value_m=msg.value_m))]
+
+
+def make_echo() -> Echo:
+    return Echo()
+
+
+def test_a_driver_with_inputs_and_outputs_closes_a_loop(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A simulated device: publishes state on two topics, consumes commands, one inbox."""
+    got: list[tuple[str, int]] = []
+
+    async def device(ctx) -> None:  # type: ignore[no-untyped-def]
+        for seq in range(3):
+            await ctx.clock.sleep_until((seq + 1) * 1_000_000)
+            await ctx.publish(Sample(stamp_ns=ctx.now_ns(), seq=seq, value_m=0.0), topic="state")
+            await ctx.publish(Summary(stamp_ns=ctx.now_ns(), tick_seq=seq, count=0, mean_m=0.0),
+                              topic="status")
+            topic, cmd = await ctx.receive_with_topic()
+            got.append((topic, cmd.seq))
+        with pytest.raises(TypeError, match="not one of its outputs"):
+            await ctx.publish(Sample(stamp_ns=0, seq=0, value_m=0.0), topic="cmd")
+
+    graph = Graph(name="loop")
+    graph.driver("device", device, outputs={"state": Sample, "status": Summary},
+                 inputs={"cmd": "block"}, capacity=2)
+    graph.actor("echo", make_echo, capacity=2, inputs={"state": "block"},
+                outputs={"cmd": Scaled})
+    result = simulate(graph, duration_s=0.1, record=tmp_path / "loop.mcap")
+    assert got == [("cmd", 0), ("cmd", 1), ("cmd", 2)]
+    assert result.published == {"cmd": 3, "state": 3, "status": 3}
+    from capsule_actors.runtime import verify_recording
+
+    assert verify_recording(tmp_path / "loop.mcap").consumed == {"echo": 3}
+
+
+def test_driver_wiring_is_validated() -> None:
+    async def nothing(ctx) -> None:  # type: ignore[no-untyped-def]
+        return None
+
+    graph = _base()
+    graph.driver("idle", nothing)
+    with pytest.raises(GraphError, match="neither inputs nor outputs"):
+        graph.validate()
+    graph = _base()
+    graph.driver("robot", nothing, inputs={"sample": "block"})
+    with pytest.raises(GraphError, match="'robot': inbox capacity is required"):
+        graph.validate()

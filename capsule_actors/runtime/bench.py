@@ -5,6 +5,8 @@ Figures (measured on wall-clock time, asyncio loop; never asserted in tests):
 - throughput of ``feed -> a1 -> ... -> a5 -> end`` with recording on (every
   hop and every consumption recorded), and of the same five handlers wired
   with ``anyio.create_memory_object_stream`` and no recording; their ratio;
+  also the runtime chain with recording off, to separate the cost of the
+  recorder from the difference between the runtime's inboxes and anyio streams;
 - end-to-end latency (feed publish to sink receipt) at a paced 1 kHz input
   with recording on (and, for reference, bare);
 - loss on the blocking channels (must be zero).
@@ -107,7 +109,7 @@ def _chain_graph(probe: _Probe, done: anyio.Event, rate_hz: float | None) -> Gra
     return graph
 
 
-async def _recorded_chain(n: int, rate_hz: float | None, path: Path,
+async def _recorded_chain(n: int, rate_hz: float | None, path: Path | None,
                           latencies: bool) -> dict[str, Any]:
     probe = _Probe(expected=n, latencies_ns=[] if latencies else None)
     done = anyio.Event()
@@ -117,11 +119,11 @@ async def _recorded_chain(n: int, rate_hz: float | None, path: Path,
         # its cost is counted. Latency: the live default ("drop"), drops reported.
         result = await run_graph(graph, duration_s=None, record=path, stop=done,
                                  recorder_full_policy="drop" if latencies else "block")
-    assert result.recorder is not None
+    stats = result.recorder
     return {"probe": probe, "drops": sum(result.drops.values()),
-            "recorded_messages": result.recorder.messages,
-            "recorder_dropped_messages": result.recorder.dropped_messages,
-            "file_bytes": path.stat().st_size}
+            "recorded_messages": stats.messages if stats else 0,
+            "recorder_dropped_messages": stats.dropped_messages if stats else 0,
+            "file_bytes": path.stat().st_size if path else 0}
 
 
 async def _bare_chain(n: int, rate_hz: float | None, latencies: bool) -> _Probe:
@@ -187,8 +189,10 @@ class RuntimeBench:
     messages: int
     repeats: int
     bare_msgs_per_s: list[float]
+    unrecorded_msgs_per_s: list[float]
     recorded_msgs_per_s: list[float]
     bare_median_msgs_per_s: float
+    unrecorded_median_msgs_per_s: float
     recorded_median_msgs_per_s: float
     ratio: float
     recorded_messages_per_run: int
@@ -210,6 +214,7 @@ class RuntimeBench:
 async def _bench(messages: int, repeats: int, latency_messages: int) -> RuntimeBench:
     started = time.perf_counter()  # the benchmark's own duration, not a run's clock
     bare: list[float] = []
+    unrecorded: list[float] = []
     recorded: list[float] = []
     lost = drops = rec_dropped = 0
     info: dict[str, Any] = {}
@@ -217,6 +222,9 @@ async def _bench(messages: int, repeats: int, latency_messages: int) -> RuntimeB
         for i in range(repeats):
             bare_probe = await _bare_chain(messages, None, False)
             bare.append(_rate(bare_probe))
+            plain = await _recorded_chain(messages, None, None, False)
+            unrecorded.append(_rate(plain["probe"]))
+            lost += messages - plain["probe"].received
             info = await _recorded_chain(messages, None, Path(tmp) / f"tp{i}.mcap", False)
             recorded.append(_rate(info["probe"]))
             lost += (messages - info["probe"].received) + (messages - bare_probe.received)
@@ -231,8 +239,10 @@ async def _bench(messages: int, repeats: int, latency_messages: int) -> RuntimeB
     assert lat_bare.latencies_ns is not None
     return RuntimeBench(
         chain_length=CHAIN_LENGTH, messages=messages, repeats=repeats,
-        bare_msgs_per_s=bare, recorded_msgs_per_s=recorded,
-        bare_median_msgs_per_s=bare_med, recorded_median_msgs_per_s=rec_med,
+        bare_msgs_per_s=bare, unrecorded_msgs_per_s=unrecorded, recorded_msgs_per_s=recorded,
+        bare_median_msgs_per_s=bare_med,
+        unrecorded_median_msgs_per_s=statistics.median(unrecorded),
+        recorded_median_msgs_per_s=rec_med,
         ratio=rec_med / bare_med, recorded_messages_per_run=info["recorded_messages"],
         recorder_dropped_messages=rec_dropped, recording_bytes=info["file_bytes"],
         channel_drops=drops + lat["drops"],

@@ -1,7 +1,7 @@
-"""The wiring: one :class:`Graph` declares actors, topics, timers, sources, sinks.
+"""The wiring: one :class:`Graph` declares actors, topics, timers and drivers.
 
-A topic has exactly one producer (an actor output, a source or a timer) and
-one message type. Subscribers (actors and sinks) each declare, per topic, the
+A topic has exactly one producer (an actor output, a driver output or a
+timer) and one message type. Subscribers (actors and drivers) each declare, per topic, the
 overflow policy of the edge into their single bounded inbox. :meth:`Graph.validate`
 checks the structure; :func:`~capsule_actors.runtime.kernel.run_graph` also
 instantiates each actor and checks the types it ``accepts``. Any problem
@@ -22,7 +22,7 @@ from capsule_actors.runtime.codec import schema_name
 from capsule_actors.runtime.records import RUNTIME_TOPIC_PREFIX, Tick
 
 if TYPE_CHECKING:
-    from capsule_actors.runtime.kernel import SinkContext, SourceContext
+    from capsule_actors.runtime.kernel import DriverContext
 
 Policy = Literal["block", "drop_oldest", "drop_newest", "fault"]
 POLICIES: tuple[str, ...] = ("block", "drop_oldest", "drop_newest", "fault")
@@ -47,8 +47,7 @@ class Actor(Protocol):
     def handle(self, msg: Message, now_ns: int) -> Iterable[tuple[str, Message]]: ...
 
 
-SourceFn = Callable[["SourceContext"], Awaitable[None]]
-SinkFn = Callable[["SinkContext"], Awaitable[None]]
+DriverFn = Callable[["DriverContext"], Awaitable[None]]
 
 
 @dataclass(frozen=True)
@@ -92,14 +91,6 @@ class ActorSpec:
 
 
 @dataclass(frozen=True)
-class SourceSpec:
-    name: str
-    topic: str
-    msg_type: type[Message]
-    run: SourceFn
-
-
-@dataclass(frozen=True)
 class TimerSpec:
     topic: str
     period_ns: int
@@ -107,12 +98,14 @@ class TimerSpec:
 
 
 @dataclass(frozen=True)
-class SinkSpec:
+class DriverSpec:
+    """An I/O edge task: publishes ``outputs``, consumes ``inputs`` through one inbox."""
+
     name: str
-    topic: str
+    run: DriverFn
+    outputs: Mapping[str, type[Message]]
+    inputs: Mapping[str, str]  # topic -> overflow policy
     capacity: int | None
-    policy: str
-    run: SinkFn
 
 
 @dataclass
@@ -127,9 +120,8 @@ class Graph:
     seed: int = 0
     config: Mapping[str, Any] = field(default_factory=dict)
     actors: dict[str, ActorSpec] = field(default_factory=dict)
-    sources: dict[str, SourceSpec] = field(default_factory=dict)
     timers: dict[str, TimerSpec] = field(default_factory=dict)
-    sinks: dict[str, SinkSpec] = field(default_factory=dict)
+    drivers: dict[str, DriverSpec] = field(default_factory=dict)
 
     def actor(self, name: str, factory: Callable[..., Actor] | str, *,
               capacity: int | None = None, inputs: Mapping[str, str],
@@ -141,10 +133,21 @@ class Graph:
         self.actors[name] = ActorSpec(name, factory_ref(factory), dict(config or {}), capacity,
                                       dict(inputs), dict(outputs or {}), supervision)
 
-    def source(self, name: str, *, topic: str, msg_type: type[Message], run: SourceFn) -> None:
-        """Declare a driver source: ``await run(ctx)`` publishes ``msg_type`` on ``topic``."""
+    def driver(self, name: str, run: DriverFn, *,
+               outputs: Mapping[str, type[Message]] | None = None,
+               inputs: Mapping[str, str] | None = None, capacity: int | None = None) -> None:
+        """Declare a driver: ``await run(ctx)`` may publish ``outputs`` and receive ``inputs``.
+
+        A driver with inputs needs an inbox ``capacity``. Drivers are not
+        replayed: what they publish is recorded input.
+        """
         self._claim(name)
-        self.sources[name] = SourceSpec(name, topic, msg_type, run)
+        self.drivers[name] = DriverSpec(name, run, dict(outputs or {}), dict(inputs or {}),
+                                        capacity)
+
+    def source(self, name: str, *, topic: str, msg_type: type[Message], run: DriverFn) -> None:
+        """A driver with one output: ``await run(ctx)`` publishes ``msg_type`` on ``topic``."""
+        self.driver(name, run, outputs={topic: msg_type})
 
     def timer(self, topic: str, *, period_s: float, phase_s: float = 0.0) -> None:
         """Declare a timer publishing :class:`Tick` on ``topic`` every ``period_s``."""
@@ -156,16 +159,14 @@ class Graph:
         self.timers[topic] = TimerSpec(topic, period_ns, phase_ns)
 
     def sink(self, name: str, *, topic: str, capacity: int | None = None,
-             policy: str = "block", run: SinkFn) -> None:
-        """Declare a driver sink: ``await run(ctx)`` consumes ``topic`` via ``ctx.receive()``."""
-        self._claim(name)
-        self.sinks[name] = SinkSpec(name, topic, capacity, policy, run)
+             policy: str = "block", run: DriverFn) -> None:
+        """A driver with one input: ``await run(ctx)`` consumes ``topic`` via ``ctx.receive()``."""
+        self.driver(name, run, inputs={topic: policy}, capacity=capacity)
 
     def _claim(self, name: str) -> None:
         if not name or name.startswith(RUNTIME_TOPIC_PREFIX):
             raise GraphError(f"name {name!r} is empty or uses the reserved prefix")
-        if name in self.actors or name in self.sources or name in self.sinks \
-                or name in self.timers:
+        if name in self.actors or name in self.drivers or name in self.timers:
             raise GraphError(f"name {name!r} declared twice")
 
     # ------------------------------------------------------------- validation
@@ -186,8 +187,9 @@ class Graph:
 
         for timer in self.timers.values():
             add(timer.topic, Tick, timer.topic)
-        for src in self.sources.values():
-            add(src.topic, src.msg_type, src.name)
+        for drv in self.drivers.values():
+            for topic, msg_type in drv.outputs.items():
+                add(topic, msg_type, drv.name)
         for spec in self.actors.values():
             for topic, msg_type in spec.outputs.items():
                 add(topic, msg_type, spec.name)
@@ -208,9 +210,13 @@ class Graph:
                 json.dumps(spec.config, sort_keys=True)
             except TypeError as exc:
                 raise GraphError(f"actor {spec.name!r}: config is not JSON: {exc}") from exc
-        for sink in self.sinks.values():
-            _check_capacity(sink.name, sink.capacity)
-            _check_edge(sink.name, sink.topic, sink.policy, topics)
+        for drv in self.drivers.values():
+            if not drv.inputs and not drv.outputs:
+                raise GraphError(f"driver {drv.name!r} has neither inputs nor outputs")
+            if drv.inputs:
+                _check_capacity(drv.name, drv.capacity)
+            for topic, policy in drv.inputs.items():
+                _check_edge(drv.name, topic, policy, topics)
         try:
             json.dumps(self.config, sort_keys=True)
         except TypeError as exc:
@@ -244,11 +250,10 @@ class Graph:
                                 "outputs": sorted(a.outputs),
                                 "supervision": vars(a.supervision)}
                        for a in self.actors.values()},
-            "sources": {s.name: {"topic": s.topic} for s in self.sources.values()},
+            "drivers": {d.name: {"outputs": sorted(d.outputs), "inputs": dict(d.inputs),
+                                 "capacity": d.capacity} for d in self.drivers.values()},
             "timers": {t.topic: {"period_ns": t.period_ns, "phase_ns": t.phase_ns}
                        for t in self.timers.values()},
-            "sinks": {s.name: {"topic": s.topic, "capacity": s.capacity, "policy": s.policy}
-                      for s in self.sinks.values()},
         }
 
 

@@ -1,7 +1,7 @@
 """The runtime kernel: inboxes, overflow policies, supervision, recording.
 
 :func:`run_graph` validates a :class:`~capsule_actors.runtime.graph.Graph`,
-builds every actor from its factory, and runs actors, timers, sources, sinks
+builds every actor from its factory, and runs actors, timers, drivers
 and the recorder's flusher as tasks of one task group until ``duration_s`` of
 clock time has passed (or a fault). Each actor task takes one message at a
 time from its bounded inbox, records a
@@ -148,52 +148,66 @@ class _ActorState:
     restarts: int = 0
 
 
-class SourceContext:
-    """Handed to a source: publish on its topic, read the clock, draw random numbers."""
+class DriverContext:
+    """Handed to a driver: publish its outputs, receive its inputs, read the clock.
 
-    def __init__(self, kernel: _Kernel, name: str, topic: _Topic) -> None:
+    ``rng`` is a ``numpy.random.Generator`` seeded from ``[graph.seed,
+    crc32(name)]``: the only randomness a simulated run may use.
+    """
+
+    def __init__(self, kernel: _Kernel, name: str, outputs: dict[str, _Topic],
+                 inbox: _Inbox | None) -> None:
         self.name = name
         self.clock: Clock = kernel.clock
-        self.topic = topic.name
-        self.msg_type = topic.msg_type
-        # One generator per source, derived from the run seed and the source name.
         self.rng = np.random.default_rng([kernel.graph.seed, zlib.crc32(name.encode())])
         self._kernel = kernel
-        self._topic = topic
+        self._outputs = outputs
+        self._inbox = inbox
+        # The single output topic, if there is exactly one (sources).
+        self.topic = next(iter(outputs)) if len(outputs) == 1 else None
 
     def now_ns(self) -> int:
         return self.clock.now_ns()
 
-    async def publish(self, msg: Message) -> None:
-        """Record and deliver ``msg`` (must be the topic's type); may wait on a full inbox."""
-        if type(msg) is not self._topic.msg_type:
-            raise TypeError(f"source {self.name!r}: {type(msg).__name__} on {self.topic!r} "
-                            f"which carries {self._topic.msg_type.__name__}")
-        await self._kernel.publish(self._topic, msg)
+    async def publish(self, msg: Message, topic: str | None = None) -> None:
+        """Record and deliver ``msg`` on ``topic`` (default: the only output); may wait."""
+        name = topic if topic is not None else self.topic
+        target = self._outputs.get(name) if name is not None else None
+        if target is None:
+            raise TypeError(f"driver {self.name!r}: {name!r} is not one of its outputs "
+                            f"{sorted(self._outputs)}")
+        if type(msg) is not target.msg_type:
+            raise TypeError(f"driver {self.name!r}: {type(msg).__name__} on {target.name!r} "
+                            f"which carries {target.msg_type.__name__}")
+        await self._kernel.publish(target, msg)
 
-
-class SinkContext:
-    """Handed to a sink: receive messages of its topic in order."""
-
-    def __init__(self, kernel: _Kernel, name: str, topic: str, inbox: _Inbox) -> None:
-        self.name = name
-        self.clock: Clock = kernel.clock
-        self.topic = topic
-        self._inbox = inbox
+    async def receive_with_topic(self) -> tuple[str, Message]:
+        """The next message of any input, with its topic, in arrival order."""
+        inbox = self._inbox
+        if inbox is None:
+            raise TypeError(f"driver {self.name!r} has no inputs")
+        if inbox.items:
+            topic, _seq, msg = inbox.items.popleft()
+            if inbox.putters:
+                inbox._wake_putter()
+            return topic.name, msg
+        topic, _seq, msg = await inbox.get()
+        return topic.name, msg
 
     async def receive(self) -> Message:
-        if self._inbox.items:
-            item = self._inbox.items.popleft()
-            if self._inbox.putters:
-                self._inbox._wake_putter()
-            return item[2]
-        return (await self._inbox.get())[2]
+        """The next message of any input, in arrival order."""
+        return (await self.receive_with_topic())[1]
 
-    def __aiter__(self) -> SinkContext:
+    def __aiter__(self) -> DriverContext:
         return self
 
     async def __anext__(self) -> Message:
         return await self.receive()
+
+
+# A source and a sink are drivers with one output / one input.
+SourceContext = DriverContext
+SinkContext = DriverContext
 
 
 class _Kernel:
@@ -203,7 +217,7 @@ class _Kernel:
         self.recorder = recorder
         self.topics: dict[str, _Topic] = {}
         self.actors: dict[str, _ActorState] = {}
-        self.sink_inboxes: dict[str, _Inbox] = {}
+        self.driver_inboxes: dict[str, _Inbox] = {}
         self.drop_channel = 0
         self.supervision_channel = 0
         self.start_ns = clock.now_ns()
@@ -224,11 +238,14 @@ class _Kernel:
             self.actors[spec.name] = _ActorState(spec.name, instance, inbox, outputs)
             for topic, policy in spec.inputs.items():
                 self.topics[topic].edges.append(_Edge(spec.name, inbox, policy))
-        for sink in graph.sinks.values():
-            assert sink.capacity is not None
-            inbox = _Inbox(sink.name, sink.capacity)
-            self.sink_inboxes[sink.name] = inbox
-            self.topics[sink.topic].edges.append(_Edge(sink.name, inbox, sink.policy))
+        for drv in graph.drivers.values():
+            if not drv.inputs:
+                continue
+            assert drv.capacity is not None
+            inbox = _Inbox(drv.name, drv.capacity)
+            self.driver_inboxes[drv.name] = inbox
+            for topic, policy in drv.inputs.items():
+                self.topics[topic].edges.append(_Edge(drv.name, inbox, policy))
         if self.recorder is not None:
             self._register_channels(self.recorder)
 
@@ -353,13 +370,10 @@ class _Kernel:
             await self.publish(topic, Tick(stamp_ns=t_ns, seq=k, period_ns=period_ns))
             k += 1
 
-    async def run_source(self, name: str) -> None:
-        spec = self.graph.sources[name]
-        await _escalating(name, spec.run(SourceContext(self, name, self.topics[spec.topic])))
-
-    async def run_sink(self, name: str) -> None:
-        spec = self.graph.sinks[name]
-        ctx = SinkContext(self, name, spec.topic, self.sink_inboxes[name])
+    async def run_driver(self, name: str) -> None:
+        spec = self.graph.drivers[name]
+        outputs = {t: self.topics[t] for t in spec.outputs}
+        ctx = DriverContext(self, name, outputs, self.driver_inboxes.get(name))
         await _escalating(name, spec.run(ctx))
 
     def result(self, recorder_stats: RecorderStats | None) -> RunResult:
@@ -470,13 +484,18 @@ async def _run_tasks(kernel: _Kernel, duration_s: float | None, stop: anyio.Even
         async with anyio.create_task_group() as tg:
             for state in kernel.actors.values():
                 tg.start_soon(kernel.run_actor, state, name=f"actor:{state.name}")
-            for name in kernel.graph.sinks:
-                tg.start_soon(kernel.run_sink, name, name=f"sink:{name}")
+            # Fixed start order (it fixes same-instant ordering): actors, drivers
+            # with inputs, timers, drivers with outputs only; declaration order within.
+            drivers = kernel.graph.drivers.values()
+            for drv in drivers:
+                if drv.inputs:
+                    tg.start_soon(kernel.run_driver, drv.name, name=f"driver:{drv.name}")
             for spec in kernel.graph.timers.values():
                 tg.start_soon(kernel.run_timer, kernel.topics[spec.topic], spec.period_ns,
                               spec.phase_ns, name=f"timer:{spec.topic}")
-            for name in kernel.graph.sources:
-                tg.start_soon(kernel.run_source, name, name=f"source:{name}")
+            for drv in drivers:
+                if not drv.inputs:
+                    tg.start_soon(kernel.run_driver, drv.name, name=f"driver:{drv.name}")
             if kernel.recorder is not None:
                 tg.start_soon(kernel.recorder.run_flusher, kernel.clock, name="recorder")
             if stop is not None:
