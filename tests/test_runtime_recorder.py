@@ -176,7 +176,7 @@ def test_full_buffer_with_drop_policy_counts_and_never_blocks(tmp_path: Path) ->
     rec = Recorder(path, full_policy="drop", batch_bytes=16 * 1024,
                    buffer_limit_bytes=64 * 1024)
     channel = rec.add_channel("sample", Sample)
-    os.kill(rec._proc.pid, signal.SIGSTOP)  # a stalled disk: the writer takes nothing
+    os.kill(rec.writer_pid, signal.SIGSTOP)  # a stalled disk: the writer takes nothing
     try:
         payload = encode(Sample(stamp_ns=0, seq=0, value_m=1.0))
         total = 200_000  # ~10 MB: far beyond the pipe (<= 1 MiB) plus the 64 KiB buffer
@@ -187,7 +187,7 @@ def test_full_buffer_with_drop_policy_counts_and_never_blocks(tmp_path: Path) ->
         assert rec.stats.dropped_batches > 0
         assert rec.stats.blocked_waits == 0
     finally:
-        os.kill(rec._proc.pid, signal.SIGCONT)
+        os.kill(rec.writer_pid, signal.SIGCONT)
     stats = rec.close()
     assert not stats.writer_failed
     kept = read_recording(path).messages

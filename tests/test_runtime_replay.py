@@ -175,3 +175,43 @@ def test_a_live_wall_clock_recording_replays_exactly(tmp_path: Path) -> None:
     assert rec.metadata["capsule_actors.run"]["clock"] == "wall"
     report = verify_recording(tmp_path / "live.mcap")
     assert report.consumed["scaler"] == result.consumed["scaler"] > 0
+
+
+def test_a_valid_mcap_that_is_not_ours_is_refused_with_exit_2(
+        capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    from mcap.writer import Writer
+
+    path = tmp_path / "foreign.mcap"
+    with open(path, "wb") as out:
+        writer = Writer(out)
+        writer.start()
+        schema = writer.register_schema("x", "jsonschema", b"{}")
+        channel = writer.register_channel("/x", "json", schema)
+        writer.add_message(channel, 1, b"{}", 1)
+        writer.finish()
+    code, _out, err = _cli(capsys, "replay", str(path), "--verify")
+    assert code == 2
+    assert "not a capsule-actors recording" in err
+    assert _cli(capsys, "info", str(path))[0] == 0  # info reads any valid MCAP
+
+
+def test_every_channel_is_self_describing(runtime_golden: Path) -> None:
+    rec = read_recording(runtime_golden)
+    for channel in rec.channels.values():
+        schema = rec.schemas[channel.schema_id]
+        assert channel.message_encoding == "msgpack"
+        assert schema.encoding == "jsonschema"
+        assert schema.name.endswith("/v1")
+        assert "$defs" in json.loads(schema.data)
+
+
+def test_a_refused_graph_creates_no_recording(tmp_path: Path) -> None:
+    from capsule_actors.runtime import Graph, GraphError, simulate
+    from capsule_actors.runtime.demo import Sample, make_scaler, sample_source
+
+    graph = Graph(name="bad")
+    graph.source("s", topic="sample", msg_type=Sample, run=sample_source)
+    graph.actor("scaler", make_scaler, inputs={"sample": "block"})  # no capacity
+    with pytest.raises(GraphError):
+        simulate(graph, duration_s=1.0, record=tmp_path / "never.mcap")
+    assert not (tmp_path / "never.mcap").exists()

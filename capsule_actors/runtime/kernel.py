@@ -246,10 +246,10 @@ class _Kernel:
             self.driver_inboxes[drv.name] = inbox
             for topic, policy in drv.inputs.items():
                 self.topics[topic].edges.append(_Edge(drv.name, inbox, policy))
-        if self.recorder is not None:
-            self._register_channels(self.recorder)
 
-    def _register_channels(self, rec: Recorder) -> None:
+    def attach_recorder(self, rec: Recorder) -> None:
+        """Record from now on: run metadata, then one channel per topic and runtime record."""
+        self.recorder = rec
         rec.add_metadata(RUN_METADATA, run_metadata(self.graph, self.clock, self.start_ns))
         for topic in self.topics.values():
             topic.channel_id = rec.add_channel(topic.name, topic.msg_type,
@@ -458,14 +458,15 @@ async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Pat
         clock = VirtualClock() if _on_virtual_loop() else WallClock()
     if duration_s is not None and duration_s <= 0:
         raise GraphError(f"duration_s must be > 0, got {duration_s}")
-    graph.validate()
+    kernel = _Kernel(graph, clock, None)
+    kernel.build()  # a bad graph fails here, before any file is created
     recorder = None
     if record is not None:
         policy = recorder_full_policy or ("block" if clock.virtual else "drop")
         recorder = Recorder(record, full_policy=policy, flush_interval_s=flush_interval_s)
-    kernel = _Kernel(graph, clock, recorder)
     try:
-        kernel.build()
+        if recorder is not None:
+            kernel.attach_recorder(recorder)
         await _run_tasks(kernel, duration_s, stop)
     finally:
         stats = None

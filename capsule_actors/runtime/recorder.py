@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import select
 import struct
 import subprocess
 import sys
@@ -54,6 +55,8 @@ BATCH_BYTES = 256 * 1024  # hand-off size between ticks: ~2k A-scans, ~4 ms of p
 BUFFER_LIMIT_BYTES = 32 * 1024 * 1024  # ~1.5 s of the 5-stage bench at full rate
 PIPE_BYTES = 1024 * 1024  # Linux default max for F_SETPIPE_SZ without privileges
 WRITER_EXIT_TIMEOUT_S = 60.0
+STALL_POLL_S = 0.1
+STALL_POLLS_MAX = 300  # 30 s without the writer taking a byte: give it up as dead
 MAX_CHANNELS = 65_535  # MCAP channel ids are u16
 assert BATCH_BYTES < BUFFER_LIMIT_BYTES
 assert BATCH_BYTES < _writer.MAX_FRAME_BYTES
@@ -206,6 +209,11 @@ class Recorder:
             self.stats.writer_failed = True
         return self.stats
 
+    @property
+    def writer_pid(self) -> int:
+        """Process id of the writer process."""
+        return self._proc.pid
+
     def kill_writer(self) -> None:
         """Kill the writer process (tests of the crash bound); later writes are counted lost."""
         self._proc.kill()
@@ -272,14 +280,19 @@ class Recorder:
                 self._unsent.popleft()
 
     def _drain_blocking(self) -> None:
-        if self.stats.writer_failed or not self._pending:
-            return
-        os.set_blocking(self._fd, True)
-        try:
-            self._pump()
-        finally:
-            with contextlib.suppress(OSError):
-                os.set_blocking(self._fd, False)
+        """Wait until the pipe took everything; a writer stalled for the cap counts as dead."""
+        stalled_polls = 0
+        while self._pending and not self.stats.writer_failed:
+            before = len(self._pending)
+            _, writable, _ = select.select([], [self._fd], [], STALL_POLL_S)
+            if writable:
+                self._pump()
+            if len(self._pending) < before:
+                stalled_polls = 0
+                continue
+            stalled_polls += 1
+            if stalled_polls >= STALL_POLLS_MAX:
+                self._writer_died()  # no byte taken for STALL_POLLS_MAX x STALL_POLL_S
 
     def _writer_died(self) -> None:
         """Messages not yet in the pipe are lost: move them from ``messages`` to dropped."""
