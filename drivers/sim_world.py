@@ -1,0 +1,280 @@
+"""The simulated world every simulated device looks at.
+
+One :class:`SimWorld` per run holds the scenario, its seeded streams, the
+*true* state (robot joints under the inner loop with the hidden kinematic
+errors and base pose, the eye with tissue motion, the optical switch, the
+IOP), and the fault schedule. The five simulated drivers are views of it::
+
+    world = SimWorld.from_scenario(scenario, now_ns)
+    world.robot                # RobotDriver          (drivers/sim_robot.py)
+    world.intraocular_oct      # IntraocularOCTDriver (drivers/sim_intraocular_oct.py)
+    world.transpupillary_oct   # TranspupillaryOCTDriver (drivers/sim_transpupillary_oct.py)
+    world.switch               # OpticalSwitchDriver  (drivers/sim_switch.py)
+    world.iop                  # IOPDriver            (drivers/sim_iop.py)
+
+Time: ``now_ns`` is injected (the runtime's clock); waiting uses
+``anyio.sleep``, which runs on the virtual clock under the runtime's virtual
+loop. Fault times are seconds since the world was created. Models advance
+lazily to "now" on every device call, on fixed grids (1 kHz robot loop, 10 ms
+drift grid, exact exponential IOP update), so the truth never depends on who
+reads it when.
+
+Truth (``true_*`` methods, :attr:`ascan_truth`, :attr:`volume_truth`) is for
+tests and evaluation only; actors and algorithms never see the world.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable
+
+import anyio
+import numpy as np
+from capsule_actors.drivers.sim_intraocular_oct import SimIntraocularOCT
+from capsule_actors.drivers.sim_iop import SimIOP
+from capsule_actors.drivers.sim_robot import SimRobot
+from capsule_actors.drivers.sim_switch import SimSwitch
+from capsule_actors.drivers.sim_transpupillary_oct import SimTranspupillaryOCT
+from capsule_actors.drivers.sim_truth import AScanTruth, VolumeTruth
+from numpy.typing import NDArray
+
+from capsule_actors.errors import DeviceDisconnected
+from capsule_actors.eye import EyeModel
+from capsule_actors.faults import FaultSchedule, FaultSpec
+from capsule_actors.geometry import apply_rotation
+from capsule_actors.iop_model import IOPModel
+from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
+from capsule_actors.robot_model import ArmModel, design_servo
+from capsule_actors.scenario import Scenario
+from capsule_actors.tissue_motion import TissueMotion
+
+NS_PER_S = 1_000_000_000
+POSE_HISTORY_PERIOD_STEPS = 5  # keep the true joints every 5 loop periods (5 ms at 1 kHz)
+POSE_HISTORY_LEN = 2000  # 10 s of look-back at 5 ms for OCT mid-block poses
+SWITCH_HISTORY_LEN = 256
+TRUTH_HISTORY_LEN = 4096  # A-scan truths kept (~200 s at 20 Hz)
+ROBOT_FAULT_KINDS = ("motor_stall", "following_error", "encoder_freeze")
+_JOINT_INDEX = {"theta1": 0, "theta2": 1, "d3": 2, "theta4": 3}
+
+
+class SimWorld:
+    """The true world of a simulated run (see the module docstring).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    now_ns : callable returning int nanoseconds
+        The run's clock; ``now_ns()`` at construction is fault time zero.
+    eye : optional
+        The true :class:`capsule_actors.eye.EyeModel`; built from the
+        scenario when omitted.
+    """
+
+    def __init__(self, scenario: Scenario, now_ns: Callable[[], int],
+                 eye: EyeModel | None = None) -> None:
+        self.scenario = scenario
+        self.now_ns = now_ns
+        self.start_ns = int(now_ns())
+        self.schedule = FaultSchedule(scenario.faults)
+        r = scenario.robot
+        self.limits = JointLimits()
+        self.nominal_kinematics = KinematicParams.nominal()
+        self._true_kinematics = scenario.true_kinematics()
+        self._oct_from_base = r.true_oct_from_base()
+        self.servo = design_servo(r.inner_loop_rate_hz, r.inner_loop_bandwidth_hz,
+                                  r.motor_time_constant_s)
+        self.arm = ArmModel.for_arm(self.servo, self.limits, r.stage_speed_m_s,
+                                    scenario.noise.robot_resolution_m,
+                                    scenario.noise.robot_angle_resolution_rad,
+                                    r.initial_joints, r.stage_m)
+        self._step_ns = round(NS_PER_S / r.inner_loop_rate_hz)
+        self._pose_history: deque[tuple[int, NDArray[np.float64]]] = deque(
+            [(0, self.arm.position.copy())], maxlen=POSE_HISTORY_LEN)
+        self.frozen_snapshot: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._robot_boundaries = self._boundaries_steps()
+        self.eye = EyeModel.from_scenario(scenario) if eye is None else eye
+        self.motion = TissueMotion.from_config(scenario.motion, scenario.rng("motion"))
+        self.switch_channel = scenario.switch.initial_channel
+        self._switch_events: deque[tuple[int, int, int]] = deque(maxlen=SWITCH_HISTORY_LEN)
+        self.iop_model = IOPModel(scenario.iop.target_pa, scenario.iop.initial_pa,
+                                  scenario.iop.time_constant_s, scenario.iop.noise_pa,
+                                  scenario.rng("iop"))
+        self.ascan_truth: deque[AScanTruth] = deque(maxlen=TRUTH_HISTORY_LEN)
+        self.volume_truth: deque[VolumeTruth] = deque(maxlen=TRUTH_HISTORY_LEN)
+        self.robot = SimRobot(self)
+        self.intraocular_oct = SimIntraocularOCT(self)
+        self.transpupillary_oct = SimTranspupillaryOCT(self)
+        self.switch = SimSwitch(self)
+        self.iop = SimIOP(self)
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario, now_ns: Callable[[], int]) -> SimWorld:
+        """The world of ``scenario`` on the clock ``now_ns``."""
+        return cls(scenario, now_ns)
+
+    # ------------------------------------------------------------------ time
+
+    def t_s(self, t_ns: int | None = None) -> float:
+        """Seconds since the world was created (fault time) at ``t_ns`` (default now)."""
+        ns = int(self.now_ns()) if t_ns is None else t_ns
+        return (ns - self.start_ns) / NS_PER_S
+
+    def ns_at(self, t_s: float) -> int:
+        return self.start_ns + round(t_s * NS_PER_S)
+
+    async def sleep_until_ns(self, t_ns: int) -> None:
+        """Sleep on the run's clock until ``t_ns`` (a checkpoint if already past)."""
+        await anyio.sleep(max(0, t_ns - int(self.now_ns())) / NS_PER_S)
+
+    # ------------------------------------------------------------------ faults
+
+    async def fault_gate(self, device: str) -> tuple[FaultSpec, ...]:
+        """Apply the generic faults of ``device`` at a call: link down, latency spike.
+
+        Returns the faults active now (for device-specific handling).
+        """
+        active = self.schedule.active(device, self.t_s())
+        self.check_link(device, active)
+        delay = sum(float(f.get("delay_s")) for f in active if f.kind == "latency_spike")
+        if delay > 0:
+            await anyio.sleep(delay)
+            active = self.schedule.active(device, self.t_s())
+            self.check_link(device, active)
+        return active
+
+    def check_link(self, device: str, active: tuple[FaultSpec, ...] | None = None) -> None:
+        """Raise :class:`DeviceDisconnected` while a ``serial_disconnect`` is active."""
+        faults = self.schedule.active(device, self.t_s()) if active is None else active
+        for f in faults:
+            if f.kind == "serial_disconnect":
+                raise DeviceDisconnected(f"sim {device}: link down (injected fault until "
+                                         f"t={f.end_s:g} s)")
+
+    # ------------------------------------------------------------------ robot
+
+    def _boundaries_steps(self) -> list[int]:
+        rate = self.scenario.robot.inner_loop_rate_hz
+        out: set[int] = set()
+        for f in self.schedule.for_device("robot"):
+            if f.kind in ROBOT_FAULT_KINDS:
+                out.add(math.ceil(f.at_s * rate))
+                if math.isfinite(f.end_s):
+                    out.add(math.ceil(f.end_s * rate))
+        return sorted(out)
+
+    def _drive(self, step: int) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        t = step / self.scenario.robot.inner_loop_rate_hz
+        scale = np.ones(7)
+        jammed = np.zeros(7, dtype=bool)
+        for f in self.schedule.active("robot", t):
+            if f.kind == "motor_stall":
+                j = _JOINT_INDEX[str(f.get("joint"))]
+                jammed[j] = True
+                scale[j] = 0.0
+            elif f.kind == "following_error":
+                j = _JOINT_INDEX[str(f.get("joint"))]
+                scale[j] *= float(f.get("drive_factor"))
+        return scale, jammed
+
+    def advance_robot(self) -> None:
+        """Step the inner loop up to now (whole loop periods), honouring robot faults."""
+        target = (int(self.now_ns()) - self.start_ns) // self._step_ns
+        rate = self.scenario.robot.inner_loop_rate_hz
+        while self.arm.steps < target:
+            k = self.arm.steps
+            nxt = min([b for b in self._robot_boundaries if b > k] + [target])
+            freeze = self.schedule.active_kind("robot", "encoder_freeze", k / rate)
+            if freeze is None:
+                self.frozen_snapshot = None
+            elif self.frozen_snapshot is None:
+                self.frozen_snapshot = (self.arm.encoder(), self.arm.following_error())
+            scale, jammed = self._drive(k)
+            while self.arm.steps < nxt:  # record history on a fixed grid
+                period = POSE_HISTORY_PERIOD_STEPS
+                n = min(nxt, (self.arm.steps // period + 1) * period) - self.arm.steps
+                self.arm.step(n, scale, jammed)
+                if self.arm.steps % period == 0:
+                    self._pose_history.append((self.arm.steps, self.arm.position.copy()))
+        freeze = self.schedule.active_kind("robot", "encoder_freeze", self.arm.steps / rate)
+        if freeze is None:
+            self.frozen_snapshot = None
+        elif self.frozen_snapshot is None:
+            self.frozen_snapshot = (self.arm.encoder(), self.arm.following_error())
+
+    def true_axes_at(self, t_s: float) -> NDArray[np.float64]:
+        """True positions of the 7 axes at ``t_s`` (interpolated from the recent history)."""
+        self.advance_robot()
+        rate = self.scenario.robot.inner_loop_rate_hz
+        step = t_s * rate
+        hist = self._pose_history
+        if step >= hist[-1][0]:
+            s0, p0 = hist[-1]
+            if step >= self.arm.steps or self.arm.steps == s0:
+                return self.arm.position.copy()
+            return p0 + (step - s0) / (self.arm.steps - s0) * (self.arm.position - p0)
+        if step <= hist[0][0]:
+            return hist[0][1].copy()
+        i = int((step - hist[0][0]) // POSE_HISTORY_PERIOD_STEPS)
+        i = min(max(i, 0), len(hist) - 2)
+        (s0, p0), (s1, p1) = hist[i], hist[i + 1]
+        frac = (step - s0) / (s1 - s0)
+        return p0 + frac * (p1 - p0)
+
+    def true_oct_from_tool(self, t_s: float | None = None) -> NDArray[np.float64]:
+        """Hidden truth: the tool frame in the OCT frame (4x4) at ``t_s`` (default now)."""
+        axes = self.true_axes_at(self.t_s() if t_s is None else t_s)
+        base_from_tool = forward_kinematics(axes[:4], self._true_kinematics, axes[4:])
+        return self._oct_from_base @ base_from_tool
+
+    def true_fiber_ray(self, t_s: float | None = None) -> tuple[NDArray, NDArray]:
+        """Fibre face and axis in the OCT frame: tooltip + fiber_offset * tool z (Eq. 4)."""
+        h = self.true_oct_from_tool(t_s)
+        axis = h[:3, 2] / np.linalg.norm(h[:3, 2])
+        return h[:3, 3] + self.scenario.noise.fiber_offset_m * axis, axis
+
+    @property
+    def true_kinematics(self) -> KinematicParams:
+        return self._true_kinematics
+
+    @property
+    def true_oct_from_base(self) -> NDArray[np.float64]:
+        return self._oct_from_base.copy()
+
+    # ------------------------------------------------------------------ eye
+
+    def eye_at(self, t_s: float) -> EyeModel:
+        """The true eye at ``t_s``, displaced by the tissue motion."""
+        if self.motion.still:
+            return self.eye
+        offset_eye = self.motion.offset_m(max(0.0, t_s))
+        return self.eye.translated(apply_rotation(self.eye.oct_from_eye, offset_eye))
+
+    # ------------------------------------------------------------------ switch
+
+    def record_switch(self, t0_ns: int, t1_ns: int, channel: int) -> None:
+        """The switch moves to ``channel`` during ``[t0_ns, t1_ns)``."""
+        self._switch_events.append((t0_ns, t1_ns, channel))
+
+    def channel_over(self, t0_ns: int, t1_ns: int) -> int | None:
+        """The channel selected throughout ``[t0_ns, t1_ns)``; None if it switched meanwhile."""
+        channel = self.scenario.switch.initial_channel
+        for s0, s1, ch in self._switch_events:
+            if s0 < t1_ns and t0_ns < s1:
+                return None
+            if s1 <= t0_ns:
+                channel = ch
+        return channel
+
+    # ------------------------------------------------------------------ IOP
+
+    def advance_iop(self) -> None:
+        """Advance the true IOP to now, piecewise over ``iop_excursion`` windows."""
+        t_now = self.t_s()
+        faults = [f for f in self.schedule.for_device("iop") if f.kind == "iop_excursion"]
+        edges = sorted({e for f in faults for e in (f.at_s, f.end_s)
+                        if self.iop_model.t_s < e < t_now})
+        for t in [*edges, t_now]:
+            t_probe = 0.5 * (self.iop_model.t_s + t)
+            extra = sum(float(f.get("delta_pa")) for f in faults if f.active_at(t_probe))
+            self.iop_model.advance_to(t, extra)
