@@ -45,3 +45,47 @@ def render_tool_volume(
         prof = peak * np.exp(-0.5 * ((k[None, None, :] - depth_vox[..., None]) / psf_voxels) ** 2)
     vol += np.nan_to_num(prof)
     return np.clip(vol, 0, 255).astype(np.uint8)
+
+
+def render_eye_volume(
+    eye, shape: tuple[int, int, int], voxel_size_m: tuple[float, float, float],
+    origin_m: tuple[float, float, float], rng: np.random.Generator,
+    noise_level: float = 6.0, cornea_peak: float = 60.0, capsule_peak: float = 200.0,
+    iris_peak: float = 60.0, psf_sigma_m: float = 4.0e-6,
+) -> NDArray[np.uint8]:
+    """A V-scan of ``eye`` (an ``EyeModel``) drawn from its own ray tracer:
+    a Gaussian peak per cornea interface, a decaying scattering layer for the
+    iris and the (opaque) capsule, each at depth = optical path length from
+    the top of the window along the refracted beam; Rayleigh background."""
+    from capsule_actors.eye import (
+        SURFACE_CAPSULE,
+        SURFACE_CORNEA_INNER,
+        SURFACE_CORNEA_OUTER,
+        SURFACE_IRIS,
+    )
+    from capsule_actors.optics import layer_profile, peak_profile
+
+    nx, ny, nz = shape
+    dx, dy, dz = voxel_size_m
+    x = origin_m[0] + dx * np.arange(nx)
+    y = origin_m[1] + dy * np.arange(ny)
+    xx, yy = np.meshgrid(x, y, indexing="ij")
+    o = np.stack([xx.ravel(), yy.ravel(), np.full(nx * ny, origin_m[2])], axis=1)
+    d = np.tile([0.0, 0.0, 1.0], (o.shape[0], 1))
+    tr = eye.trace(o, d, start_index=1.0, max_events=6)
+    z = dz * np.arange(nz)
+    vol = rng.rayleigh(noise_level, size=(nx * ny, nz))
+    for ev in range(tr.kind.shape[1]):
+        kind = tr.kind[:, ev]
+        opl = tr.optical_path_m[:, ev][:, None]
+        for code, amp in ((SURFACE_CORNEA_OUTER, cornea_peak), (SURFACE_CORNEA_INNER, cornea_peak)):
+            m = kind == code
+            if np.any(m):
+                vol[m] += amp * peak_profile(z[None, :], opl[m], np.array(psf_sigma_m))
+        for code, amp, decay in ((SURFACE_CAPSULE, capsule_peak, 150e-6),
+                                 (SURFACE_IRIS, iris_peak, 40e-6)):
+            m = kind == code
+            if np.any(m):
+                vol[m] += amp * layer_profile(z[None, :], opl[m], np.array(psf_sigma_m),
+                                              np.array(decay), np.array(1.0))
+    return np.clip(vol, 0, 255).astype(np.uint8).reshape(nx, ny, nz)
