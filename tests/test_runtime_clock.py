@@ -51,3 +51,18 @@ def test_sleep_until_past_returns_without_moving_time() -> None:
         return clock.now_ns()
 
     assert run_virtual(main) == 1_000
+
+
+def test_a_virtual_deadlock_fails_loudly_instead_of_hanging() -> None:
+    from functools import partial
+
+    import pytest
+
+    from capsule_actors.runtime.clock import VirtualDeadlock, VirtualEventLoop
+
+    async def main() -> None:
+        await anyio.Event().wait()  # nobody will ever set it, and no timer exists
+
+    with pytest.raises(VirtualDeadlock, match="every task waits"):
+        anyio.run(main, backend="asyncio",
+                  backend_options={"loop_factory": partial(VirtualEventLoop, 0, 0.05)})

@@ -23,6 +23,13 @@ import anyio
 T = TypeVar("T")
 
 NS_PER_S = 1_000_000_000
+# Real seconds a virtual loop with no timer waits for I/O before it declares a
+# deadlock (only a thread could wake it, and threads break virtual time anyway).
+DEADLOCK_WAIT_S = 5.0
+
+
+class VirtualDeadlock(RuntimeError):
+    """Every task of a virtual-time run waits on something that can never happen."""
 
 
 class Clock(Protocol):
@@ -118,13 +125,21 @@ class _VirtualSelector(selectors.BaseSelector):
         self._real.close()
 
     def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
-        if timeout is None or timeout <= 0:
-            # None: no timer at all, only I/O can wake us (a real wait).
-            return self._real.select(timeout)
+        assert self.loop is not None
+        if timeout is None:
+            # No timer at all: only I/O (a thread's wake-up) could end the wait.
+            # In a simulation that is a deadlock; fail loudly instead of hanging.
+            ready = self._real.select(self.loop.deadlock_wait_s)
+            if not ready:
+                raise VirtualDeadlock(
+                    f"virtual time {self.loop.now_ns} ns: every task waits, no timer is "
+                    f"scheduled and no I/O arrived within {self.loop.deadlock_wait_s} s")
+            return ready
+        if timeout <= 0:
+            return self._real.select(0)
         ready = self._real.select(0)
         if ready:
             return ready
-        assert self.loop is not None
         self.loop.advance_to_next_timer(timeout)
         return []
 
@@ -132,12 +147,14 @@ class _VirtualSelector(selectors.BaseSelector):
 class VirtualEventLoop(asyncio.SelectorEventLoop):
     """An asyncio loop on virtual time starting at ``start_ns``."""
 
-    def __init__(self, start_ns: int = 0) -> None:
+    def __init__(self, start_ns: int = 0, deadlock_wait_s: float = DEADLOCK_WAIT_S) -> None:
         assert start_ns >= 0, start_ns
+        assert deadlock_wait_s > 0, deadlock_wait_s
         selector = _VirtualSelector()
         super().__init__(selector)
         selector.loop = self
         self.now_ns = start_ns
+        self.deadlock_wait_s = deadlock_wait_s
 
     def time(self) -> float:
         return self.now_ns / NS_PER_S

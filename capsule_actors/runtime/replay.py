@@ -6,7 +6,7 @@ records name (bytes looked up by topic and sequence, decoded and validated)
 with the recorded ``now_ns``, rebuild it where ``_rt/supervision`` recorded a
 restart, and compare every output (topic, then MessagePack bytes) with the
 outputs the actor recorded, in order. The divergence with the earliest log
-time is reported.
+time is reported. A file salvaged by ``recover`` is compared up to its end.
 """
 
 from __future__ import annotations
@@ -108,8 +108,11 @@ class _ActorReplay:
             if self.next_output >= len(self.outputs):
                 if self.recovered:
                     return  # the salvaged file ends inside this actor's last outputs
-                self._diverge(topic, -1, log_time_ns, c.seq,
-                              "replay produced an output the recording does not have")
+                next_seq = 1 + max((m.sequence for m in self.outputs if m.topic == topic),
+                                   default=-1)
+                self._diverge(topic, next_seq, log_time_ns, c.seq,
+                              "replay produced an output the recording does not have "
+                              "(log time is the consumption's)")
                 return
             want = self.outputs[self.next_output]
             self.next_output += 1
