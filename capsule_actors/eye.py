@@ -162,16 +162,22 @@ class TissueOptics:
     """
 
     capsule_backscatter: float = 0.5
-    capsule_decay_length_m: float = 150e-6
+    capsule_decay_length_m: float = 100e-6
     capsule_thickness_m: float = 600e-6
     capsule_opaque: bool = True
-    iris_backscatter: float = 0.05
+    iris_backscatter: float = 0.02
     iris_decay_length_m: float = 40e-6
-    cornea_diffuse_backscatter: float = 3e-4
+    cornea_diffuse_backscatter: float = 5e-3
     cornea_bulk_backscatter: float = 0.0
     cornea_decay_length_m: float = 1e-3
     residual_lens_backscatter: float = 0.02
     residual_lens_decay_length_m: float = 400e-6
+    # Index behind an opaque surface, for its mirror (Fresnel) reflection:
+    # polypropylene ~1.49 (phantom iris and bag).
+    opaque_surface_index: float = 1.49
+    # Metal tool (stainless tube): diffuse (rough) and mirror reflectance.
+    tool_backscatter: float = 0.2
+    tool_reflectance: float = 0.6
 
     @classmethod
     def for_kind(cls, kind: str) -> TissueOptics:
@@ -182,7 +188,7 @@ class TissueOptics:
             return cls(capsule_backscatter=0.1, capsule_decay_length_m=30e-6,
                        capsule_thickness_m=28e-6, capsule_opaque=False,
                        iris_backscatter=0.1, iris_decay_length_m=60e-6,
-                       cornea_diffuse_backscatter=3e-4, cornea_bulk_backscatter=2e-3,
+                       cornea_diffuse_backscatter=2e-3, cornea_bulk_backscatter=2e-3,
                        cornea_decay_length_m=1.5e-3)
         raise ValueError(f"kind: expected one of {EYE_KINDS}, got {kind!r}")
 
@@ -686,3 +692,116 @@ def _trace_loop(
         d = np.where(passing[:, None], new_d, d)
         n_cur = np.where(passing, n_next, n_cur)
     return RayTrace(origins_m=origins, directions=directions0, **rec)
+
+
+@dataclass(frozen=True)
+class EventBackscatter:
+    """What one traced event contributes to an OCT line, vectorised over rays.
+
+    All arrays ``(N,)``; zero amplitude where a ray has no such event. Depths
+    are optical path from the ray origin. Three components, each convolved
+    with the axial PSF: a scattering *layer* (step times exponential decay,
+    :func:`~capsule_actors.optics.layer_profile`), a thin *diffuse* surface
+    peak and a *specular* (mirror, Fresnel) peak seen only near normal
+    incidence. Amplitudes are relative to the reference reflector and include
+    the round-trip Fresnel transmission of the interfaces crossed before.
+    """
+
+    depth_m: NDArray[np.float64]
+    layer_amplitude: NDArray[np.float64]
+    layer_decay_m: NDArray[np.float64]
+    layer_thickness_m: NDArray[np.float64]
+    sigma_m: NDArray[np.float64]
+    diffuse_amplitude: NDArray[np.float64]
+    specular_amplitude: NDArray[np.float64]
+    specular_sigma_m: float
+
+
+OPAQUE_THICKNESS_M = 1.0  # an opaque layer never ends within an OCT range
+
+
+def event_backscatter(
+    eye: EyeModel | None,
+    trace: RayTrace,
+    event: int,
+    psf_sigma_m: float,
+    beam_sigma_m: float,
+    specular_lobe_rad: float,
+    tissue: TissueOptics | None = None,
+) -> EventBackscatter:
+    """Backscatter components of event ``event`` on every ray of ``trace``.
+
+    Parameters
+    ----------
+    eye : EyeModel or None
+        The scene (None: only the tool); supplies the tissue optics.
+    trace : RayTrace
+    event : int
+        Event slot (0-based, in order along the rays).
+    psf_sigma_m : float
+        Axial intensity PSF standard deviation (optical path).
+    beam_sigma_m : float
+        Lateral intensity standard deviation of the beam on the surface; a
+        surface tilted by ``phi`` spreads it over ``n sigma tan(phi)`` of
+        optical depth, which widens the edge.
+    specular_lobe_rad : float
+        Angular acceptance of the collecting optics for mirror reflection:
+        the specular return falls as ``exp(-(2 phi / lobe)^2)``.
+    tissue : TissueOptics, optional
+        Overrides ``eye.tissue`` (required when ``eye`` is None).
+    """
+    t = tissue if tissue is not None else (eye.tissue if eye is not None else TissueOptics())
+    kind = trace.kind[:, event]
+    n_ev = trace.kind.shape[1]
+    depth = trace.optical_path_m[:, event]
+    cos_i = np.clip(np.nan_to_num(trace.cos_incidence[:, event], nan=1.0), 1e-6, 1.0)
+    tan_i = np.minimum(np.sqrt(1.0 - cos_i * cos_i) / cos_i, 20.0)
+    n1 = np.nan_to_num(trace.n_before[:, event], nan=1.0)
+    n2 = trace.n_after[:, event]
+    sigma = np.hypot(psf_sigma_m, n1 * beam_sigma_m * tan_i)
+    t2 = np.nan_to_num(trace.transmission[:, event], nan=0.0) ** 2
+    if event + 1 < n_ev:
+        nxt = trace.optical_path_m[:, event + 1] - depth
+        nxt = np.where(np.isfinite(nxt), nxt, OPAQUE_THICKNESS_M)
+    else:
+        nxt = np.full(depth.shape, OPAQUE_THICKNESS_M)
+    nxt = np.maximum(nxt, 1e-9)
+    zeros = np.zeros(depth.shape)
+    layer_amp, decay, thick, diffuse = zeros.copy(), np.ones(depth.shape), nxt.copy(), zeros.copy()
+    cap = kind == SURFACE_CAPSULE
+    layer_amp[cap] = t.capsule_backscatter
+    decay[cap] = t.capsule_decay_length_m
+    thick[cap] = OPAQUE_THICKNESS_M if t.capsule_opaque else t.capsule_thickness_m
+    iris = kind == SURFACE_IRIS
+    layer_amp[iris] = t.iris_backscatter
+    decay[iris] = t.iris_decay_length_m
+    thick[iris] = OPAQUE_THICKNESS_M
+    rl = kind == SURFACE_RESIDUAL_LENS
+    layer_amp[rl] = t.residual_lens_backscatter
+    decay[rl] = t.residual_lens_decay_length_m
+    cornea = (kind == SURFACE_CORNEA_OUTER) | (kind == SURFACE_CORNEA_INNER)
+    diffuse[cornea] = t.cornea_diffuse_backscatter
+    if eye is not None and t.cornea_bulk_backscatter > 0:
+        stroma = cornea & (n2 == eye.cornea_index)
+        layer_amp[stroma] = t.cornea_bulk_backscatter
+        decay[stroma] = t.cornea_decay_length_m
+    tool = kind == SURFACE_TOOL
+    diffuse[tool] = t.tool_backscatter
+    # Lambertian-like fall of diffuse backscatter with incidence.
+    layer_amp = layer_amp * cos_i * t2
+    diffuse = diffuse * cos_i * t2
+    n_far = np.where(np.isfinite(n2), n2, t.opaque_surface_index)
+    r = fresnel_reflectance(cos_i, n1, n_far)
+    r = np.where(tool, t.tool_reflectance, r)
+    lobe = np.exp(-((2.0 * np.arccos(cos_i) / specular_lobe_rad) ** 2))
+    present = kind != SURFACE_NONE
+    return EventBackscatter(
+        depth_m=np.where(present, depth, np.inf),
+        layer_amplitude=np.where(present, layer_amp, 0.0),
+        layer_decay_m=decay,
+        layer_thickness_m=thick,
+        sigma_m=sigma,
+        diffuse_amplitude=np.where(present, diffuse, 0.0),
+        specular_amplitude=np.where(present, r * lobe * t2, 0.0),
+        specular_sigma_m=float(psf_sigma_m),
+    )

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.special import log_ndtr
+from scipy.special import log_ndtr, ndtr
 
 # FWHM of a Gaussian = 2 sqrt(2 ln 2) sigma.
 FWHM_PER_SIGMA = 2.0 * np.sqrt(2.0 * np.log(2.0))
@@ -182,6 +182,7 @@ def layer_profile(
     sigma_m: NDArray[np.float64],
     decay_length_m: NDArray[np.float64],
     thickness_m: NDArray[np.float64],
+    fast: bool = False,
 ) -> NDArray[np.float64]:
     """Mean OCT intensity of a scattering layer seen along a line (unit peak scale).
 
@@ -196,13 +197,21 @@ def layer_profile(
     ``f(u) = exp(-a u + a^2 s^2 / 2) Phi(u / s - a s)``, ``a = 1/decay``,
     profile ``= f(z - edge) - exp(-a T) f(z - edge - T)``.
 
-    All arguments broadcast; returns float64 of the broadcast shape.
+    All arguments broadcast; the result has their common dtype. ``fast``
+    evaluates ``Phi`` directly instead of in log space (fine in float32 for
+    windows that start a few sigma before the edge).
     """
     a = 1.0 / decay_length_m
     s = sigma_m
 
     def emg(u: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.exp(-a * u + 0.5 * (a * s) ** 2 + log_ndtr(u / s - a * s))
+        arg = u / s - a * s
+        expo = -a * u + 0.5 * (a * s) ** 2
+        if fast:
+            # Phi directly; the exponent is clipped (never reached inside windows
+            # that start a few sigma before the edge).
+            return np.exp(np.minimum(expo, 80.0)) * ndtr(arg)
+        return np.exp(expo + log_ndtr(arg))
 
     u = depth_m - edge_m
     out = emg(u) - np.exp(-a * thickness_m) * emg(u - thickness_m)
