@@ -6,6 +6,7 @@ See docs/runtime.md. Import from here; the submodules are the implementation.
 from capsule_actors.runtime.clock import (
     Clock,
     VirtualClock,
+    VirtualDeadlock,
     VirtualEventLoop,
     WallClock,
     run_virtual,
@@ -56,6 +57,7 @@ __all__ = [
     "SupervisionEvent",
     "Tick",
     "VirtualClock",
+    "VirtualDeadlock",
     "VirtualEventLoop",
     "WallClock",
     "decode",
