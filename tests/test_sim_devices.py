@@ -9,7 +9,6 @@ from typing import Any
 import anyio
 import numpy as np
 import pytest
-
 from capsule_actors.drivers.base import (
     IntraocularOCTDriver,
     IOPDriver,
@@ -17,6 +16,7 @@ from capsule_actors.drivers.base import (
     TranspupillaryOCTDriver,
 )
 from capsule_actors.drivers.sim_world import SimWorld
+
 from capsule_actors.errors import DeviceRejected, DeviceTimeout
 from capsule_actors.faults import parse_inject
 from capsule_actors.messages import JointCommand, f32_array
@@ -227,7 +227,7 @@ def test_pig_scenario_moves_the_eye_and_sees_tissue() -> None:
     from pathlib import Path
 
     pig = load_scenario(Path(__file__).resolve().parents[1] / "capsule_actors/data/pig.toml")
-    blocks, world = _ascans(pig, 40, POSE)
+    _blocks, world = _ascans(pig, 40, POSE)
     d = np.array([t.true_distance_m for t in list(world.ascan_truth)[-40:]])
     assert np.all(np.isfinite(d))
     assert np.ptp(d) > 5e-6  # tissue motion changes the true distance over 2 s

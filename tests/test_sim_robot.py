@@ -8,9 +8,9 @@ from typing import Any
 import anyio
 import numpy as np
 import pytest
-
 from capsule_actors.drivers.base import RobotDriver
 from capsule_actors.drivers.sim_world import SimWorld
+
 from capsule_actors.errors import DeviceDisconnected, DeviceRejected
 from capsule_actors.faults import parse_inject
 from capsule_actors.kinematics import forward_kinematics, inverse_kinematics
@@ -158,10 +158,10 @@ def test_encoder_freeze_fault() -> None:
                                   "following_error@0:2,joint=d3,drive_factor=0.02"])
 def test_stall_and_following_error_faults(spec: str) -> None:
     s = load_scenario(None).with_faults(parse_inject(spec))
-    a, b, _ = _run_move(s, 0.5)
+    _a, b, _ = _run_move(s, 0.5)
     assert abs(b.following_error_m) > s.robot.following_error_limit_m
     assert b.fault == "FOLLOWING"
-    clean_a, clean_b, _ = _run_move(load_scenario(None), 0.5)
+    _clean_a, clean_b, _ = _run_move(load_scenario(None), 0.5)
     assert clean_b.fault == ""
 
 
