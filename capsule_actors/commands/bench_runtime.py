@@ -35,9 +35,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"{bench.chain_length}-actor chain, {bench.messages} messages x {bench.repeats} runs "
           f"(median)")
     print(f"  bare anyio streams, no recording: {bench.bare_median_msgs_per_s:10.0f} msg/s")
+    print(f"  runtime, recording off:           {bench.unrecorded_median_msgs_per_s:10.0f} msg/s")
     print(f"  runtime, recording on:            {bench.recorded_median_msgs_per_s:10.0f} msg/s "
           f"({bench.recorded_messages_per_run} records/run, {bench.recording_bytes} bytes)")
-    print(f"  ratio recorded/bare: {bench.ratio:.2f} (target >= {TARGET_RATIO})")
+    print(f"  ratio recorded/bare: {bench.ratio:.2f} (target >= {TARGET_RATIO}); "
+          f"recorded/runtime without recording: {bench.ratio_vs_unrecorded:.2f}")
     print(f"latency at {bench.latency_rate_hz:.0f} Hz, {bench.latency_messages} messages, "
           f"recording on: p50 {lat['p50_us']:.0f} us, p99 {lat['p99_us']:.0f} us, "
           f"max {lat['max_us']:.0f} us (target p99 <= {TARGET_P99_US:.0f} us)")

@@ -195,6 +195,7 @@ class RuntimeBench:
     unrecorded_median_msgs_per_s: float
     recorded_median_msgs_per_s: float
     ratio: float
+    ratio_vs_unrecorded: float
     recorded_messages_per_run: int
     recorder_dropped_messages: int
     recording_bytes: int
@@ -243,7 +244,9 @@ async def _bench(messages: int, repeats: int, latency_messages: int) -> RuntimeB
         bare_median_msgs_per_s=bare_med,
         unrecorded_median_msgs_per_s=statistics.median(unrecorded),
         recorded_median_msgs_per_s=rec_med,
-        ratio=rec_med / bare_med, recorded_messages_per_run=info["recorded_messages"],
+        ratio=rec_med / bare_med,
+        ratio_vs_unrecorded=rec_med / statistics.median(unrecorded),
+        recorded_messages_per_run=info["recorded_messages"],
         recorder_dropped_messages=rec_dropped, recording_bytes=info["file_bytes"],
         channel_drops=drops + lat["drops"],
         lost_messages=lost + (latency_messages - lat["probe"].received),
