@@ -1,0 +1,104 @@
+"""SimTranspupillaryOCT: volumes gated by the switch, timing, Z actuator, determinism."""
+
+from __future__ import annotations
+
+import anyio
+import numpy as np
+import pytest
+from capsule_actors.drivers.sim_world import SimWorld
+
+from capsule_actors.errors import DeviceDisconnected, DeviceRejected
+from capsule_actors.faults import parse_inject
+from capsule_actors.messages import JointCommand, Volume
+from capsule_actors.runtime.clock import VirtualClock, run_virtual
+from capsule_actors.scenario import Scenario, scenario_from_dict
+
+# A coarse grid keeps the render cheap: 31 x 31 A-scans over the pupil.
+SMALL = {"transpupillary_oct": {"field_of_view_mm": [6.0, 6.0], "lateral_step_um": 200.0}}
+POSE = (np.deg2rad(-50.0), np.deg2rad(10.0), 6e-3, 0.0)
+
+
+def _volumes(scenario: Scenario, channel: int, n: int = 1) -> tuple[list[Volume], list[int],
+                                                                      SimWorld]:
+    async def main() -> tuple[list[Volume], list[int], SimWorld]:
+        clock = VirtualClock()
+        world = SimWorld.from_scenario(scenario, clock.now_ns)
+        for dev in (world.robot, world.switch, world.transpupillary_oct):
+            await dev.open()
+        await world.robot.command(JointCommand(stamp_ns=0, theta1_rad=POSE[0],
+                                               theta2_rad=POSE[1], d3_m=POSE[2],
+                                               theta4_rad=POSE[3]))
+        await anyio.sleep(1.0)
+        await world.switch.set_channel(channel)
+        vols, waits = [], []
+        for _ in range(n):
+            t0 = clock.now_ns()
+            vols.append(await world.transpupillary_oct.acquire_volume())
+            waits.append(clock.now_ns() - t0)
+        return vols, waits, world
+
+    return run_virtual(main)
+
+
+def _voxels(v: Volume) -> np.ndarray:
+    return np.frombuffer(v.voxels, dtype=np.uint8).reshape(v.shape)
+
+
+def test_volume_on_channel_2_images_the_scene_at_10_hz() -> None:
+    s = scenario_from_dict(SMALL)
+    (vol,), (wait,), world = _volumes(s, channel=2)
+    assert wait == 100_000_000  # paper: ~10 Hz volumes
+    assert vol.shape == (31, 31, 1024)
+    assert vol.z_actuator_m == s.transpupillary_oct.z_actuator_m
+    assert vol.origin_m[2] == pytest.approx(s.transpupillary_oct.z_actuator_m)
+    truth = world.volume_truth[-1]
+    assert truth.imaged
+    np.testing.assert_allclose(truth.oct_from_tool, world.true_oct_from_tool(truth.t_mid_s),
+                               atol=1e-12)
+    # The cornea apex shows up near its true depth on the central A-scan.
+    v = _voxels(vol)
+    centre = v[15, 15].astype(float)
+    k_apex = round((s.eye.eye_position_m[2] - vol.origin_m[2]) / vol.voxel_size_m[2])
+    assert centre[k_apex - 3:k_apex + 4].max() > np.percentile(centre, 99)
+
+
+def test_volume_off_channel_is_noise_only() -> None:
+    s = scenario_from_dict(SMALL)
+    (on,), _, _ = _volumes(s, channel=2)
+    (off,), _, world = _volumes(s, channel=1)
+    assert not world.volume_truth[-1].imaged
+    von, voff = _voxels(on), _voxels(off)
+    bright = np.percentile(voff, 99.9)
+    assert np.sum(von > bright) > 20 * max(1, np.sum(voff > bright))
+
+
+def test_same_seed_same_volume() -> None:
+    s = scenario_from_dict(SMALL)
+    (a,), _, _ = _volumes(s, channel=2)
+    (b,), _, _ = _volumes(s, channel=2)
+    (c,), _, _ = _volumes(s.with_seed(s.seed + 5), channel=2)
+    assert a.voxels == b.voxels
+    assert a.voxels != c.voxels
+
+
+def test_z_actuator_range_speed_and_faults() -> None:
+    s = scenario_from_dict(SMALL).with_faults(
+        parse_inject("serial_disconnect@2:0.5,device=transpupillary_oct"))
+
+    async def main() -> None:
+        clock = VirtualClock()
+        world = SimWorld.from_scenario(s, clock.now_ns)
+        tp = world.transpupillary_oct
+        await tp.open()
+        t0 = clock.now_ns()
+        await tp.move_z_actuator(s.transpupillary_oct.z_actuator_m + 2e-3)
+        assert clock.now_ns() - t0 == round(2e-3 / s.transpupillary_oct.z_actuator_speed_m_s
+                                            * 1e9)
+        assert tp.z_actuator_m == pytest.approx(s.transpupillary_oct.z_actuator_m + 2e-3)
+        with pytest.raises(DeviceRejected):
+            await tp.move_z_actuator(0.05)
+        await anyio.sleep(2.1 - world.t_s())
+        with pytest.raises(DeviceDisconnected):
+            await tp.acquire_volume()
+
+    run_virtual(main)
