@@ -55,11 +55,14 @@ def test_volume_on_channel_2_images_the_scene_at_10_hz() -> None:
     assert truth.imaged
     np.testing.assert_allclose(truth.oct_from_tool, world.true_oct_from_tool(truth.t_mid_s),
                                atol=1e-12)
-    # The cornea apex shows up near its true depth on the central A-scan.
-    v = _voxels(vol)
-    centre = v[15, 15].astype(float)
+    # The cornea apex shows up at its true depth on the central A-scans, well above
+    # the noise in front of it (air, between the window top and the apex).
+    v = _voxels(vol).astype(float)
     k_apex = round((s.eye.eye_position_m[2] - vol.origin_m[2]) / vol.voxel_size_m[2])
-    assert centre[k_apex - 3:k_apex + 4].max() > np.percentile(centre, 99)
+    patch = v[13:18, 13:18]
+    at_apex = patch[:, :, k_apex - 3:k_apex + 4].max(axis=2).mean()
+    in_air = patch[:, :, 1:k_apex - 6].max(axis=2).mean()
+    assert at_apex > in_air + 20  # display units: ~0.16 dB each
 
 
 def test_volume_off_channel_is_noise_only() -> None:
