@@ -1,0 +1,82 @@
+"""``capsule-actors scenario show|check [FILE]``: the resolved scenario, in file units.
+
+Also home of the shared scenario options other commands reuse
+(``--scenario FILE``, ``--seed N``, ``--inject SPEC``)::
+
+    from capsule_actors.commands.scenario import add_scenario_options, scenario_from_args
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+INJECT_HELP = ("inject a fault: NAME@T[:DURATION][,KEY=VALUE...] (seconds; e.g. "
+               "ascan_dropout@2.5:0.5); repeatable; `capsule-actors faults` lists the kinds")
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "scenario", help="show or check a scenario file (the built-in phantom by default)")
+    sub = parser.add_subparsers(dest="scenario_command", metavar="ACTION", required=True)
+    show = sub.add_parser("show", help="print the resolved scenario (every key, file units)")
+    check = sub.add_parser("check", help="validate a scenario file; one line, exit 2 if bad")
+    for p in (show, check):
+        p.add_argument("file", nargs="?", default=None,
+                       help="scenario TOML (default: the built-in phantom; 'pig' for the "
+                            "built-in pig eye)")
+        p.add_argument("--seed", type=int, default=None, help="override the scenario seed")
+        p.add_argument("--inject", action="append", default=[], metavar="SPEC",
+                       help=INJECT_HELP)
+    show.add_argument("--json", action="store_true", help="JSON instead of TOML")
+    parser.set_defaults(func=run)
+
+
+def add_scenario_options(parser: argparse.ArgumentParser) -> None:
+    """``--scenario FILE``, ``--seed N`` and repeatable ``--inject SPEC`` on ``parser``."""
+    parser.add_argument("--scenario", default=None, metavar="FILE",
+                        help="scenario TOML (default: the built-in phantom; 'pig' for the "
+                             "built-in pig eye)")
+    parser.add_argument("--seed", type=int, default=None, help="override the scenario seed")
+    parser.add_argument("--inject", action="append", default=[], metavar="SPEC",
+                        help=INJECT_HELP)
+
+
+def resolve(path: str | None, seed: int | None, inject: list[str]) -> Any:
+    """Load a scenario (``None``/"phantom"/"pig" = built-in), override seed, add faults.
+
+    Raises
+    ------
+    BadInput
+        Bad file, key or ``--inject`` text (one line).
+    """
+    from importlib import resources
+
+    from capsule_actors.faults import parse_inject
+    from capsule_actors.scenario import EYE_KINDS, load_scenario
+
+    faults = tuple(parse_inject(text) for text in inject)
+    if path in EYE_KINDS:
+        with resources.as_file(resources.files("capsule_actors") / f"data/{path}.toml") as p:
+            return load_scenario(p, seed=seed, faults=faults)
+    return load_scenario(path, seed=seed, faults=faults)
+
+
+def scenario_from_args(args: argparse.Namespace) -> Any:
+    """The scenario named by :func:`add_scenario_options` arguments."""
+    return resolve(args.scenario, args.seed, list(args.inject))
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = resolve(args.file, args.seed, list(args.inject))
+    if args.scenario_command == "check":
+        name = args.file or "built-in phantom"
+        print(f"{name}: ok (eye {scenario.eye.kind}, seed {scenario.seed}, "
+              f"{len(scenario.faults)} faults)")
+        return 0
+    if args.json:
+        print(json.dumps(scenario.to_dict(), indent=2))
+    else:
+        print(scenario.to_toml(), end="")
+    return 0
