@@ -559,9 +559,10 @@ def _check_devices(s: Scenario) -> None:
     if t.z_actuator_m > t.z_actuator_range_m:
         raise ScenarioError(f"transpupillary_oct.z_actuator_mm: {t.z_actuator_m * 1e3:g} is "
                             f"outside the actuator range (0..{t.z_actuator_range_m * 1e3:g})")
-    nx = math.floor(t.field_of_view_m[0] / t.lateral_step_m) + 1
-    ny = math.floor(t.field_of_view_m[1] / t.lateral_step_m) + 1
-    nz = math.ceil(t.depth_range_m / s.noise.oct_axial_pixel_m)
+    # Same grid arithmetic as vscan_model.VScanConfig (1e-9 guards float round-off).
+    nx = math.floor(t.field_of_view_m[0] / t.lateral_step_m + 1e-9) + 1
+    ny = math.floor(t.field_of_view_m[1] / t.lateral_step_m + 1e-9) + 1
+    nz = math.ceil(t.depth_range_m / s.noise.oct_axial_pixel_m - 1e-9)
     if nx * ny * nz > MAX_VOLUME_VOXELS:
         raise ScenarioError(f"transpupillary_oct.lateral_step_um: {nx}x{ny}x{nz} voxels exceed "
                             f"the {MAX_VOLUME_VOXELS} voxel cap")

@@ -271,3 +271,18 @@ def test_iris_hides_the_equator_and_clears_the_capsule() -> None:
         dz = (e.capsule_equator_depth_m - e.iris_back_depth_m) / (e.capsule_thickness_m / 2)
         r_at_iris = r_eq * math.sqrt(max(0.0, 1.0 - dz * dz))
         assert r_at_iris < e.pupil_diameter_m / 2.0
+
+
+def test_every_key_and_fault_kind_is_documented() -> None:
+    from capsule_actors.faults import FAULT_KINDS
+    from capsule_actors.scenario import _SECTIONS
+
+    doc = (DATA.parents[1] / "docs" / "scenario.md").read_text(encoding="utf-8")
+    missing = [f"{section}.{key.name}" for section, (_cls, keys) in _SECTIONS.items()
+               for key in keys if f"`{key.name}`" not in doc]
+    missing += [kind for kind in FAULT_KINDS if f"`{kind}`" not in doc]
+    missing += [f"{kind.name}.{p.name}" for kind in FAULT_KINDS.values() for p in kind.params
+                if f"`{p.name}`" not in doc]
+    assert missing == []
+    for section in _SECTIONS:
+        assert f"## [{section}]" in doc
