@@ -52,6 +52,18 @@ from capsule_actors.optics import FWHM_PER_SIGMA, layer_profile, peak_profile, r
 ASCAN_SURFACE_KINDS = ("capsule", "iris", "cornea", "residual_lens", "none")
 MAX_LINES_AVERAGED = 10_000
 MAX_SAMPLES = 16_384
+# Edge precision vs speckle looks, measured with the reference max-slope edge
+# detector of tests/test_optics_ascan.py (2nd-order Butterworth, cut-off 0.35
+# Nyquist, filtfilt; parabolic peak of the gradient) on the phantom capsule at
+# 1 mm, normal incidence, 35 dB: std of 30 repeats, mean over 33 sets, for
+# tau = 2..25 ms (looks 25..2.6). Power-law fit: precision = A looks^-B,
+# within +-10 % of every measured point (A = 16.8 um, B = 0.773).
+PRECISION_AT_ONE_LOOK_M = 16.8e-6
+PRECISION_LOOKS_EXPONENT = 0.773
+# The reference acquisition the precision refers to (paper Sec. III-C, VI-C).
+REFERENCE_LINES = 100
+REFERENCE_LINE_RATE_HZ = 2000.0
+_TAU_MIN_S, _TAU_MAX_S = 1e-6, 10.0
 
 
 @dataclass(frozen=True)
@@ -76,7 +88,7 @@ class AScanConfig:
     lines_averaged: int = 100
     snr_db: float = 35.0
     rolloff_m: float = 4.0e-3
-    speckle_decorrelation_time_s: float = 5e-3
+    speckle_decorrelation_time_s: float = 14e-3
     beam_radius_m: float = 15e-6
     specular_lobe_rad: float = 0.1
     max_events: int = 4
@@ -102,11 +114,16 @@ class AScanConfig:
 
     @classmethod
     def from_scenario(cls, scenario: Any) -> AScanConfig:
-        """Probe parameters from ``scenario.intraocular_oct``."""
+        """Probe parameters from ``scenario.intraocular_oct``; the speckle
+        decorrelation time from ``scenario.noise.ascan_precision_m`` (the
+        fixed-pose precision at the reference 100 lines / 2 kHz, see
+        :func:`decorrelation_time_for_precision`)."""
         o = scenario.intraocular_oct
+        tau = decorrelation_time_for_precision(float(scenario.noise.ascan_precision_m))
         return cls(n_samples=int(o.n_samples), sample_spacing_m=float(o.sample_spacing_m),
                    line_rate_hz=float(o.line_rate_hz), lines_averaged=int(o.lines_averaged),
-                   snr_db=float(o.snr_db), rolloff_m=float(o.rolloff_m))
+                   snr_db=float(o.snr_db), rolloff_m=float(o.rolloff_m),
+                   speckle_decorrelation_time_s=tau)
 
     @property
     def range_m(self) -> float:
@@ -215,6 +232,38 @@ def speckle_looks(n_lines: int, line_correlation: float) -> float:
     lag = np.arange(1, n_lines, dtype=np.float64)
     var = n_lines + 2.0 * np.sum((n_lines - lag) * line_correlation ** (2.0 * lag))
     return float(n_lines * n_lines / var)
+
+
+def decorrelation_time_for_precision(precision_m: float) -> float:
+    """Speckle decorrelation time giving a fixed-pose edge precision ``precision_m``.
+
+    Inverts the measured law ``precision = PRECISION_AT_ONE_LOOK_M *
+    looks^-PRECISION_LOOKS_EXPONENT`` for the looks of the reference
+    acquisition (100 lines at 2 kHz), by bisection on ``tau`` (looks fall
+    monotonically as ``tau`` grows). Precision below what uncorrelated lines
+    give returns the shortest time; above one look, the longest.
+    """
+    if not (np.isfinite(precision_m) and precision_m >= 0.0):
+        raise ValueError(f"precision_m: expected a finite value >= 0, got {precision_m!r}")
+    if precision_m == 0.0:
+        return _TAU_MIN_S
+    looks = (precision_m / PRECISION_AT_ONE_LOOK_M) ** (-1.0 / PRECISION_LOOKS_EXPONENT)
+
+    def looks_at(tau: float) -> float:
+        return speckle_looks(REFERENCE_LINES, float(np.exp(-1.0 / (REFERENCE_LINE_RATE_HZ * tau))))
+
+    if looks >= looks_at(_TAU_MIN_S):
+        return _TAU_MIN_S
+    if looks <= looks_at(_TAU_MAX_S):
+        return _TAU_MAX_S
+    lo, hi = np.log(_TAU_MIN_S), np.log(_TAU_MAX_S)
+    for _ in range(60):  # bisection in log tau: 60 halvings of ln(1e7) ~ 1e-17
+        mid = 0.5 * (lo + hi)
+        if looks_at(float(np.exp(mid))) > looks:
+            lo = mid
+        else:
+            hi = mid
+    return float(np.exp(0.5 * (lo + hi)))
 
 
 def speckle_average(

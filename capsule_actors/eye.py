@@ -640,13 +640,14 @@ def _trace_loop(
         "path_m": np.full(shape, np.nan), "optical_path_m": np.full(shape, np.nan),
         "transmission": np.full(shape, np.nan),
     }
-    origins = o.copy()
-    directions0 = d.copy()
-    alive = np.ones(n_rays, dtype=bool)
-    opl = np.zeros(n_rays)
-    geo = np.zeros(n_rays)
-    trans = np.ones(n_rays)
+    origins, directions0 = o.copy(), d.copy()
+    # State of the rays still travelling (compacted each step).
+    idx = np.arange(n_rays)
+    o, d, n_cur = o.copy(), d.copy(), n_cur.copy()
+    opl, geo, trans = np.zeros(n_rays), np.zeros(n_rays), np.ones(n_rays)
     for ev in range(max_events):
+        if idx.size == 0:
+            break
         t_eye, n_eye = eye.surface_hits(o, d)
         t_list, n_list = [t_eye], [n_eye]
         for occ in occluders:
@@ -654,43 +655,36 @@ def _trace_loop(
             t_list.append(t_o[None])
             n_list.append(n_o[None])
         t_all = np.concatenate(t_list)
-        n_all = np.concatenate(n_list)
-        t_best, normal = _pick_first(t_all, n_all)
+        t_best, normal = _pick_first(t_all, np.concatenate(n_list))
         code = np.argmin(np.where(np.isnan(t_all), np.inf, t_all), axis=0) + 1
         code = np.minimum(code, SURFACE_TOOL)  # every occluder reports as the tool
-        hit = alive & np.isfinite(t_best)
-        if not np.any(hit):
+        hit = np.isfinite(t_best)
+        keep = np.flatnonzero(hit)
+        if keep.size == 0:
             break
-        t_safe = np.where(hit, t_best, 0.0)
-        point = o + t_safe[:, None] * d
-        geo = geo + t_safe
-        opl = opl + n_cur * t_safe
+        o, d, n_cur, opl, geo, trans = o[keep], d[keep], n_cur[keep], opl[keep], geo[keep], (
+            trans[keep])
+        idx, t_best, normal, code = idx[keep], t_best[keep], normal[keep], code[keep]
+        point = o + t_best[:, None] * d
+        geo = geo + t_best
+        opl = opl + n_cur * t_best
         cos_dn = np.sum(d * normal, axis=1)
-        n_next = eye._index_after(code, cos_dn < 0)
-        n_next = np.where(code == SURFACE_TOOL, np.nan, n_next)
+        n_next = np.where(code == SURFACE_TOOL, np.nan, eye._index_after(code, cos_dn < 0))
         r = fresnel_reflectance(np.abs(cos_dn), n_cur, np.where(np.isnan(n_next), n_cur, n_next))
-        for key, val in (("point_m", point), ("normal", normal), ("direction_before", d)):
-            rec[key][hit, ev] = val[hit]
-        rec["kind"][hit, ev] = code[hit]
-        rec["cos_incidence"][hit, ev] = np.abs(cos_dn[hit])
-        rec["n_before"][hit, ev] = n_cur[hit]
-        rec["n_after"][hit, ev] = n_next[hit]
-        rec["path_m"][hit, ev] = geo[hit]
-        rec["optical_path_m"][hit, ev] = opl[hit]
-        rec["transmission"][hit, ev] = trans[hit]
-        passing = hit & np.isfinite(n_next)
-        new_d = d.copy()
+        for key, val in (("point_m", point), ("normal", normal), ("direction_before", d),
+                         ("kind", code), ("cos_incidence", np.abs(cos_dn)), ("n_before", n_cur),
+                         ("n_after", n_next), ("path_m", geo), ("optical_path_m", opl),
+                         ("transmission", trans)):
+            rec[key][idx, ev] = val
+        passing = np.isfinite(n_next)
         if np.any(passing):
             out, tir = refract(d[passing], normal[passing], n_cur[passing], n_next[passing])
-            new_d[passing] = out
-            tir_full = np.zeros(n_rays, dtype=bool)
-            tir_full[passing] = tir
-            passing &= ~tir_full
-        trans = np.where(passing, trans * (1.0 - r), trans)
-        alive = passing
-        o = np.where(passing[:, None], point, o)
-        d = np.where(passing[:, None], new_d, d)
-        n_cur = np.where(passing, n_next, n_cur)
+            d = d.copy()
+            d[passing] = out
+            passing[np.flatnonzero(passing)[tir]] = False
+        go = np.flatnonzero(passing)
+        idx, o, d, n_cur = idx[go], point[go], d[go], n_next[go]
+        opl, geo, trans = opl[go], geo[go], (trans * (1.0 - r))[go]
     return RayTrace(origins_m=origins, directions=directions0, **rec)
 
 
@@ -755,7 +749,9 @@ def event_backscatter(
     n_ev = trace.kind.shape[1]
     depth = trace.optical_path_m[:, event]
     cos_i = np.clip(np.nan_to_num(trace.cos_incidence[:, event], nan=1.0), 1e-6, 1.0)
-    tan_i = np.minimum(np.sqrt(1.0 - cos_i * cos_i) / cos_i, 20.0)
+    # Capped at 5 (79 deg): at grazing incidence the spread is bounded by the
+    # extent of the structure, not by the beam.
+    tan_i = np.minimum(np.sqrt(1.0 - cos_i * cos_i) / cos_i, 5.0)
     n1 = np.nan_to_num(trace.n_before[:, event], nan=1.0)
     n2 = trace.n_after[:, event]
     sigma = np.hypot(psf_sigma_m, n1 * beam_sigma_m * tan_i)

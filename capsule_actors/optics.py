@@ -214,8 +214,10 @@ def layer_profile(
         return np.exp(expo + log_ndtr(arg))
 
     u = depth_m - edge_m
-    out = emg(u) - np.exp(-a * thickness_m) * emg(u - thickness_m)
-    return np.maximum(out, 0.0)
+    far = np.exp(-a * thickness_m)
+    if np.all(far < 1e-12):  # layer ends far below: its end is invisible
+        return np.maximum(emg(u), 0.0)
+    return np.maximum(emg(u) - far * emg(u - thickness_m), 0.0)
 
 
 def peak_profile(

@@ -82,7 +82,7 @@ class VScanConfig:
     axial_resolution_m: float = 9.18e-6
     lateral_resolution_m: float = 25e-6
     snr_db: float = 35.0
-    rolloff_m: float = 7.0e-3
+    rolloff_m: float = 9.4e-3
     specular_lobe_rad: float = 0.016
     display_min_db: float = 0.0
     display_max_db: float = 40.0
@@ -402,14 +402,14 @@ def _event_splats(
         length = _window_length(ev, gain, config)
         near = (kinds != SURFACE_NONE) & np.isfinite(rel) & (rel < depth_m + 8 * ev.sigma_m) & (
             rel + length * config.axial_pixel_m > 0)
-        # Bucket by kind and by window length (powers of two) so no group pays
-        # for its longest member.
-        bucket = np.ceil(np.log2(np.maximum(length, 8))).astype(np.int64)
+        # Bucket by kind and by window length (steps of 16 samples) so no group
+        # pays for its longest member.
+        length = np.minimum(length, MAX_WINDOW_SAMPLES)
+        bucket = (length + 15) // 16
         for kind in np.unique(kinds[near]):
             for bk in np.unique(bucket[near & (kinds == kind)]):
                 sel = np.flatnonzero(near & (kinds == kind) & (bucket == bk))
-                out.append(_group_splat(ev, sel, rel[sel], min(2**int(bk), MAX_WINDOW_SAMPLES),
-                                        config, gain, rolloff))
+                out.append(_group_splat(ev, sel, rel[sel], 16 * int(bk), config, gain, rolloff))
     return out
 
 
