@@ -40,7 +40,7 @@ from capsule_actors.drivers.sim_truth import AScanTruth, VolumeTruth
 from numpy.typing import NDArray
 
 from capsule_actors.errors import DeviceDisconnected
-from capsule_actors.eye import EyeModel
+from capsule_actors.eye import SURFACE_NAMES, SURFACE_NONE, EyeModel
 from capsule_actors.faults import FaultSchedule, FaultSpec
 from capsule_actors.geometry import apply_rotation
 from capsule_actors.iop_model import IOPModel
@@ -232,6 +232,21 @@ class SimWorld:
         h = self.true_oct_from_tool(t_s)
         axis = h[:3, 2] / np.linalg.norm(h[:3, 2])
         return h[:3, 3] + self.scenario.noise.fiber_offset_m * axis, axis
+
+    def true_surface(self, t_s: float | None = None) -> tuple[float, float, str]:
+        """Hidden truth: what the fibre looks at, ``(distance_m, optical_m, surface)``.
+
+        Physical and optical path from the fibre face to the first surface on
+        its axis (NaN, NaN, "none" if it hits nothing), at ``t_s`` (default now).
+        """
+        t = self.t_s() if t_s is None else t_s
+        origin, axis = self.true_fiber_ray(t)
+        trace = self.eye_at(t).trace(origin[None], axis[None], max_events=1)
+        code = int(trace.kind[0, 0])
+        if code == SURFACE_NONE:
+            return math.nan, math.nan, "none"
+        return (float(trace.path_m[0, 0]), float(trace.optical_path_m[0, 0]),
+                SURFACE_NAMES[code])
 
     @property
     def true_kinematics(self) -> KinematicParams:

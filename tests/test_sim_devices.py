@@ -232,3 +232,46 @@ def test_pig_scenario_moves_the_eye_and_sees_tissue() -> None:
     assert np.all(np.isfinite(d))
     assert np.ptp(d) > 5e-6  # tissue motion changes the true distance over 2 s
     assert world.motion.still is False
+
+
+def test_true_surface_matches_the_ascan_truth() -> None:
+    s = load_scenario(None)
+    _blocks, world = _ascans(s, 2, POSE)
+    last = world.ascan_truth[-1]
+    d, opt, kind = world.true_surface(last.t_mid_s)
+    assert kind == "capsule" and last.surface_kind == "capsule"
+    assert d == pytest.approx(last.true_distance_m, abs=1e-12)
+    assert opt == pytest.approx(last.true_optical_distance_m, abs=1e-12)
+
+
+def _script(scenario: Scenario) -> list[bytes]:
+    """Every device's output over a short scripted run, encoded."""
+    import msgspec
+
+    async def body(world: SimWorld, clock: VirtualClock) -> list[bytes]:
+        await world.transpupillary_oct.open()
+        out: list[Any] = []
+        await world.robot.command(JointCommand(stamp_ns=0, theta1_rad=POSE[0],
+                                               theta2_rad=POSE[1], d3_m=POSE[2],
+                                               theta4_rad=POSE[3]))
+        for _ in range(6):
+            out.append(await world.intraocular_oct.read_ascan())
+            out.append(await world.robot.read_state())
+            out.append(await world.iop.read_pressure())
+        out.append(await world.switch.set_channel(2))
+        out.append(await world.transpupillary_oct.acquire_volume())
+        return [msgspec.msgpack.encode(m) for m in out]
+
+    return _in_world(scenario, body)
+
+
+def test_same_seed_gives_identical_outputs_on_every_device() -> None:
+    small = {"transpupillary_oct": {"field_of_view_mm": [4.0, 4.0], "lateral_step_um": 400.0},
+             "seed": 11}
+    pig = {**small, "eye": {"kind": "pig"}}
+    for table in (small, pig):
+        s = scenario_from_dict(table)
+        a, b = _script(s), _script(s)
+        assert a == b
+        c = _script(s.with_seed(12))
+        assert a != c
