@@ -5,9 +5,11 @@ A-scan block (paper: 100 lines -> ~20 Hz). Blocks tile time from the world's
 start; block ``k`` covers ``[k P, (k+1) P)`` with ``P = lines / rate`` and is
 delivered at its end. Each block is synthesised by the optics forward model
 (:func:`capsule_actors.ascan_model.synthesize_ascan`) along the true fibre
-axis at the block's mid-time: fibre face = true tooltip + ``fiber_offset_m``
-along the tool axis (paper Eq. 4), mapped to the OCT frame with the *true*
-kinematics and base pose, looking into the eye displaced by tissue motion.
+axis at the block's mid-time (the noise-free profile is averaged over
+sub-times when the surface moves during the block: motion blur). Fibre face =
+true tooltip + ``fiber_offset_m`` along the tool axis (paper Eq. 4), mapped to
+the OCT frame with the *true* kinematics and base pose, looking into the eye
+displaced by tissue motion.
 
 A block is only produced while the optical switch sits on channel 1 for the
 whole block (none during switching or while the transpupillary OCT has the
@@ -33,6 +35,7 @@ from numpy.typing import NDArray
 from capsule_actors.ascan_model import (
     AScanConfig,
     AScanSynthesis,
+    mean_ascan_profile,
     speckle_average,
     synthesize_ascan,
 )
@@ -50,6 +53,8 @@ CHANNEL = 1
 BUFFER_BLOCKS = 8  # engine-side FIFO: 8 blocks = 0.4 s at 20 Hz
 READ_TIMEOUT_S = 1.0  # 20 block periods without data: the link is considered dead
 MAX_BLOCKS_PER_READ = 100_000  # skipped blocks per read, far beyond any timeout
+BLUR_STEP_M = 4e-6  # optical path change per blur sub-sample (~half a 9.4 um sample)
+MAX_BLUR_SAMPLES = 12  # 4 um x 12 ~ 50 um per block; faster motion is blurred coarser
 
 
 class SimIntraocularOCT:
@@ -69,6 +74,7 @@ class SimIntraocularOCT:
         self._open = False
         self.dropped_blocks = 0  # lost to a slow reader (buffer overflow)
         self.missing_blocks = 0  # not produced: switch, dropout
+        self.last_mean_intensity: NDArray[np.float64] | None = None  # truth, for tests
 
     async def open(self) -> None:
         self._world.check_link(DEVICE)
@@ -121,18 +127,49 @@ class SimIntraocularOCT:
         origin, direction = w.true_fiber_ray(t_mid)
         eye = w.eye_at(t_mid)
         synth = synthesize_ascan(eye, origin, direction, self.config, self._rng)
-        samples = synth.samples
+        mean = self._mean_over_block(t0_s, t1_s, synth.mean_intensity)
         for f in faults:
             if f.kind == "second_tissue" and math.isfinite(synth.true_optical_distance_m):
-                extra = self._second_tissue(f, synth.mean_intensity,
-                                            synth.true_optical_distance_m, eye)
-                samples = speckle_average(synth.mean_intensity + extra, self.config, self._rng)
+                mean = mean + self._second_tissue(f, synth.mean_intensity,
+                                                  synth.true_optical_distance_m, eye)
+        # Redraw speckle and noise only when motion blur or a fault changed the mean.
+        samples = synth.samples if mean is synth.mean_intensity else speckle_average(
+            mean, self.config, self._rng)
+        self.last_mean_intensity = mean
         samples = self._corrupt(samples, faults)
         seq = self._seq
         self._seq += 1
         w.ascan_truth.append(_truth(seq, t1_ns, t_mid, origin, direction, synth, faults))
         return AScanBlock(stamp_ns=t1_ns, seq=seq, sample_spacing_m=self.config.sample_spacing_m,
                           lines_averaged=self.config.lines_averaged, samples=f32_bytes(samples))
+
+    def _mean_over_block(self, t0_s: float, t1_s: float,
+                         mean_mid: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Mean intensity averaged over the block's lines (motion blur).
+
+        The block averages ``lines_averaged`` lines over ``[t0_s, t1_s)``. When
+        the surface the fibre sees moves by more than :data:`BLUR_STEP_M` of
+        optical path in that time (d3 insertion, a sweep, tissue motion), the
+        mean profile is averaged over up to :data:`MAX_BLUR_SAMPLES` sub-times;
+        otherwise the mid-time profile stands for the whole block.
+        """
+        w = self._world
+        _d0, opt0, kind0 = w.true_surface(t0_s)
+        _d1, opt1, kind1 = w.true_surface(t1_s)
+        if kind0 != kind1:
+            n_sub = MAX_BLUR_SAMPLES
+        elif kind0 == "none" or abs(opt1 - opt0) <= BLUR_STEP_M:
+            return mean_mid
+        else:
+            n_sub = min(MAX_BLUR_SAMPLES, math.ceil(abs(opt1 - opt0) / BLUR_STEP_M) + 1)
+        total = np.zeros_like(mean_mid)
+        for i in range(n_sub):
+            t = t0_s + (i + 0.5) / n_sub * (t1_s - t0_s)
+            origin, direction = w.true_fiber_ray(t)
+            eye = w.eye_at(t)
+            trace = eye.trace(origin[None], direction[None], max_events=self.config.max_events)
+            total += mean_ascan_profile(eye, trace, self.config)
+        return total / n_sub
 
     def _second_tissue(self, fault: FaultSpec, mean: NDArray[np.float64],
                        optical_distance_m: float, eye: EyeModel) -> NDArray[np.float64]:

@@ -275,3 +275,39 @@ def test_same_seed_gives_identical_outputs_on_every_device() -> None:
         assert a == b
         c = _script(s.with_seed(12))
         assert a != c
+
+
+def _edge_width_samples(mean: np.ndarray) -> int:
+    """10-90 % rise width (samples) of the strongest edge of a noise-free profile."""
+    k = int(np.argmax(np.diff(mean)))
+    lo, hi = mean[max(0, k - 60)], mean[k + 1:k + 60].max()
+    seg = (mean[max(0, k - 60):k + 60] - lo) / (hi - lo)
+    return int(np.argmax(seg >= 0.9)) - int(np.argmax(seg >= 0.1))
+
+
+def test_insertion_during_a_block_blurs_the_edge() -> None:
+    s = load_scenario(None)
+
+    async def body(world: SimWorld, clock: VirtualClock) -> tuple[int, int]:
+        await world.robot.command(JointCommand(stamp_ns=0, theta1_rad=POSE[0],
+                                               theta2_rad=POSE[1], d3_m=4e-3,
+                                               theta4_rad=POSE[3]))
+        await anyio.sleep(1.0)
+        await world.intraocular_oct.read_ascan()
+        while (await world.intraocular_oct.read_ascan()).stamp_ns < clock.now_ns():
+            pass
+        static = world.intraocular_oct.last_mean_intensity
+        assert static is not None
+        await world.robot.command(JointCommand(stamp_ns=0, theta1_rad=POSE[0],
+                                               theta2_rad=POSE[1], d3_m=6e-3,
+                                               theta4_rad=POSE[3]))
+        await anyio.sleep(0.15)  # d3 now moves at 5 mm/s: 250 um per 50 ms block
+        await world.intraocular_oct.read_ascan()
+        moving = world.intraocular_oct.last_mean_intensity
+        assert moving is not None
+        return _edge_width_samples(static), _edge_width_samples(moving)
+
+    static_w, moving_w = _in_world(s, body)
+    assert static_w <= 3
+    # 250 um of travel in air is ~27 samples of 9.4 um: the edge spreads over most of it.
+    assert moving_w >= 15
