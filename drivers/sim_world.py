@@ -53,7 +53,7 @@ NS_PER_S = 1_000_000_000
 POSE_HISTORY_PERIOD_STEPS = 5  # keep the true joints every 5 loop periods (5 ms at 1 kHz)
 POSE_HISTORY_LEN = 2000  # 10 s of look-back at 5 ms for OCT mid-block poses
 SWITCH_HISTORY_LEN = 256
-TRUTH_HISTORY_LEN = 4096  # A-scan truths kept (~200 s at 20 Hz)
+TRUTH_HISTORY_LEN = 72_000  # A-scan truths kept: one hour at 20 Hz (~300 B each)
 ROBOT_FAULT_KINDS = ("motor_stall", "following_error", "encoder_freeze")
 _JOINT_INDEX = {"theta1": 0, "theta2": 1, "d3": 2, "theta4": 3}
 
