@@ -97,6 +97,7 @@ class SimWorld:
         self.motion = TissueMotion.from_config(scenario.motion, scenario.rng("motion"))
         self.switch_channel = scenario.switch.initial_channel
         self._switch_events: deque[tuple[int, int, int]] = deque(maxlen=SWITCH_HISTORY_LEN)
+        self._switch_base_channel = scenario.switch.initial_channel
         self.iop_model = IOPModel(scenario.iop.target_pa, scenario.iop.initial_pa,
                                   scenario.iop.time_constant_s, scenario.iop.noise_pa,
                                   scenario.rng("iop"))
@@ -269,11 +270,19 @@ class SimWorld:
 
     def record_switch(self, t0_ns: int, t1_ns: int, channel: int) -> None:
         """The switch moves to ``channel`` during ``[t0_ns, t1_ns)``."""
+        if len(self._switch_events) == self._switch_events.maxlen:
+            # The oldest event leaves the history: its channel becomes the baseline.
+            self._switch_base_channel = self._switch_events[0][2]
         self._switch_events.append((t0_ns, t1_ns, channel))
 
     def channel_over(self, t0_ns: int, t1_ns: int) -> int | None:
-        """The channel selected throughout ``[t0_ns, t1_ns)``; None if it switched meanwhile."""
-        channel = self.scenario.switch.initial_channel
+        """The channel selected throughout ``[t0_ns, t1_ns)``; None if it switched meanwhile.
+
+        Exact for intervals after the oldest kept event (the last
+        :data:`SWITCH_HISTORY_LEN` switches), which covers every A-scan block
+        still in the probe's buffer.
+        """
+        channel = self._switch_base_channel
         for s0, s1, ch in self._switch_events:
             if s0 < t1_ns and t0_ns < s1:
                 return None

@@ -311,3 +311,21 @@ def test_insertion_during_a_block_blurs_the_edge() -> None:
     assert static_w <= 3
     # 250 um of travel in air is ~27 samples of 9.4 um: the edge spreads over most of it.
     assert moving_w >= 15
+
+
+def test_many_switches_keep_the_channel_history_right() -> None:
+    s = load_scenario(None)
+
+    async def body(world: SimWorld, clock: VirtualClock) -> tuple[int | None, ...]:
+        for i in range(301):  # more than the kept history; ends on channel 2
+            await world.switch.set_channel(2 if i % 2 == 0 else 1)
+        await anyio.sleep(0.2)
+        now = clock.now_ns()
+        first_kept_start, _end, first_kept_channel = world._switch_events[0]
+        before = world.channel_over(first_kept_start - 2_000, first_kept_start - 1_000)
+        return (world.channel_over(now - 100_000_000, now), world.switch_channel, before,
+                3 - first_kept_channel)
+
+    over, channel, before, expected_before = _in_world(s, body)
+    assert over == channel == 2
+    assert before == expected_before  # the channel set by the last evicted switch
