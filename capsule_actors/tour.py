@@ -265,8 +265,36 @@ def serpentine_order(q: ArrayLike) -> NDArray[np.int64]:
     return np.lexsort((key2, row_of)).astype(np.int64)
 
 
-def solve_local(costs: ArrayLike, q: ArrayLike) -> Tour:
-    """Reproducible open path: serpentine over the grid, then :func:`polish`.
+LOCAL_KICKS = 0  # perturbation rounds by default: measured gain ~1 % for ~1 s, not worth it
+_KICK_SPAN = 30  # a double bridge moves segments of at most this many waypoints
+_LOCAL_SEED = 20240613  # fixed: the solver must give the same tour for the same input
+
+
+def nearest_neighbour_order(costs: ArrayLike) -> NDArray[np.int64]:
+    """Greedy open path from node 0: always the nearest unvisited node (ties: lowest index)."""
+    c = _check_costs(costs)
+    n1 = c.shape[0]
+    visited = np.zeros(n1, dtype=bool)
+    visited[0] = True
+    order = np.empty(n1 - 1, dtype=np.int64)
+    cur = 0
+    for k in range(n1 - 1):
+        row = np.where(visited, np.inf, c[cur])
+        cur = int(np.argmin(row))
+        visited[cur] = True
+        order[k] = cur
+    return order
+
+
+def solve_local(costs: ArrayLike, q: ArrayLike, kicks: int = LOCAL_KICKS) -> Tour:
+    """Reproducible open path: best of two polished starts, then optional kicks.
+
+    The starts are the nearest-neighbour path from the start pose and the
+    serpentine over the grid rows, each polished (:func:`polish`); the
+    shorter is kept. Each of ``kicks`` rounds then applies a local double
+    bridge (three cuts within :data:`_KICK_SPAN` waypoints, from a generator
+    with a fixed seed), polishes, and keeps the result if it is shorter.
+    Same input, same tour.
 
     Parameters
     ----------
@@ -274,16 +302,35 @@ def solve_local(costs: ArrayLike, q: ArrayLike) -> Tour:
         From :func:`joint_costs`.
     q : (n, 3) or (n, 4) float
         The waypoints, for the serpentine start.
+    kicks : int
+        Perturbation rounds, 0..10000.
     """
     c = _check_costs(costs)
-    start = serpentine_order(q) + 1
-    if start.size != c.shape[0] - 1:
+    if not 0 <= kicks <= 10_000:
+        raise ValueError(f"kicks: expected 0..10000, got {kicks}")
+    serp = serpentine_order(q) + 1
+    if serp.size != c.shape[0] - 1:
         raise ValueError("q: must have one row per waypoint node of costs")
     # start the serpentine at whichever end is nearer the start pose
-    if start.size and c[0, start[-1]] < c[0, start[0]]:
-        start = start[::-1]
-    nodes = _polish_nodes(c, start)
-    return Tour(nodes - 1, path_cost(c, nodes), "serpentine+polish")
+    if serp.size and c[0, serp[-1]] < c[0, serp[0]]:
+        serp = serp[::-1]
+    cands = [_polish_nodes(c, nearest_neighbour_order(c)), _polish_nodes(c, serp)]
+    costs_ = [path_cost(c, x) for x in cands]
+    k = int(np.argmin(costs_))
+    nodes, cost = cands[k], costs_[k]
+    rng = np.random.default_rng(_LOCAL_SEED)
+    m = nodes.size
+    for _ in range(kicks if m >= 8 else 0):
+        a = int(rng.integers(0, m - 3))
+        span = min(_KICK_SPAN, m - a)
+        b, cc = sorted(a + rng.choice(np.arange(1, span), size=2, replace=False))
+        trial = np.concatenate([nodes[:a], nodes[b:cc], nodes[a:b], nodes[cc:]])
+        trial = _polish_nodes(c, trial)
+        trial_cost = path_cost(c, trial)
+        if trial_cost < cost - 1e-12:
+            nodes, cost = trial, trial_cost
+    return Tour(nodes - 1, cost, "local:" + ("nearest" if k == 0 else "serpentine")
+                + "+polish" + (f"+{kicks}kicks" if kicks else ""))
 
 
 def polish(costs: ArrayLike, order: ArrayLike) -> Tour:
@@ -297,81 +344,123 @@ def polish(costs: ArrayLike, order: ArrayLike) -> Tour:
 
 
 def _polish_nodes(c: NDArray[np.float64], nodes: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Best-improvement 2-opt / Or-opt over candidate moves until none improves.
+
+    Moves are generated from the :data:`NEIGHBOURS` nearest nodes of the
+    nodes whose edges they create (the usual candidate-list restriction),
+    so one pass costs O(n K) instead of O(n^2).
+    """
     path = np.concatenate([[0], nodes]).astype(np.int64)
+    if len(path) < 3:
+        return path[1:]
+    nb = _neighbour_lists(c)
+    tol = -_EPS * (1.0 + float(c.max()))
     for _ in range(_POLISH_MAX_MOVES):
-        if _best_two_opt_inplace(c, path):
-            continue
-        if not _best_or_opt_inplace(c, path):
+        pos = np.empty(len(path), dtype=np.int64)
+        pos[path] = np.arange(len(path))
+        d2, mv2 = _best_two_opt(c, path, pos, nb)
+        d3, mv3 = _best_or_opt(c, path, pos, nb)
+        if min(d2, d3) >= tol:
             break
+        if d2 <= d3:
+            i, j = mv2
+            path[i:j + 1] = path[i:j + 1][::-1].copy()
+        else:
+            i0, seg, k0, rev = mv3
+            segment = path[i0:i0 + seg].copy()
+            if rev:
+                segment = segment[::-1]
+            rest = np.concatenate([path[:i0], path[i0 + seg:]])
+            at = k0 + 1 if k0 < i0 else k0 + 1 - seg
+            path = np.concatenate([rest[:at], segment, rest[at:]])
     else:
         raise AssertionError("polish: move cap reached without converging")
     return path[1:]
 
 
-def _best_two_opt_inplace(c: NDArray[np.float64], path: NDArray[np.int64]) -> bool:
-    """Apply the best improving segment reversal ``path[i..j]``; False if none."""
+NEIGHBOURS = 10  # candidate neighbours per node (LKH uses 5-10)
+
+
+def _neighbour_lists(c: NDArray[np.float64]) -> NDArray[np.int64]:
+    """The nearest other waypoints of every node (the start is never a candidate)."""
+    n1 = c.shape[0]
+    k = min(NEIGHBOURS, n1 - 2)
+    d = c.copy()
+    np.fill_diagonal(d, np.inf)
+    d[:, 0] = np.inf
+    nb = np.argpartition(d, k - 1, axis=1)[:, :k] if k >= 1 else np.zeros((n1, 0), np.int64)
+    return nb.astype(np.int64)
+
+
+def _edge(c: NDArray[np.float64], a: NDArray[np.int64], b: NDArray[np.int64],
+          valid: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """``c[a, b]`` where ``valid``, else 0 (edges past the open end cost nothing)."""
+    return np.where(valid, c[a, np.where(valid, b, 0)], 0.0)
+
+
+def _best_two_opt(c: NDArray[np.float64], path: NDArray[np.int64], pos: NDArray[np.int64],
+                  nb: NDArray[np.int64]) -> tuple[float, tuple[int, int]]:
+    """Best reversal ``path[i..j]`` among candidates; (delta, (i, j))."""
     m = len(path)
-    if m < 3:
-        return False
-    a = path[:-1]  # a[i-1] = path[i-1] precedes the segment starting at path[i]
-    nxt = np.concatenate([path[1:], [-1]])
-    i = np.arange(1, m)[:, None]
-    j = np.arange(1, m)[None, :]
-    before = c[a[i - 1], path[i]] + np.where(j < m - 1, c[path[j], nxt[j].clip(0)], 0.0)
-    after = c[a[i - 1], path[j]] + np.where(j < m - 1, c[path[i], nxt[j].clip(0)], 0.0)
-    delta = np.where(j > i, after - before, 0.0)
+    i = np.arange(1, m)
+    # new edge (path[i-1], path[j]) with path[j] near path[i-1] ...
+    ja = pos[nb[path[i - 1]]]
+    # ... or new edge (path[i], path[j+1]) with path[j+1] near path[i]
+    jb = pos[nb[path[i]]] - 1
+    ii = np.repeat(i, nb.shape[1] * 2)
+    jj = np.concatenate([ja, jb], axis=1).ravel()
+    ok = jj > ii
+    jj = np.where(ok, jj, ii + 1).clip(max=m - 1)
+    has_next = jj < m - 1
+    nxt = path[np.minimum(jj + 1, m - 1)]
+    before = c[path[ii - 1], path[ii]] + _edge(c, path[jj], nxt, has_next)
+    after = c[path[ii - 1], path[jj]] + _edge(c, path[ii], nxt, has_next)
+    delta = np.where(ok, after - before, np.inf)
+    if delta.size == 0:
+        return np.inf, (0, 0)
     k = int(np.argmin(delta))
-    if delta.flat[k] > -_EPS * (1.0 + float(c.max())):
-        return False
-    ii, jj = np.unravel_index(k, delta.shape)
-    ii, jj = int(ii) + 1, int(jj) + 1
-    path[ii:jj + 1] = path[ii:jj + 1][::-1].copy()
-    return True
+    return float(delta[k]), (int(ii[k]), int(jj[k]))
 
 
-def _best_or_opt_inplace(c: NDArray[np.float64], path: NDArray[np.int64]) -> bool:
-    """Move the best segment of 1-3 nodes (either direction) elsewhere; False if none."""
+def _best_or_opt(c: NDArray[np.float64], path: NDArray[np.int64], pos: NDArray[np.int64],
+                 nb: NDArray[np.int64]) -> tuple[float, tuple[int, int, int, bool]]:
+    """Best move of a segment of 1-3 nodes to a candidate gap; (delta, (i, len, k, reversed))."""
     m = len(path)
-    best = (-_EPS * (1.0 + float(c.max())), None)
+    best: tuple[float, tuple[int, int, int, bool]] = (np.inf, (0, 0, 0, False))
+    kk_nb = nb.shape[1]
     for seg in _OR_OPT_SEGMENTS:
         if seg >= m - 1:
             break
-        i = np.arange(1, m - seg + 1)  # segment path[i : i+seg]
+        i = np.arange(1, m - seg + 1)
         first, last = path[i], path[i + seg - 1]
-        prev = path[i - 1]
         has_next = i + seg < m
         nxt = path[np.minimum(i + seg, m - 1)]
-        removed = c[prev, first] + np.where(has_next, c[last, nxt], 0.0) \
-            - np.where(has_next, c[prev, nxt], 0.0)
-        # insert between path[k] and path[k+1] (k+1 == m: at the end)
-        k = np.arange(0, m)
-        pk = path[k]
-        has_k1 = k + 1 < m
-        pk1 = path[np.minimum(k + 1, m - 1)]
-        base = np.where(has_k1, c[pk, pk1], 0.0)
-        for rev in (False, True):
-            head, tail = (last, first) if rev else (first, last)
-            add = c[pk[None, :], head[:, None]] \
-                + np.where(has_k1[None, :], c[tail[:, None], pk1[None, :]], 0.0) - base[None, :]
-            delta = add - removed[:, None]
-            # k must lie outside [i-1, i+seg-1]
-            kk = k[None, :]
-            ii = i[:, None]
-            delta = np.where((kk < ii - 1) | (kk > ii + seg - 1), delta, np.inf)
-            idx = int(np.argmin(delta))
-            if delta.flat[idx] < best[0]:
-                r, col = np.unravel_index(idx, delta.shape)
-                best = (float(delta.flat[idx]), (int(i[r]), seg, int(k[col]), rev))
-    if best[1] is None:
-        return False
-    i0, seg, k0, rev = best[1]
-    segment = path[i0:i0 + seg].copy()
-    if rev:
-        segment = segment[::-1]
-    rest = np.concatenate([path[:i0], path[i0 + seg:]])
-    pos = k0 + 1 if k0 < i0 else k0 + 1 - seg
-    path[:] = np.concatenate([rest[:pos], segment, rest[pos:]])
-    return True
+        removed = c[path[i - 1], first] + _edge(c, last, nxt, has_next) \
+            - _edge(c, path[i - 1], nxt, has_next)
+        pf = pos[nb[first]]
+        pl = pos[nb[last]]
+        # (gap index k, reversed?) for: after a neighbour of first (forward),
+        # before a neighbour of first (reversed), after a neighbour of last
+        # (reversed), before a neighbour of last (forward)
+        k = np.concatenate([pf, pf - 1, pl, pl - 1], axis=1)
+        rev = np.repeat(np.array([False, True, True, False]), kk_nb)[None, :]
+        rev = np.broadcast_to(rev, k.shape)
+        ii = np.broadcast_to(i[:, None], k.shape)
+        ok = (k < ii - 1) | (k > ii + seg - 1)
+        ok &= k >= 0
+        kc = np.clip(k, 0, m - 1)
+        pk = path[kc]
+        has_k1 = kc + 1 < m
+        pk1 = path[np.minimum(kc + 1, m - 1)]
+        head = np.where(rev, last[:, None], first[:, None])
+        tail = np.where(rev, first[:, None], last[:, None])
+        add = c[pk, head] + _edge(c, tail, pk1, has_k1) - _edge(c, pk, pk1, has_k1)
+        delta = np.where(ok, add - removed[:, None], np.inf)
+        idx = int(np.argmin(delta))
+        if delta.flat[idx] < best[0]:
+            r, col = np.unravel_index(idx, delta.shape)
+            best = (float(delta.flat[idx]), (int(i[r]), seg, int(k[r, col]), bool(rev[r, col])))
+    return best
 
 
 def lower_bound(costs: ArrayLike, iterations: int = 300) -> float:
