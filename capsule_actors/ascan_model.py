@@ -56,10 +56,10 @@ MAX_SAMPLES = 16_384
 # detector of tests/test_optics_ascan.py (2nd-order Butterworth, cut-off 0.35
 # Nyquist, filtfilt; parabolic peak of the gradient) on the phantom capsule at
 # 1 mm, normal incidence, 35 dB: std of 30 repeats, mean over 33 sets, for
-# tau = 2..25 ms (looks 25..2.6). Power-law fit: precision = A looks^-B,
-# within +-10 % of every measured point (A = 16.8 um, B = 0.773).
-PRECISION_AT_ONE_LOOK_M = 16.8e-6
-PRECISION_LOOKS_EXPONENT = 0.773
+# tau = 2..30 ms (looks 25..2.3). Power-law fit: precision = A looks^-B,
+# within +-11 % of every measured point (A = 16.5 um, B = 0.766).
+PRECISION_AT_ONE_LOOK_M = 16.5e-6
+PRECISION_LOOKS_EXPONENT = 0.766
 # The reference acquisition the precision refers to (paper Sec. III-C, VI-C).
 REFERENCE_LINES = 100
 REFERENCE_LINE_RATE_HZ = 2000.0
@@ -88,7 +88,7 @@ class AScanConfig:
     lines_averaged: int = 100
     snr_db: float = 35.0
     rolloff_m: float = 4.0e-3
-    speckle_decorrelation_time_s: float = 14e-3
+    speckle_decorrelation_time_s: float = 14.2e-3
     beam_radius_m: float = 15e-6
     specular_lobe_rad: float = 0.1
     max_events: int = 4
