@@ -333,3 +333,68 @@ def update_capsule_fit(
                  pupil_center_m=fit.pupil_center_m, pupil_axis=fit.pupil_axis,
                  prior=fit.prior, point_sigma_m=fit.point_sigma_m)
     return replace(out)
+
+
+# ---------------------------------------------------------------- pupil
+
+
+@dataclass(frozen=True)
+class Pupil:
+    """Result of :func:`estimate_pupil`: ``center_m`` (3,), ``axis`` (3,) unit
+    normal of the iris plane pointing into the eye (+z of the OCT), ``radius_m``
+    and ``plane_rms_m`` (RMS distance of the iris points to their plane)."""
+
+    ok: bool
+    reason: str
+    center_m: NDArray[np.float64] = field(default_factory=lambda: np.full(3, np.nan))
+    axis: NDArray[np.float64] = field(default_factory=lambda: np.full(3, np.nan))
+    radius_m: float = float("nan")
+    plane_rms_m: float = float("nan")
+
+
+_PUPIL_BINS = 36
+
+
+def estimate_pupil(iris_points_m: ArrayLike, inside_points_m: ArrayLike) -> Pupil:
+    """Pupil centre and axis from corrected iris points (paper, Sec. VI-C).
+
+    The iris front face is fitted with a plane (SVD); its normal is the
+    pupil axis. Around a rough centre (``inside_points_m``, e.g. the capsule
+    seen through the pupil, projected on the plane) the innermost iris point
+    in each of ``_PUPIL_BINS`` angular sectors lies on the pupil margin; a
+    circle fitted to them (linear least squares, in the plane) gives the
+    pupil centre and radius.
+    """
+    iris = _as_points("iris_points_m", iris_points_m)
+    inside = _as_points("inside_points_m", inside_points_m)
+    if iris.shape[0] < 3 * _PUPIL_BINS // 2 or inside.shape[0] < 1:
+        return Pupil(False, f"too few points (iris {iris.shape[0]}, inside {inside.shape[0]})")
+    centroid = iris.mean(axis=0)
+    _, sv, vt = np.linalg.svd(iris - centroid, full_matrices=False)
+    if sv[1] < 1e-6 * sv[0]:
+        return Pupil(False, "iris points are collinear")
+    normal = vt[2] if vt[2][2] >= 0 else -vt[2]
+    e1, e2 = vt[0], np.cross(normal, vt[0])
+    plane_rms = float(np.sqrt(np.mean(((iris - centroid) @ normal) ** 2)))
+    rough = inside.mean(axis=0)
+    rel = iris - rough
+    u, v = rel @ e1, rel @ e2
+    ang = np.arctan2(v, u)
+    rad = np.hypot(u, v)
+    bins = np.floor((ang + np.pi) / (2 * np.pi) * _PUPIL_BINS).astype(np.int64) % _PUPIL_BINS
+    order = np.lexsort((rad, bins))
+    first = np.unique(bins[order], return_index=True)[1]
+    sel = order[first]
+    if sel.size < 8:
+        return Pupil(False, f"pupil margin seen in only {sel.size} of {_PUPIL_BINS} sectors")
+    a = np.column_stack([2 * u[sel], 2 * v[sel], np.ones(sel.size)])
+    b = u[sel] ** 2 + v[sel] ** 2
+    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+    r2 = sol[2] + sol[0] ** 2 + sol[1] ** 2
+    if r2 <= 0:
+        return Pupil(False, "pupil circle fit failed")
+    centre_rel = sol[0] * e1 + sol[1] * e2
+    base = rough + centre_rel
+    # Put the centre on the iris plane.
+    base = base - ((base - centroid) @ normal) * normal
+    return Pupil(True, "", base, normal, float(np.sqrt(r2)), plane_rms)

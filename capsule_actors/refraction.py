@@ -330,3 +330,99 @@ def apparent_points(
     s2 = np.where(s2 > 0, s2, np.nan)
     opl = (p1[:, 2] - z_top_m) + n_c * s1 + n_m * s2
     return np.column_stack([xy, z_top_m + opl])
+
+
+# ---------------------------------------------------------------- pipeline
+
+
+@dataclass(frozen=True)
+class SpatialCalibration:
+    """Result of :func:`spatially_calibrate_vscan` (OCT frame).
+
+    ``capsule_points_m`` (N, 3) are the corrected posterior-capsule points
+    (``capsule_apparent_m`` before correction), ``iris_points_m`` the
+    corrected iris points (for the pupil), ``cornea`` the fitted cornea.
+    """
+
+    ok: bool
+    reason: str
+    cornea: CorneaModel | None
+    capsule_points_m: NDArray[np.float64]
+    capsule_apparent_m: NDArray[np.float64]
+    iris_points_m: NDArray[np.float64]
+
+
+# After correction the true shapes tell the chamber pieces apart: the
+# posterior capsule is a bowl (depth largest in the middle: Hessian trace of
+# z(x, y) below -2 / 100 mm), the anterior capsule a dome, the iris flat.
+_BOWL_TRACE_PER_M = -2.0 / 0.1
+_FLAT_TRACE_PER_M = 2.0 / 0.1
+
+
+def _hessian_trace(points_m: NDArray[np.float64]) -> float:
+    x, y, z = (points_m - points_m.mean(axis=0)).T
+    a = np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+    coef, *_ = np.linalg.lstsq(a, z, rcond=None)
+    return float(2.0 * (coef[3] + coef[5]))
+
+
+def _classify_pieces(pieces: list[NDArray[np.float64]]
+                     ) -> tuple[NDArray[np.float64] | None, NDArray[np.float64] | None]:
+    """(posterior capsule, iris) among corrected chamber pieces, or None."""
+    big = [p for p in pieces if p.shape[0] >= 10]
+    traces = [_hessian_trace(p) for p in big]
+    bowls = [p for p, t in zip(big, traces, strict=True) if t < _BOWL_TRACE_PER_M]
+    capsule = max(bowls, key=lambda p: float(np.median(p[:, 2]))) if bowls else None
+    flats = [p for p, t in zip(big, traces, strict=True)
+             if abs(t) < _FLAT_TRACE_PER_M and p is not capsule]
+    iris = max(flats, key=lambda p: p.shape[0]) if flats else None
+    return capsule, iris
+
+
+def spatially_calibrate_vscan(
+    volume_voxels: ArrayLike, voxel_size_m: ArrayLike, origin_m: ArrayLike,
+    cornea_index: float, medium_index: float,
+) -> SpatialCalibration:
+    """Step 2 end to end: segment the V-scan, fit the cornea, correct the capsule.
+
+    Every large piece of the chamber layer is corrected; the posterior
+    capsule is the deepest one that is bowl-shaped *after* correction (a flat
+    iris seen through the cornea can look curved, the corrected one does not)
+    and the iris the largest flat one. When the posterior capsule is out of
+    the imaging window (e.g. a gel-filled eye with a 9.4 mm window), ``ok``
+    is False rather than another surface passed off as the capsule.
+
+    Parameters
+    ----------
+    volume_voxels, voxel_size_m, origin_m
+        The V-scan as in :func:`capsule_actors.segmentation.segment_vscan`.
+    cornea_index : float
+        Known cornea index (paper: 1.38 human, 1.45 acrylic).
+    medium_index : float
+        Chamber medium index from the in-situ refractive calibration.
+    """
+    from capsule_actors.segmentation import segment_vscan
+
+    _check_index("cornea_index", cornea_index)
+    _check_index("medium_index", medium_index)
+    empty = np.zeros((0, 3))
+    seg = segment_vscan(volume_voxels, voxel_size_m, origin_m)
+    if not seg.ok:
+        return SpatialCalibration(False, f"segmentation: {seg.reason}", None, empty, empty, empty)
+    cornea = fit_cornea(seg.cornea_outer.points_m, seg.cornea_inner.points_m, cornea_index)
+    if not cornea.ok:
+        return SpatialCalibration(False, f"cornea fit: {cornea.reason}", cornea, empty, empty,
+                                  empty)
+    corrected, apparent = [], []
+    for piece in seg.chamber_pieces:
+        c = correct_vscan_points(piece.points_m, cornea, medium_index)
+        corrected.append(c.points_m[c.valid])
+        apparent.append(piece.points_m[c.valid])
+    capsule, iris = _classify_pieces(corrected)
+    if capsule is None:
+        return SpatialCalibration(False, "no chamber layer is shaped like a posterior capsule "
+                                  "(out of the imaging window?)", cornea, empty, empty,
+                                  empty if iris is None else iris)
+    k = next(i for i, c in enumerate(corrected) if c is capsule)
+    return SpatialCalibration(True, "", cornea, capsule, apparent[k],
+                              empty if iris is None else iris)

@@ -39,6 +39,11 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 _NOISE_SIGMAS = 5.0
+# Structures kept per A-scan: cornea (2), a few speckle blips, the chamber layer.
+MAX_RUNS_PER_ASCAN = 12
+# A scattering layer in the chamber (capsule, iris) stays above the noise for
+# many samples; speckle blips and thin specular peaks do not.
+MIN_LAYER_VOXELS = 4
 # Columns processed at once (bounds the float32 working copy of the volume).
 _CHUNK_COLUMNS = 4096
 # Search windows (voxels) around a structure's first sample.
@@ -70,6 +75,10 @@ class VScanSegmentation:
     ``ok`` is False (with ``reason``) when a layer the spatial calibration
     needs (both cornea boundaries and the posterior capsule) was not found.
     ``threshold`` is the intensity threshold used on the smoothed volume.
+    ``chamber_pieces`` are all large jump-free pieces of the chamber layer
+    (posterior capsule, iris, anterior capsule ...), deepest first, for a
+    caller that can tell them apart better after refraction correction
+    (:func:`capsule_actors.refraction.spatially_calibrate_vscan`).
     """
 
     ok: bool
@@ -79,6 +88,7 @@ class VScanSegmentation:
     posterior_capsule: LayerPoints
     iris: LayerPoints
     threshold: float
+    chamber_pieces: tuple[LayerPoints, ...] = ()
 
 
 def _validate(volume_voxels: ArrayLike, voxel_size_m: ArrayLike,
@@ -106,49 +116,70 @@ def _parabolic(ym: NDArray, y0: NDArray, yp: NDArray) -> NDArray[np.float64]:
     return np.clip(delta, -0.5, 0.5)
 
 
-def _refine(prof: NDArray[np.float32], start: NDArray[np.int64], mode: str) -> NDArray:
-    """Sub-voxel depth (voxels) of each structure: 'peak' or rising 'edge'."""
+def _refine(prof: NDArray[np.float32], rows: NDArray[np.int64], start: NDArray[np.int64],
+            mode: str) -> NDArray[np.float64]:
+    """Sub-voxel depth (voxels) of structures starting at ``start`` on ``rows``
+    of ``prof``: the 'peak' after the start or the rising 'edge' around it."""
     nz = prof.shape[1]
-    rows = np.arange(prof.shape[0])
     if mode == "peak":
-        offs = np.arange(_PEAK_WINDOW_VOXELS)
-        sig = prof
+        offs = np.arange(-1, _PEAK_WINDOW_VOXELS + 2)
     else:
-        offs = np.arange(-_EDGE_WINDOW_VOXELS, _EDGE_WINDOW_VOXELS + 1)
-        sig = np.zeros_like(prof)
-        sig[:, 1:-1] = 0.5 * (prof[:, 2:] - prof[:, :-2])
-    ks = np.clip(start[:, None] + offs[None, :], 1, nz - 2)
-    best = ks[rows, np.argmax(sig[rows[:, None], ks], axis=1)]
-    delta = _parabolic(sig[rows, best - 1].astype(np.float64), sig[rows, best].astype(np.float64),
-                       sig[rows, best + 1].astype(np.float64))
-    return best + delta
+        offs = np.arange(-_EDGE_WINDOW_VOXELS - 2, _EDGE_WINDOW_VOXELS + 3)
+    ks = np.clip(start[:, None] + offs[None, :], 0, nz - 1)
+    win = prof[rows[:, None], ks].astype(np.float64)
+    if mode == "edge":
+        sig = np.zeros_like(win)
+        sig[:, 1:-1] = 0.5 * (win[:, 2:] - win[:, :-2])
+    else:
+        sig = win
+    # Search the interior of the window (its first and last samples are neighbours only).
+    inner = np.arange(1, win.shape[1] - 1) if mode == "peak" else np.arange(2, win.shape[1] - 2)
+    m = inner[np.argmax(sig[:, inner], axis=1)]
+    r = np.arange(win.shape[0])
+    delta = _parabolic(sig[r, m - 1], sig[r, m], sig[r, m + 1])
+    return ks[r, m] + delta
 
 
-def _structures_chunk(
-    block: NDArray, smoothing_voxels: float, threshold: float, bridge: int
-) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
-    """Per column of ``block`` (m, nz): rank (0, 1, 2) and sub-voxel depth of
-    its first three structures. Returns (column, rank, depth_voxels)."""
+@dataclass(frozen=True)
+class _Runs:
+    """Structures found along every A-scan, sorted by (column, depth)."""
+
+    col: NDArray[np.int64]  # flat column index i * ny + j
+    start: NDArray[np.int64]  # first sample above the threshold
+    length: NDArray[np.int64]  # samples above the threshold
+    peak: NDArray[np.float64]  # sub-voxel peak depth (voxels)
+    edge: NDArray[np.float64]  # sub-voxel rising-edge depth (voxels)
+
+
+def _structures_chunk(block: NDArray, smoothing_voxels: float, threshold: float,
+                      bridge: int, offset: int) -> _Runs:
+    """All runs above ``threshold`` (at most ``MAX_RUNS_PER_ASCAN`` per column)
+    of the smoothed columns of ``block`` (m, nz)."""
     prof = ndimage.gaussian_filter1d(block.astype(np.float32), smoothing_voxels, axis=1)
     above = prof > threshold
-    if bridge > 1:
+    if bridge > 2:
         above = ndimage.binary_closing(above, structure=np.ones((1, bridge), dtype=bool))
-    starts = above.copy()
-    starts[:, 1:] &= ~above[:, :-1]
-    col, k = np.nonzero(starts)
-    if col.size == 0:
-        return col, col, np.zeros(0)
+    elif bridge == 2:  # fill single-sample dips
+        above[:, 1:-1] |= above[:, :-2] & above[:, 2:]
+    rising = above.copy()
+    rising[:, 1:] &= ~above[:, :-1]
+    falling = above.copy()
+    falling[:, :-1] &= ~above[:, 1:]
+    col, k = np.nonzero(rising)
+    col_e, k_e = np.nonzero(falling)
+    assert np.array_equal(col, col_e)
+    k_e = k_e + 1
     first = np.searchsorted(col, col, side="left")
-    rank = np.arange(col.size) - first
-    sel = rank < 3
-    col, k, rank = col[sel], k[sel], rank[sel]
-    depth = np.empty(col.size)
-    thin = rank < 2
-    if np.any(thin):
-        depth[thin] = _refine(prof[col[thin]], k[thin], "peak")
-    if np.any(~thin):
-        depth[~thin] = _refine(prof[col[~thin]], k[~thin], "edge")
-    return col, rank, depth
+    sel = (np.arange(col.size) - first) < MAX_RUNS_PER_ASCAN
+    col, k, k_e = col[sel], k[sel], k_e[sel]
+    peak = _refine(prof, col, k, "peak") if col.size else np.zeros(0)
+    edge = _refine(prof, col, k, "edge") if col.size else np.zeros(0)
+    return _Runs(col + offset, k, k_e - k, peak, edge)
+
+
+def _concat_runs(parts: list[_Runs]) -> _Runs:
+    return _Runs(*(np.concatenate([getattr(r, f) for r in parts]) if parts else np.zeros(0)
+                   for f in ("col", "start", "length", "peak", "edge")))
 
 
 def _noise_threshold(vol: NDArray, smoothing_voxels: float) -> float:
@@ -189,6 +220,15 @@ def _layer(depth_vox: NDArray[np.float64], keep: NDArray[np.bool_], vox: NDArray
     return LayerPoints(pts, np.column_stack([ii, jj]).astype(np.int64))
 
 
+# Outlier test: a smooth surface (polynomial in x, y of this degree) is fitted
+# to each layer and points further than _OUTLIER_SIGMAS robust sigmas (and
+# at least _OUTLIER_FLOOR_VOXELS axial samples) from it are rejected.
+_SURFACE_DEGREE = 4
+_OUTLIER_SIGMAS = 5.0
+_OUTLIER_FLOOR_VOXELS = 3.0
+_OUTLIER_ROUNDS = 3
+
+
 def _piece_stats(labels: NDArray[np.int64], depth: NDArray[np.float64]) -> list[tuple]:
     ids, counts = np.unique(labels[labels >= 0], return_counts=True)
     total = int(counts.sum()) if counts.size else 0
@@ -205,8 +245,9 @@ def segment_vscan(
     origin_m: ArrayLike,
     smoothing_voxels: float = 1.0,
     threshold: float | None = None,
-    bridge_m: float = 60e-6,
+    bridge_m: float = 20e-6,
     jump_tolerance_m: float | None = None,
+    cornea_in_view: bool = True,
 ) -> VScanSegmentation:
     """Segment cornea outer/inner boundaries, posterior capsule and iris.
 
@@ -227,6 +268,12 @@ def segment_vscan(
         Largest depth step between neighbouring A-scans within one surface;
         default: a ``_MAX_SLOPE_RAD`` slope over two lateral steps plus three
         axial samples.
+    cornea_in_view : bool
+        False for a volume taken deeper (Z actuator moved, e.g. in a gel
+        whose optical depth exceeds the window) that shows only the chamber:
+        the first scattering layer of each A-scan is then the chamber layer.
+        Segment the cornea from a second, shallower volume; both give points
+        in the OCT frame, so they combine directly.
 
     Returns
     -------
@@ -244,38 +291,170 @@ def segment_vscan(
         raise ValueError(f"jump_tolerance_m: expected > 0, got {jump_tolerance_m}")
     nx, ny, nz = vol.shape
     flat = vol.reshape(nx * ny, nz)
-    maps = np.full((3, nx * ny), np.nan)
     bridge = round(float(bridge_m / vox[2]))
-    for s in range(0, nx * ny, _CHUNK_COLUMNS):
-        col, rank, depth = _structures_chunk(flat[s:s + _CHUNK_COLUMNS], smoothing_voxels, thr,
-                                             bridge)
-        maps[rank, s + col] = depth
-    maps = maps.reshape(3, nx, ny)
-    return _assign_layers(maps, vox, org, tol, thr)
+    runs = _concat_runs([_structures_chunk(flat[s:s + _CHUNK_COLUMNS], smoothing_voxels, thr,
+                                           bridge, s)
+                         for s in range(0, nx * ny, _CHUNK_COLUMNS)])
+    return _assign_layers(runs, (nx, ny), vox, org, tol, thr, cornea_in_view)
 
 
-def _assign_layers(maps: NDArray[np.float64], vox: NDArray[np.float64],
-                   org: NDArray[np.float64], tol: float, thr: float) -> VScanSegmentation:
-    layers: list[LayerPoints] = []
-    for r in (0, 1):
-        labels = _components(maps[r] * vox[2], tol)
-        stats = _piece_stats(labels, maps[r])
-        if not stats:
-            layers.append(LayerPoints())
-            continue
-        lab = max(stats, key=lambda t: t[1])[0]
-        layers.append(_layer(maps[r], labels == lab, vox, org))
-    labels = _components(maps[2] * vox[2], tol)
-    stats = _piece_stats(labels, maps[2])
-    capsule, iris = LayerPoints(), LayerPoints()
-    if stats:
-        cap = max(stats, key=lambda t: t[2])
-        capsule = _layer(maps[2], labels == cap[0], vox, org)
-        rest = [t for t in stats if t[0] != cap[0]]
-        if rest:
-            iris = _layer(maps[2], labels == max(rest, key=lambda t: t[1])[0], vox, org)
-    missing = [name for name, lay in (("cornea outer boundary", layers[0]),
-                                      ("cornea inner boundary", layers[1]),
+def _first_per_column(runs: _Runs, sel: NDArray[np.bool_], values: NDArray[np.float64],
+                      n_columns: int) -> NDArray[np.float64]:
+    """Depth map (flat): ``values`` of the first selected run of each column."""
+    out = np.full(n_columns, np.nan)
+    idx = np.flatnonzero(sel)
+    cols, first = np.unique(runs.col[idx], return_index=True)
+    out[cols] = values[idx[first]]
+    return out
+
+
+def _nearest_per_column(runs: _Runs, values: NDArray[np.float64], predicted: NDArray[np.float64],
+                        tol_vox: float, n_columns: int) -> NDArray[np.float64]:
+    """Depth map (flat): the run of each column nearest the predicted surface, if within tol."""
+    dist = np.abs(values - predicted[runs.col])
+    ok = np.isfinite(dist) & (dist <= tol_vox)
+    out = np.full(n_columns, np.nan)
+    best = np.full(n_columns, np.inf)
+    idx = np.flatnonzero(ok)
+    order = idx[np.argsort(-dist[idx])]  # farthest first, so the nearest is written last
+    out[runs.col[order]] = values[order]
+    best[runs.col[order]] = dist[order]
+    return out
+
+
+def _surface_model(depth: NDArray[np.float64], shape: tuple[int, int],
+                   dz_m: float, tol_m: float) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+    """Largest jump-free piece of a depth map (voxels, flat), cleaned by a smooth
+    polynomial surface; returns (kept columns, surface predicted at every column)."""
+    labels = _components((depth * dz_m).reshape(shape), tol_m).ravel()
+    ids, counts = np.unique(labels[labels >= 0], return_counts=True)
+    if ids.size == 0:
+        return np.zeros(depth.size, dtype=bool), np.full(depth.size, np.nan)
+    keep = labels == ids[np.argmax(counts)]
+    return _poly_clean(depth, keep, shape, dz_m)
+
+
+def _design(shape: tuple[int, int], cols: NDArray[np.int64]) -> NDArray[np.float64]:
+    ii, jj = np.divmod(cols, shape[1])
+    u = 2.0 * ii / max(shape[0] - 1, 1) - 1.0
+    v = 2.0 * jj / max(shape[1] - 1, 1) - 1.0
+    return np.column_stack([u**a * v**b for a in range(_SURFACE_DEGREE + 1)
+                            for b in range(_SURFACE_DEGREE + 1 - a)])
+
+
+def _poly_clean(depth: NDArray[np.float64], keep: NDArray[np.bool_], shape: tuple[int, int],
+                dz_m: float) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+    """Drop columns that leave a smooth polynomial surface fitted to ``depth[keep]``
+    (wrong structure, grazing beam) and predict the surface everywhere."""
+    n_terms = (_SURFACE_DEGREE + 1) * (_SURFACE_DEGREE + 2) // 2
+    cols = np.flatnonzero(keep)
+    pred = np.full(depth.size, np.nan)
+    if cols.size < 3 * n_terms:
+        return keep, pred
+    a = _design(shape, cols)
+    good = np.ones(cols.size, dtype=bool)
+    coef = np.zeros(n_terms)
+    for _ in range(_OUTLIER_ROUNDS):
+        ag = a[good]
+        # Normal equations: 15 unknowns on a [-1, 1] grid are well conditioned.
+        coef = np.linalg.solve(ag.T @ ag + 1e-12 * np.eye(n_terms), ag.T @ depth[cols[good]])
+        res = depth[cols] - a @ coef
+        sigma = 1.4826 * float(np.median(np.abs(res[good])))
+        new_good = np.abs(res) <= max(_OUTLIER_SIGMAS * sigma, _OUTLIER_FLOOR_VOXELS)
+        if np.array_equal(new_good, good):
+            break
+        good = new_good
+    out = np.zeros(depth.size, dtype=bool)
+    out[cols[good]] = True
+    pred[:] = _design(shape, np.arange(depth.size)) @ coef
+    return out, pred
+
+
+def _cornea_layer(runs: _Runs, sel: NDArray[np.bool_], shape: tuple[int, int],
+                  dz_m: float, tol_m: float
+                  ) -> tuple[NDArray[np.bool_], NDArray[np.float64], NDArray[np.float64]]:
+    """Thin boundary: first selected run per column, then re-picked next to the
+    fitted smooth surface (which recovers A-scans where a speckle blip came first).
+    Returns (kept columns, depth map, smooth surface predicted at every column)."""
+    n = shape[0] * shape[1]
+    first = _first_per_column(runs, sel, runs.peak, n)
+    keep, pred = _surface_model(first, shape, dz_m, tol_m)
+    if not keep.any() or not np.all(np.isfinite(pred)):
+        return keep, first, pred
+    resid = first[keep] - pred[keep]
+    window = max(_OUTLIER_SIGMAS * 1.4826 * float(np.median(np.abs(resid))),
+                 _OUTLIER_FLOOR_VOXELS)
+    near = _nearest_per_column(runs, np.where(sel, runs.peak, np.nan), pred, window, n)
+    keep2, pred2 = _poly_clean(near, np.isfinite(near), shape, dz_m)
+    return keep2, near, pred2
+
+
+def _assign_layers(runs: _Runs, shape: tuple[int, int], vox: NDArray[np.float64],
+                   org: NDArray[np.float64], tol: float, thr: float,
+                   cornea_in_view: bool) -> VScanSegmentation:
+    n = shape[0] * shape[1]
+    dz = float(vox[2])
+    if not cornea_in_view:
+        d2 = _first_per_column(runs, runs.length >= MIN_LAYER_VOXELS, runs.edge, n)
+        capsule, iris, pieces = _chamber_layers(d2, shape, vox, org, tol)
+        ok = capsule.n_points > 0
+        return VScanSegmentation(ok, "" if ok else "not found: posterior capsule", LayerPoints(),
+                                 LayerPoints(), capsule, iris, thr, pieces)
+    everything = np.ones(runs.col.size, dtype=bool)
+    keep0, d0, surf0 = _cornea_layer(runs, everything, shape, dz, tol)
+    # The inner boundary: structures clearly behind the outer one (its smooth
+    # surface, so an A-scan whose outer peak was lost still counts).
+    with np.errstate(invalid="ignore"):
+        behind = runs.start > surf0[runs.col] + _OUTLIER_FLOOR_VOXELS
+    keep1, d1, surf1 = _cornea_layer(runs, behind, shape, dz, tol)
+    inner_end = surf1[runs.col] + _OUTLIER_FLOOR_VOXELS
+    with np.errstate(invalid="ignore"):
+        chamber = (runs.start > inner_end) & (runs.length >= MIN_LAYER_VOXELS)
+    d2 = _first_per_column(runs, chamber, runs.edge, n)
+    capsule, iris, pieces = _chamber_layers(d2, shape, vox, org, tol)
+    outer = _layer(d0.reshape(shape), keep0.reshape(shape), vox, org)
+    inner = _layer(d1.reshape(shape), keep1.reshape(shape), vox, org)
+    missing = [name for name, lay in (("cornea outer boundary", outer),
+                                      ("cornea inner boundary", inner),
                                       ("posterior capsule", capsule)) if lay.n_points == 0]
     reason = ("not found: " + ", ".join(missing)) if missing else ""
-    return VScanSegmentation(not missing, reason, layers[0], layers[1], capsule, iris, thr)
+    return VScanSegmentation(not missing, reason, outer, inner, capsule, iris, thr, pieces)
+
+
+# Posterior capsule = a bowl seen from the OCT: its apparent depth is largest
+# at the middle (negative curvature of z(x, y)); the anterior capsule curves
+# the other way and the iris is flat. A radius of curvature below 100 mm
+# (trace of the depth Hessian below -2/100 mm) counts as a bowl.
+_BOWL_TRACE_PER_M = -2.0 / 0.1
+
+
+def _depth_hessian_trace(points_m: NDArray[np.float64]) -> float:
+    """Trace of the Hessian of a quadratic z(x, y) fitted to the points (1/m)."""
+    x, y, z = (points_m - points_m.mean(axis=0)).T
+    a = np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+    coef, *_ = np.linalg.lstsq(a, z, rcond=None)
+    return float(2.0 * (coef[3] + coef[5]))
+
+
+def _chamber_layers(d2: NDArray[np.float64], shape: tuple[int, int], vox: NDArray[np.float64],
+                    org: NDArray[np.float64], tol: float
+                    ) -> tuple[LayerPoints, LayerPoints, tuple[LayerPoints, ...]]:
+    """Posterior capsule = the deepest large jump-free piece shaped like a bowl;
+    iris = the largest other piece; and every large piece, deepest first."""
+    labels = _components((d2 * vox[2]).reshape(shape), tol)
+    stats = _piece_stats(labels, d2.reshape(shape))
+    pieces = tuple(_layer(d2.reshape(shape), labels == t[0], vox, org)
+                   for t in sorted(stats, key=lambda t: -t[2]))
+    bowls = [t for t in stats
+             if _depth_hessian_trace(_layer(d2.reshape(shape), labels == t[0], vox, org).points_m)
+             < _BOWL_TRACE_PER_M]
+    capsule, cap_label = LayerPoints(), None
+    if bowls:
+        cap_label = max(bowls, key=lambda t: t[2])[0]
+        keep, _ = _poly_clean(d2, (labels == cap_label).ravel(), shape, float(vox[2]))
+        capsule = _layer(d2.reshape(shape), keep.reshape(shape), vox, org)
+    rest = [t for t in stats if t[0] != cap_label]
+    iris = LayerPoints()
+    if rest:
+        iris = _layer(d2.reshape(shape), labels == max(rest, key=lambda t: t[1])[0], vox, org)
+    return capsule, iris, pieces

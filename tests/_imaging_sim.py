@@ -73,19 +73,28 @@ def render_eye_volume(
     o = np.stack([xx.ravel(), yy.ravel(), np.full(nx * ny, origin_m[2])], axis=1)
     d = np.tile([0.0, 0.0, 1.0], (o.shape[0], 1))
     tr = eye.trace(o, d, start_index=1.0, max_events=6)
-    z = dz * np.arange(nz)
     vol = rng.rayleigh(noise_level, size=(nx * ny, nz))
     for ev in range(tr.kind.shape[1]):
         kind = tr.kind[:, ev]
-        opl = tr.optical_path_m[:, ev][:, None]
-        for code, amp in ((SURFACE_CORNEA_OUTER, cornea_peak), (SURFACE_CORNEA_INNER, cornea_peak)):
-            m = kind == code
-            if np.any(m):
-                vol[m] += amp * peak_profile(z[None, :], opl[m], np.array(psf_sigma_m))
-        for code, amp, decay in ((SURFACE_CAPSULE, capsule_peak, 150e-6),
+        opl = tr.optical_path_m[:, ev]
+        for code, amp, decay in ((SURFACE_CORNEA_OUTER, cornea_peak, 0.0),
+                                 (SURFACE_CORNEA_INNER, cornea_peak, 0.0),
+                                 (SURFACE_CAPSULE, capsule_peak, 150e-6),
                                  (SURFACE_IRIS, iris_peak, 40e-6)):
-            m = kind == code
-            if np.any(m):
-                vol[m] += amp * layer_profile(z[None, :], opl[m], np.array(psf_sigma_m),
-                                              np.array(decay), np.array(1.0))
+            rows = np.nonzero(kind == code)[0]
+            if rows.size == 0:
+                continue
+            # Evaluate each profile only in a window around its surface.
+            k0 = np.floor(opl[rows] / dz).astype(np.int64) - 12
+            width = 25 + int(8 * decay / dz)
+            ks = k0[:, None] + np.arange(width)[None, :]
+            inside = (ks >= 0) & (ks < nz)
+            zs = ks * dz
+            if decay == 0.0:
+                prof = peak_profile(zs, opl[rows][:, None], np.array(psf_sigma_m))
+            else:
+                prof = layer_profile(zs, opl[rows][:, None], np.array(psf_sigma_m),
+                                     np.array(decay), np.array(1.0))
+            rr = np.broadcast_to(rows[:, None], ks.shape)
+            np.add.at(vol, (rr[inside], ks[inside]), amp * prof[inside])
     return np.clip(vol, 0, 255).astype(np.uint8).reshape(nx, ny, nz)
