@@ -1,0 +1,65 @@
+"""Simulated equatorial mapping on the built-in phantom: localisation and refit."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from capsule_actors.mapping import (
+    refit_with_mapping,
+    scene_from_scenario,
+    simulate_mapping,
+)
+from capsule_actors.scenario import load_scenario
+from capsule_actors.tour import joint_costs, solve_local
+from capsule_actors.waypoints import REGION_EQUATORIAL, WaypointConfig, generate_waypoints
+
+
+@pytest.fixture(scope="module")
+def phantom():
+    s = load_scenario()
+    scene, world = scene_from_scenario(s)
+    wp = generate_waypoints(scene.capsule, scene.pupil, scene.oct_from_base, scene.params,
+                            scene.limits, WaypointConfig(np.deg2rad(5.0)), scene.stage_m)
+    tour = solve_local(joint_costs(scene.start_q, wp.q), wp.q)
+    return s, scene, world, wp.q[tour.order], wp.region[tour.order]
+
+
+def test_every_waypoint_localises_the_capsule(phantom) -> None:
+    s, scene, world, q, region = phantom
+    m = simulate_mapping(scene, world, q, region, s.rng("test.ascan"))
+    assert m.found.all()
+    assert np.any(region == REGION_EQUATORIAL)
+    # the planner's arm is nominal while the world's has tens of um of link
+    # error: the error is that order, far below the 1 mm stand-off
+    assert 5e-6 < m.rms_m() < 200e-6
+
+
+def test_without_model_error_localisation_is_at_the_ascan_precision(phantom) -> None:
+    s, scene, world, q, region = phantom
+    exact = replace(world, params=scene.params)  # the arm is exactly as the planner knows it
+    m = simulate_mapping(scene, exact, q, region, s.rng("test.ascan"))
+    assert m.found.all()
+    # speckle-limited edge detection: the paper's 5.6 um precision, 7 um accuracy
+    assert m.rms_m() < 25e-6
+
+
+def test_refit_uses_the_intraocular_points(phantom) -> None:
+    s, scene, world, q, region = phantom
+    m = simulate_mapping(scene, world, q, region, s.rng("test.ascan"))
+    me = refit_with_mapping(scene, world, m)
+    assert me.refit.ok
+    assert me.n_points == int(m.found.sum())
+    assert me.refit.n_points > scene.capsule_fit.n_points
+    # the refit is closer to the points it was given than the model without them
+    assert me.with_at_points_rms_m < me.without_at_points_rms_m
+
+
+def test_mapping_rejects_bad_input(phantom) -> None:
+    s, scene, world, q, region = phantom
+    with pytest.raises(ValueError, match="region"):
+        simulate_mapping(scene, world, q, region[:-1], s.rng("x"))
+    with pytest.raises(ValueError, match="ascans_per_waypoint"):
+        simulate_mapping(scene, world, q, region, s.rng("x"), ascans_per_waypoint=0)
