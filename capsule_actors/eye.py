@@ -107,8 +107,10 @@ class EyeParameters:
         )
         for name in positive:
             v = getattr(self, name)
-            if not (np.isfinite(v) and 0.0 < v < 0.1):
-                raise ValueError(f"{name}: expected a finite length in (0, 0.1) m, got {v}")
+            # Cornea radii may be huge (a flat window); everything else is eye-sized.
+            hi = 100.0 if name.startswith("cornea_") and name.endswith("radius_m") else 0.1
+            if not (np.isfinite(v) and 0.0 < v < hi):
+                raise ValueError(f"{name}: expected a finite length in (0, {hi:g}) m, got {v}")
         for name in ("cornea_index", "medium_index", "residual_lens_index"):
             v = getattr(self, name)
             if not (np.isfinite(v) and 1.0 <= v <= 2.0):
