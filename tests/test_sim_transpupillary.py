@@ -105,3 +105,30 @@ def test_z_actuator_range_speed_and_faults() -> None:
             await tp.acquire_volume()
 
     run_virtual(main)
+
+
+def test_the_tool_shaft_appears_where_the_true_pose_puts_it() -> None:
+    # Wide in x: the shaft leaves the cornea ~4 mm off axis.
+    s = scenario_from_dict({"transpupillary_oct": {"field_of_view_mm": [10.0, 4.0],
+                                                   "lateral_step_um": 200.0}})
+    (vol,), _, world = _volumes(s, channel=2)
+    h = world.volume_truth[-1].oct_from_tool
+    tip, axis = h[:3, 3], h[:3, 2] / np.linalg.norm(h[:3, 2])
+    # A point on the shaft outside the eye (in air above the cornea), 0.55 mm below
+    # the window top: no refraction on the way there, so it is imaged in place.
+    z = vol.origin_m[2] + 0.55e-3
+    p = tip - (tip[2] - z) / axis[2] * axis
+    eye_from_oct = np.linalg.inv(world.eye.oct_from_eye)
+    p_eye = eye_from_oct[:3, :3] @ p + eye_from_oct[:3, 3]
+    r = float(np.hypot(p_eye[0], p_eye[1]))
+    e = s.eye
+    assert p_eye[2] < e.cornea_outer_radius_m - np.sqrt(e.cornea_outer_radius_m**2 - r**2)
+    i = round((p[0] - vol.origin_m[0]) / vol.voxel_size_m[0])
+    j = round((p[1] - vol.origin_m[1]) / vol.voxel_size_m[1])
+    k = round((p[2] - vol.origin_m[2]) / vol.voxel_size_m[2])
+    assert 1 <= i < vol.shape[0] - 1 and 11 <= j < vol.shape[1] - 1
+    v = _voxels(vol).astype(float)
+    near = v[i - 1:i + 2, j - 1:j + 2, max(0, k - 45):k + 45].max()
+    # Compare with the same depths on A-scans 2 mm to the side (no tool there).
+    side = v[i - 1:i + 2, j - 11:j - 8, max(0, k - 45):k + 45].max()
+    assert near > side + 40
