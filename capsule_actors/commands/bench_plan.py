@@ -42,8 +42,8 @@ def add_target(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--ref-time", type=float, default=3.0, metavar="S",
                         help="fast_tsp budget per reference restart (default 3)")
     parser.add_argument("--restarts", type=int, default=3, help="reference restarts (default 3)")
-    parser.add_argument("--bound-iterations", type=int, default=150,
-                        help="subgradient steps of the lower bound (0: skip; default 150)")
+    parser.add_argument("--bound-iterations", type=int, default=300,
+                        help="subgradient steps of the lower bound (0: skip; default 300)")
     parser.add_argument("--json", metavar="OUT", help="write the figures as JSON")
     parser.set_defaults(func=run)
 
