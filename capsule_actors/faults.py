@@ -198,18 +198,18 @@ def make_fault(table: dict[str, Any], where: str = "faults") -> FaultSpec:
         One line naming ``where`` and the offending key.
     """
     if not isinstance(table, dict):
-        raise ScenarioError(f"{where}: expected a table, got {type(table).__name__}")
+        raise ScenarioError(f"{where or 'fault'}: expected a table, got {type(table).__name__}")
     kind_name = table.get("kind")
     if not isinstance(kind_name, str):
-        raise ScenarioError(f"{where}.kind: missing or not a string")
+        raise ScenarioError(f"{_at(where, 'kind')}: missing or not a string")
     kind = FAULT_KINDS.get(kind_name)
     if kind is None:
-        raise ScenarioError(f"{where}.kind: unknown fault kind {kind_name!r} "
+        raise ScenarioError(f"{_at(where, 'kind')}: unknown fault kind {kind_name!r} "
                             f"(see `capsule-actors faults`)")
     known = {"kind", "at_s", "duration_s", *(p.name for p in kind.params)}
     for key in table:
         if key not in known:
-            raise ScenarioError(f"{where}.{key}: unknown key for fault {kind_name} "
+            raise ScenarioError(f"{_at(where, key)}: unknown key for fault {kind_name} "
                                 f"(known: {', '.join(sorted(known))})")
     at_s = _number(table, "at_s", where, None, 0.0, MAX_FAULT_TIME_S)
     duration_s = _number(table, "duration_s", where, kind.default_duration_s, 0.0,
@@ -219,7 +219,7 @@ def make_fault(table: dict[str, Any], where: str = "faults") -> FaultSpec:
         if p.choices:
             value = table.get(p.name, p.default)
             if value not in p.choices:
-                raise ScenarioError(f"{where}.{p.name}: {value!r} is not one of "
+                raise ScenarioError(f"{_at(where, p.name)}: {value!r} is not one of "
                                     f"{', '.join(p.choices)}")
             params.append((p.si_name, str(value)))
         else:
@@ -232,17 +232,22 @@ def _number(table: dict[str, Any], key: str, where: str, default: float | None,
             lo: float, hi: float, lo_open: bool = False) -> float:
     if key not in table:
         if default is None:
-            raise ScenarioError(f"{where}.{key}: missing")
+            raise ScenarioError(f"{_at(where, key)}: missing")
         return default
     value = table[key]
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ScenarioError(f"{where}.{key}: expected a number, got {value!r}")
+        raise ScenarioError(f"{_at(where, key)}: expected a number, got {value!r}")
     v = float(value)
     below = v <= lo if lo_open else v < lo
     if math.isnan(v) or below or v > hi:
-        bracket = "(" if lo_open else ""
-        raise ScenarioError(f"{where}.{key}: {value!r} is out of range ({bracket}{lo:g}..{hi:g})")
+        allowed = f"> {lo:g}" if lo_open and hi == math.inf else f"{lo:g}..{hi:g}"
+        raise ScenarioError(f"{_at(where, key)}: {value!r} is out of range ({allowed})")
     return v
+
+
+def _at(where: str, key: str) -> str:
+    """``where.key`` (scenario tables) or just ``key`` (``where`` empty)."""
+    return f"{where}.{key}" if where else key
 
 
 _INJECT_RE = re.compile(
@@ -279,7 +284,10 @@ def parse_inject(text: str) -> FaultSpec:
             table[key] = float(value)
         except ValueError:
             table[key] = value
-    return make_fault(table, where=f"--inject {text}")
+    try:
+        return make_fault(table, where="")
+    except ScenarioError as exc:
+        raise BadInput(f"--inject {text!r}: {exc}") from None
 
 
 class FaultSchedule:
