@@ -209,3 +209,29 @@ class InnerLoop:
         tau = 1.0 / (2.0 * math.pi * self.bandwidth_hz)
         a = math.exp(-dt_s / tau)
         return a * d3_m + (1.0 - a) * command_m
+
+
+def step_towards(q: np.ndarray, target: np.ndarray, velocity: np.ndarray, dt_s: float
+                 ) -> np.ndarray:
+    """Move joints ``q`` toward ``target`` for ``dt_s`` so that every joint arrives at
+    the same time, none faster than its ``velocity`` (synchronised linear motion)."""
+    q = np.asarray(q, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    velocity = np.asarray(velocity, dtype=np.float64)
+    if not (q.shape == target.shape == velocity.shape):
+        raise ValueError(f"shapes differ: {q.shape}, {target.shape}, {velocity.shape}")
+    if not (dt_s > 0 and np.all(velocity > 0)):
+        raise ValueError("dt_s and velocity must be > 0")
+    delta = target - q
+    time_needed = float(np.max(np.abs(delta) / velocity))
+    if time_needed <= dt_s:
+        return target.copy()
+    return q + delta * (dt_s / time_needed)
+
+
+def interpolate_trajectory(trajectory: np.ndarray, t_s: float) -> np.ndarray:
+    """Joints at time ``t_s`` of a (k, 5) trajectory ``t_s, q1..q4`` (linear; clamped)."""
+    traj = np.asarray(trajectory, dtype=np.float64)
+    if traj.ndim != 2 or traj.shape[1] != 5 or traj.shape[0] < 1:
+        raise ValueError(f"trajectory: expected (k >= 1, 5), got {traj.shape}")
+    return np.array([np.interp(t_s, traj[:, 0], traj[:, j]) for j in range(1, 5)])

@@ -264,6 +264,8 @@ class FitRequest(Message, frozen=True):
     columns: int
     data: bytes
     params_json: str = "{}"
+    columns2: int = 0
+    data2: bytes = b""
 
 
 class FitResult(Message, frozen=True):
@@ -274,3 +276,5 @@ class FitResult(Message, frozen=True):
     ok: bool
     reason: str = ""
     values_json: str = "{}"
+    columns: int = 0
+    data: bytes = b""

@@ -176,10 +176,12 @@ def encoder_frozen(previous: JointState | None, current: JointState,
     return bool(moving_expected) and unchanged
 
 
-def check_command(cmd: JointCommand, previous: JointCommand | None, limits: SafetyLimits
-                  ) -> list[Finding]:
+def check_command(cmd: JointCommand, previous: JointCommand | None, limits: SafetyLimits,
+                  min_dt_s: float = 0.0) -> list[Finding]:
     """A motion command outside the joint limits or faster than the velocity limits
-    is refused (``warn``): it is never forwarded."""
+    is refused (``warn``): it is never forwarded. ``min_dt_s`` is the least time
+    the move from ``previous`` is credited with (when ``previous`` is a measured
+    pose rather than a command, one set-point period)."""
     q = joints_of_command(cmd)
     if not np.all(np.isfinite(q)):
         return [Finding("warn", "command_invalid", f"non-finite command from {cmd.source!r}")]
@@ -188,7 +190,7 @@ def check_command(cmd: JointCommand, previous: JointCommand | None, limits: Safe
         out.append(Finding("warn", "command_limit",
                            f"command from {cmd.source!r} outside the joint limits"))
     if previous is not None:
-        dt_s = (cmd.stamp_ns - previous.stamp_ns) * 1e-9
+        dt_s = max((cmd.stamp_ns - previous.stamp_ns) * 1e-9, min_dt_s)
         dq = np.abs(q - joints_of_command(previous))
         if dt_s <= 0:
             if np.any(dq > 0):

@@ -1,0 +1,514 @@
+"""Step scripts of the procedure actor (private to :mod:`capsule_actors.actors.procedure`).
+
+Each step is a generator over a :class:`StepContext`: it emits messages
+through the context and ``yield`` s what it waits for (a motion status, a
+fit result, a time, N tracker distances, a switch echo); the actor resumes it
+when the awaited message arrives. The generator returns ``(ok, reason,
+figures)``. Everything here is a deterministic function of the config and
+the messages consumed, so replay reproduces it.
+
+Only forward kinematics with the *nominal* link parameters, the registration
+the procedure measured and the calibrations it measured are used: never the
+simulator's truth.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Generator
+from typing import Any
+
+import numpy as np
+
+from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
+from capsule_actors.messages import Distance, JointState, Message, SwitchState
+from capsule_actors.procedure import (
+    FitRequest,
+    FitResult,
+    MotionRequest,
+    MotionStatus,
+    SensorConfig,
+    SwitchRequest,
+    VolumeRequest,
+    f8_array,
+    f8_bytes,
+)
+from capsule_actors.runtime.records import Tick
+
+NOT_YET = object()
+AWAITING_EYE = "awaiting eye placement"  # procedure_status detail the operator acts on
+SETTLE_S = 0.25  # inner loop (18 Hz) settles in ~50 ms; the tracker needs 2-3 A-scans
+DISTANCES_PER_POSE = 5  # median of 5 A-scans (0.25 s at 20 Hz)
+DISTANCE_WAIT_S = 2.0  # a pose whose tracker finds nothing for 2 s is skipped
+MAX_INDEX = 2.0  # no ocular medium is optically denser: bounds the physical distance
+APPROACH_OPTICAL_M = 2.5e-3  # refractive calibration starts at <= 2.5 mm optical
+APPROACH_MARGIN_M = 1.0e-3
+
+Script = Generator[Any, Any, tuple[bool, str, dict[str, Any]]]
+
+
+class StepContext:
+    """What a step script sees: emit helpers, latest observations, results so far."""
+
+    def __init__(self, config: dict[str, Any]) -> None:
+        self.config = config
+        self.now_ns = 0
+        self.out: list[tuple[str, Message]] = []
+        self.js: JointState | None = None
+        self.switch_echo: int | None = None
+        self.results: dict[str, Any] = {}
+        self.guarded = False
+        self.next_id = 1
+        self.collected: list[tuple[Distance, float]] = []
+        self.params = KinematicParams.nominal()
+        self.limits = JointLimits()
+        self.eye_placed = False
+        self.detail = ""  # shown in procedure_status
+
+    # ------------------------------------------------------------ plumbing
+
+    def emit(self, topic: str, msg: Message) -> None:
+        self.out.append((topic, msg))
+
+    def new_id(self) -> int:
+        self.next_id += 1
+        return self.next_id
+
+    def reset_step(self) -> None:
+        self.collected = []
+
+    def observe(self, msg: Message) -> None:
+        if isinstance(msg, JointState):
+            self.js = msg
+        elif isinstance(msg, SwitchState):
+            self.switch_echo = msg.channel
+
+    def stop_motion(self) -> None:
+        self.emit("motion_request", MotionRequest(stamp_ns=self.now_ns, request_id=self.new_id(),
+                                                  mode="stop"))
+
+    def immediate(self, waiting: Any) -> Any:
+        """The value of a wait that is already satisfied (else NOT_YET)."""
+        kind = waiting[0]
+        if kind == "switch" and self.switch_echo == waiting[1]:
+            return waiting[1]
+        if kind == "until" and self.now_ns >= waiting[1]:
+            return None
+        if kind == "joints" and self.js is not None:
+            return self.js
+        if kind == "eye_placed" and self.eye_placed:
+            return True
+        return NOT_YET
+
+    def satisfies(self, waiting: Any, msg: Message) -> Any:
+        kind = waiting[0]
+        if kind == "motion" and isinstance(msg, MotionStatus) and msg.request_id == waiting[1]:
+            return msg
+        if kind == "fit" and isinstance(msg, FitResult) and msg.request_id == waiting[1]:
+            return msg
+        if kind == "distances":
+            _, n, deadline_ns = waiting
+            if isinstance(msg, Distance) and msg.found and self.js is not None:
+                self.collected.append((msg, self.js.d3_m))
+                if len(self.collected) >= n:
+                    got, self.collected = self.collected, []
+                    return got
+            if isinstance(msg, Tick) and self.now_ns >= deadline_ns:
+                got, self.collected = self.collected, []
+                return got
+            return NOT_YET
+        if kind in ("until", "switch", "joints", "eye_placed"):
+            return self.immediate(waiting)
+        return NOT_YET
+
+    # ------------------------------------------------------------ primitives
+
+    def move_to(self, q: np.ndarray, speed_fraction: float = 0.5) -> Generator[Any, Any,
+                                                                                MotionStatus]:
+        rid = self.new_id()
+        self.emit("motion_request", MotionRequest(
+            stamp_ns=self.now_ns, request_id=rid, mode="move", theta1_rad=float(q[0]),
+            theta2_rad=float(q[1]), d3_m=float(q[2]), theta4_rad=float(q[3]),
+            speed_fraction=speed_fraction))
+        status = yield ("motion", rid)
+        return status
+
+    def follow(self, trajectory: np.ndarray, setpoint_m: float) -> Generator[Any, Any,
+                                                                             MotionStatus]:
+        rid = self.new_id()
+        self.emit("motion_request", MotionRequest(
+            stamp_ns=self.now_ns, request_id=rid, mode="follow", distance_control=True,
+            setpoint_m=setpoint_m, trajectory=f8_bytes(trajectory)))
+        status = yield ("motion", rid)
+        return status
+
+    def wait_s(self, seconds: float) -> Generator[Any, Any, None]:
+        yield ("until", self.now_ns + round(seconds * 1e9))
+
+    def switch_to(self, channel: int) -> Generator[Any, Any, None]:
+        if self.switch_echo != channel:
+            self.emit("switch_request", SwitchRequest(stamp_ns=self.now_ns, channel=channel))
+        yield ("switch", channel)
+
+    def distances(self, n: int = DISTANCES_PER_POSE) -> Generator[Any, Any,
+                                                                 list[tuple[Distance, float]]]:
+        self.collected = []
+        got = yield ("distances", n, self.now_ns + round(DISTANCE_WAIT_S * 1e9))
+        return got
+
+    def fit(self, actor: str, kind: str, data: np.ndarray | None = None,
+            params: dict[str, Any] | None = None, data2: np.ndarray | None = None,
+            volume: bool = False) -> Generator[Any, Any, FitResult]:
+        rid = self.new_id()
+        cols = 0 if data is None else int(data.shape[1])
+        cols2 = 0 if data2 is None else int(data2.shape[1])
+        self.emit(f"fit_request_{actor}", FitRequest(
+            stamp_ns=self.now_ns, request_id=rid, kind=kind, columns=cols,
+            data=b"" if data is None else f8_bytes(data), params_json=json.dumps(params or {}),
+            columns2=cols2, data2=b"" if data2 is None else f8_bytes(data2)))
+        if volume:
+            self.emit("volume_request", VolumeRequest(stamp_ns=self.now_ns, request_id=rid))
+        result = yield ("fit", rid)
+        return result
+
+    def sensor(self, refractive_index: float, fiber_offset_m: float,
+               expected_distance_m: float = 0.0) -> None:
+        self.emit("sensor_config", SensorConfig(stamp_ns=self.now_ns,
+                                                refractive_index=refractive_index,
+                                                fiber_offset_m=fiber_offset_m,
+                                                expected_distance_m=expected_distance_m))
+
+    # ------------------------------------------------------------ geometry
+
+    def q_now(self) -> np.ndarray:
+        assert self.js is not None
+        js = self.js
+        return np.array([js.theta1_rad, js.theta2_rad, js.d3_m, js.theta4_rad])
+
+    def stage_m(self) -> np.ndarray:
+        assert self.js is not None
+        return np.array([self.js.stage_x_m, self.js.stage_y_m, self.js.stage_z_m])
+
+    def tool_in_base(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        h = forward_kinematics(q, self.params, self.stage_m())
+        return h[:3, 3].copy(), h[:3, 2].copy()
+
+    def tool_in_oct(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        oct_from_base = np.asarray(self.results["oct_from_base"])
+        tip, axis = self.tool_in_base(q)
+        return oct_from_base[:3, :3] @ tip + oct_from_base[:3, 3], oct_from_base[:3, :3] @ axis
+
+
+def _median(samples: list[tuple[Distance, float]]) -> tuple[float, float]:
+    d = np.median([s[0].distance_m for s in samples])
+    d3 = np.median([s[1] for s in samples])
+    return float(d), float(d3)
+
+
+# ---------------------------------------------------------------- step 0
+
+
+def registration(ctx: StepContext) -> Script:
+    """Pre-op robot-OCT registration: V-scans of the tool at spread poses (Sec. III-A).
+
+    Done in air before the eye is placed (paper: "performed offline prior to
+    the experiments"); the tool returns to its start pose and the step ends
+    when the operator reports the eye in place (``eye_placed``).
+    """
+    result = yield from _register(ctx)
+    if ctx.config.get("preop_in_air", False):
+        ctx.detail = AWAITING_EYE
+        yield ("eye_placed",)
+        ctx.detail = ""
+    return result
+
+
+def _register(ctx: StepContext) -> Script:
+    from capsule_actors.registration import choose_registration_poses
+
+    cfg = ctx.config
+    yield ("joints",)
+    q_start = ctx.q_now()
+    guess = np.asarray(cfg["oct_from_base_guess"], dtype=np.float64).reshape(4, 4)
+    sel = choose_registration_poses(int(cfg.get("registration_poses", 20)), ctx.params, guess,
+                                    cfg["fov_min_m"], cfg["fov_max_m"], ctx.limits,
+                                    ctx.stage_m(), seed=int(cfg.get("seed", 0)))
+    if not sel.ok:
+        return False, sel.reason, {}
+    yield from ctx.switch_to(2)
+    rows, failed = [], 0
+    for q in sel.q:
+        status = yield from ctx.move_to(q)
+        if status.state != "arrived":
+            return False, f"move to a registration pose: {status.state} {status.detail}", {}
+        yield from ctx.wait_s(SETTLE_S)
+        tip_b, axis_b = ctx.tool_in_base(ctx.q_now())
+        hint = (guess[:3, :3] @ axis_b).tolist()
+        res = yield from ctx.fit("calibrator", "tooltip", params={"axis_hint": hint}, volume=True)
+        if not res.ok:
+            failed += 1
+            continue
+        v = json.loads(res.values_json)
+        rows.append(np.concatenate([v["tip_m"], v["axis"], tip_b, axis_b]))
+    yield from ctx.switch_to(1)
+    status = yield from ctx.move_to(q_start)
+    if status.state != "arrived":
+        return False, f"return to the start pose: {status.state} {status.detail}", {}
+    if len(rows) < 3:
+        return False, f"tool detected in only {len(rows)} of {len(sel.q)} V-scans", {}
+    res = yield from ctx.fit("calibrator", "registration", np.array(rows))
+    if not res.ok:
+        return False, f"registration fit: {res.reason}", {}
+    v = json.loads(res.values_json)
+    ctx.results["oct_from_base"] = np.asarray(v["oct_from_base"]).reshape(4, 4)
+    return True, "", {"oct_from_base": v["oct_from_base"], "residual_rms_m": v["residual_rms_m"],
+                      "n_poses": v["n_poses"], "detections_failed": failed,
+                      "orientation_rms_rad": v["orientation_rms_rad"]}
+
+
+# ---------------------------------------------------------------- step 1
+
+
+def refractive_calibration(ctx: StepContext) -> Script:
+    """Step 1: 20 x 50 um d3 steps, slope of the optical distance (Sec. IV-A)."""
+    from capsule_actors.refractive_calibration import N_STEPS, STEP_M
+
+    cfg = ctx.config
+    n_steps = int(cfg.get("refractive_steps", N_STEPS))
+    yield from ctx.switch_to(1)
+    yield ("joints",)
+    ctx.sensor(1.0, 0.0)  # optical distances from the fibre end
+    q = ctx.q_now()
+    for _ in range(8):  # approach the tissue the probe aims at, bounded
+        got = yield from ctx.distances()
+        if not got:
+            return False, "the tracker finds no tissue in front of the probe", {}
+        optical, _ = _median(got)
+        if optical <= APPROACH_OPTICAL_M:
+            break
+        # physical >= optical / MAX_INDEX: advancing by this keeps >= 1 mm margin.
+        step = min(optical / MAX_INDEX - APPROACH_MARGIN_M, 2e-3)
+        if step <= 0:
+            break
+        q = ctx.q_now()
+        q[2] = min(q[2] + step, float(ctx.limits.upper[2]) - n_steps * STEP_M)
+        status = yield from ctx.move_to(q, 0.3)
+        if status.state != "arrived":
+            return False, f"approach: {status.state} {status.detail}", {}
+        yield from ctx.wait_s(SETTLE_S)
+    rows = []
+    d3_start = ctx.q_now()[2]
+    for k in range(n_steps):
+        q = ctx.q_now()
+        q[2] = d3_start + k * STEP_M
+        status = yield from ctx.move_to(q, 0.1)
+        if status.state != "arrived":
+            return False, f"d3 step {k}: {status.state} {status.detail}", {}
+        yield from ctx.wait_s(SETTLE_S)
+        got = yield from ctx.distances()
+        if got:
+            rows.append(_median(got)[::-1])  # (d3_m, optical_m)
+    if len(rows) < 5:
+        return False, f"only {len(rows)} of {n_steps} steps gave a distance", {}
+    res = yield from ctx.fit("calibrator", "refractive_index", np.array(rows))
+    v = json.loads(res.values_json)
+    if not res.ok:
+        return False, f"refractive index fit: {res.reason}", v
+    ctx.results["refractive_index"] = float(v["refractive_index"])
+    ctx.sensor(ctx.results["refractive_index"], 0.0)
+    q = ctx.q_now()
+    q[2] = d3_start
+    yield from ctx.move_to(q, 0.3)
+    return True, "", v
+
+
+# ---------------------------------------------------------------- step 2
+
+
+def pc_modelling(ctx: StepContext) -> Script:
+    """Step 2: V-scan, segmentation, Snell/Fermat correction, ellipsoid fit (Sec. IV-B)."""
+    cfg = ctx.config
+    n_medium = ctx.results.get("refractive_index", 1.0)
+    yield from ctx.switch_to(2)
+    res = yield from ctx.fit("modeler", "pc_model",
+                             params={"medium_index": n_medium,
+                                     "cornea_index": cfg["cornea_index"]}, volume=True)
+    yield from ctx.switch_to(1)
+    if not res.ok:
+        return False, res.reason, {}
+    v = json.loads(res.values_json)
+    ctx.results["capsule"] = v
+    ctx.results["pc_cloud"] = f8_array(res.data, 3)
+    return True, "", {k: v[k] for k in ("center_m", "radii_m", "residual_rms_m", "n_points",
+                                        "pupil_radius_m")}
+
+
+def _scene(ctx: StepContext) -> tuple[Any, Any]:
+    from capsule_actors.geometry import Ellipsoid
+    from capsule_actors.waypoints import PupilAperture
+
+    v = ctx.results["capsule"]
+    capsule = Ellipsoid(np.array(v["center_m"]), np.array(v["radii_m"]),
+                        np.array(v["rotation"]).reshape(3, 3))
+    pupil = PupilAperture(np.array(v["pupil_center_m"]), np.array(v["pupil_axis"]),
+                          float(v["pupil_radius_m"]),
+                          float(ctx.config.get("iris_thickness_m", 0.0)))
+    return capsule, pupil
+
+
+def _waypoints(ctx: StepContext, alpha_deg: float) -> Any:
+    from capsule_actors.waypoints import WaypointConfig, generate_waypoints
+
+    capsule, pupil = _scene(ctx)
+    return generate_waypoints(capsule, pupil, ctx.results["oct_from_base"], ctx.params,
+                              ctx.limits, WaypointConfig(alpha_rad=float(np.deg2rad(alpha_deg))),
+                              ctx.stage_m())
+
+
+def _visit(ctx: StepContext, q_list: np.ndarray, n_distances: int
+           ) -> Generator[Any, Any, tuple[list[np.ndarray], str]]:
+    """Visit poses; at each, the median fibre distance -> (tip_oct, axis_oct, distance)."""
+    rows = []
+    for q in q_list:
+        status = yield from ctx.move_to(q)
+        if status.state != "arrived":
+            return rows, f"move: {status.state} {status.detail}"
+        yield from ctx.wait_s(SETTLE_S)
+        got = yield from ctx.distances(n_distances)
+        if not got:
+            continue
+        d, _ = _median(got)
+        tip, axis = ctx.tool_in_oct(ctx.q_now())
+        rows.append(np.concatenate([tip, axis, [d]]))
+    return rows, ""
+
+
+# ---------------------------------------------------------------- step 3
+
+
+def fiber_offset(ctx: StepContext) -> Script:
+    """Step 3: d_tip from A-scans at pupillary poses vs the corrected V-scan (Sec. IV-C)."""
+    from capsule_actors.waypoints import REGION_PUPILLARY
+
+    wp = _waypoints(ctx, float(ctx.config.get("fiber_alpha_deg", 3.0)))
+    pupillary = np.flatnonzero(wp.region == REGION_PUPILLARY)
+    n = int(ctx.config.get("fiber_poses", 20))
+    if pupillary.size < 3:
+        return False, f"only {pupillary.size} pupillary waypoints", {}
+    pick = pupillary[np.linspace(0, pupillary.size - 1, min(n, pupillary.size)).astype(int)]
+    yield from ctx.switch_to(1)
+    ctx.sensor(ctx.results.get("refractive_index", 1.0), 0.0, 1.0e-3)
+    ctx.guarded = True
+    rows, err = yield from _visit(ctx, wp.q[pick], DISTANCES_PER_POSE)
+    if err:
+        return False, err, {}
+    if len(rows) < 3:
+        return False, f"only {len(rows)} poses gave a distance", {}
+    res = yield from ctx.fit("calibrator", "fiber_offset", np.array(rows),
+                             data2=ctx.results["pc_cloud"])
+    v = json.loads(res.values_json)
+    if not res.ok:
+        return False, f"fibre offset fit: {res.reason}", v
+    ctx.results["fiber_offset_m"] = float(v["fiber_offset_m"])
+    ctx.sensor(ctx.results.get("refractive_index", 1.0), ctx.results["fiber_offset_m"])
+    return True, "", v
+
+
+# ---------------------------------------------------------------- step 4
+
+
+def equatorial_scan(ctx: StepContext) -> Script:
+    """Step 4: TSP-ordered waypoints at alpha = 3 deg, tracker running (Sec. IV-D)."""
+    from capsule_actors.fiber_calibration import tissue_points
+    from capsule_actors.tour import joint_costs, solve_fast_tsp
+
+    alpha = float(ctx.config.get("scan_alpha_deg", 3.0))
+    wp = _waypoints(ctx, alpha)
+    if wp.count < 3:
+        return False, f"only {wp.count} scanning waypoints at {alpha:g} deg", {}
+    yield ("joints",)
+    tour = solve_fast_tsp(joint_costs(ctx.q_now(), wp.q), time_limit_s=0.5)
+    order = np.asarray(tour.order)
+    cap = int(ctx.config.get("scan_max_waypoints", 10_000))
+    order = order[:cap]
+    offset = ctx.results.get("fiber_offset_m", 0.0)
+    ctx.sensor(ctx.results.get("refractive_index", 1.0), 0.0, 1.0e-3 - offset)
+    ctx.guarded = True
+    rows, err = yield from _visit(ctx, wp.q[order], 3)
+    ctx.sensor(ctx.results.get("refractive_index", 1.0), offset)
+    if err:
+        return False, err, {}
+    if len(rows) < 3:
+        return False, f"only {len(rows)} waypoints gave a distance", {}
+    r = np.array(rows)
+    pts = tissue_points(r[:, 0:3], r[:, 3:6], r[:, 6], offset)
+    ctx.results["intraocular_points"] = pts
+    return True, "", {"waypoints": int(wp.count), "visited": int(order.size),
+                      "measured": len(rows), "tour_cost": float(tour.cost),
+                      "tour_method": tour.method}
+
+
+# ---------------------------------------------------------------- step 5
+
+
+def model_update(ctx: StepContext) -> Script:
+    """Refit the capsule with the equatorial points (Sec. V)."""
+    res = yield from ctx.fit("modeler", "model_update", ctx.results["intraocular_points"],
+                             params={"intraocular_weight": 1.0})
+    if not res.ok:
+        return False, res.reason, {}
+    v = json.loads(res.values_json)
+    ctx.results["capsule"].update(v)
+    return True, "", v
+
+
+# ---------------------------------------------------------------- step 6
+
+
+def cleaning(ctx: StepContext) -> Script:
+    """Sinusoidal sweep with the PI distance loop holding 1 mm (Sec. VI-D)."""
+    from capsule_actors.cleaning import CleaningConfig, plan_cleaning
+    from capsule_actors.waypoints import WaypointConfig
+
+    capsule, pupil = _scene(ctx)
+    yield ("joints",)
+    cfg = CleaningConfig(**ctx.config.get("cleaning", {}))
+    try:
+        plan = plan_cleaning(capsule, pupil, ctx.results["oct_from_base"], ctx.params,
+                             ctx.limits, WaypointConfig(alpha_rad=float(np.deg2rad(3.0))), cfg,
+                             ctx.stage_m())
+    except ValueError as exc:
+        return False, f"cleaning plan: {exc}", {}
+    traj = plan.trajectory
+    q = traj.q
+    max_s = float(ctx.config.get("cleaning_max_s", 1e9))
+    k = min(q.shape[0], int(max_s * traj.rate_hz) + 1)
+    t = np.arange(k) / traj.rate_hz
+    rows = np.column_stack([t, q[:k]])
+    offset = ctx.results.get("fiber_offset_m", 0.0)
+    yield from ctx.switch_to(1)
+    status = yield from ctx.move_to(q[0])
+    if status.state != "arrived":
+        return False, f"move to the sweep start: {status.state} {status.detail}", {}
+    ctx.sensor(ctx.results.get("refractive_index", 1.0), offset, 1.0e-3)
+    yield from ctx.wait_s(SETTLE_S)
+    ctx.guarded = True
+    start_ns = ctx.now_ns
+    status = yield from ctx.follow(rows, 1.0e-3)
+    ctx.guarded = False
+    if status.state != "finished":
+        return False, f"sweep: {status.state} {status.detail}", {}
+    return True, "", {"coverage": float(plan.coverage), "planned_duration_s": float(t[-1]),
+                      "duration_s": (ctx.now_ns - start_ns) * 1e-9, "setpoints": int(k),
+                      "truncated": bool(k < q.shape[0])}
+
+
+SCRIPTS: dict[str, Callable[[StepContext], Script]] = {
+    "registration": registration,
+    "refractive_calibration": refractive_calibration,
+    "pc_modelling": pc_modelling,
+    "fiber_offset": fiber_offset,
+    "equatorial_scan": equatorial_scan,
+    "model_update": model_update,
+    "cleaning": cleaning,
+}

@@ -1,0 +1,223 @@
+"""Controller actor: point-to-point moves and trajectory following with the
+outer PI distance loop on d3 (paper Sec. VI-D, Fig. 18).
+
+Inputs
+    ``motion_request`` (MotionRequest) from the procedure; ``control_tick``
+    (Tick, 100 Hz); ``distance_estimate`` (DistanceEstimate) and
+    ``joint_state`` (JointState), latest-value; ``safety_event`` (SafetyEvent).
+Outputs
+    ``motion_command`` (JointCommand, to the supervisor, never to the robot);
+    ``motion_status`` (MotionStatus) back to the procedure.
+State
+    The current request, the last commanded joints, the trajectory clock, the
+    PI state (:mod:`capsule_actors.distance_control`), the applied correction.
+Timing budget
+    Every 10 ms tick: one interpolation and one command; every 100 ms (10 Hz,
+    the paper's outer-loop rate) one PI step. Well under 1 ms.
+Failure
+    ``warn`` (hold) pauses the trajectory clock; ``info/clear`` resumes it from
+    the measured position; ``retract``/``fault`` abort the request (status
+    "aborted") and reset the PI. A move that does not arrive within its
+    expected time + 3 s is reported "aborted". The PI only uses estimates
+    younger than 200 ms that passed the smoother's gate; otherwise the last
+    correction is held (the supervisor's interlocks cover the rest).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+
+from capsule_actors.distance_control import (
+    DistanceControllerConfig,
+    PIState,
+    interpolate_trajectory,
+    pi_step,
+    reset_to,
+    step_towards,
+)
+from capsule_actors.kinematics import JointLimits
+from capsule_actors.messages import (
+    DistanceEstimate,
+    JointCommand,
+    JointState,
+    Message,
+    SafetyEvent,
+)
+from capsule_actors.procedure import MotionRequest, MotionStatus, f8_array
+from capsule_actors.runtime.records import Tick
+
+TICK_PERIOD_S = 0.01  # 100 Hz set-points to the 1 kHz inner loop
+PI_EVERY_TICKS = 10  # 10 Hz outer loop (paper)
+ESTIMATE_MAX_AGE_NS = 200_000_000  # 4 A-scan periods
+ARRIVAL_TOLERANCE = np.array([2e-5, 2e-5, 5e-6, 2e-5])  # rad, rad, m, rad
+SETTLE_TICKS = 10  # 100 ms inside the tolerance
+MOVE_TIMEOUT_MARGIN_S = 3.0
+RESYNC_LAG_S = 0.2  # commanded pose this far ahead of the arm (at full speed): start over
+assert PI_EVERY_TICKS * TICK_PERIOD_S == 0.1
+
+
+def _q(js: JointState) -> np.ndarray:
+    return np.array([js.theta1_rad, js.theta2_rad, js.d3_m, js.theta4_rad])
+
+
+class Controller:
+    accepts = (MotionRequest, Tick, DistanceEstimate, JointState, SafetyEvent)
+
+    def __init__(self) -> None:
+        self.limits = JointLimits()
+        self.pi_config = DistanceControllerConfig.default()
+        self.pi = PIState()
+        self.request: MotionRequest | None = None
+        self.mode = "idle"
+        self.q_cmd: np.ndarray | None = None
+        self.q_meas: np.ndarray | None = None
+        self.estimate: DistanceEstimate | None = None
+        self.paused = False
+        self.traj: np.ndarray | None = None
+        self.t_s = 0.0
+        self.correction_m = 0.0
+        self.correction_target_m = 0.0
+        self.settled = 0
+        self.deadline_ns = 0
+
+    # ------------------------------------------------------------ dispatch
+
+    def handle(self, msg: Message, now_ns: int) -> Iterable[tuple[str, Message]]:
+        if isinstance(msg, JointState):
+            self.q_meas = _q(msg)
+            return ()
+        if isinstance(msg, DistanceEstimate):
+            self.estimate = msg
+            return ()
+        if isinstance(msg, SafetyEvent):
+            return self._on_safety(msg, now_ns)
+        if isinstance(msg, MotionRequest):
+            return self._on_request(msg, now_ns)
+        assert isinstance(msg, Tick)
+        return self._on_tick(msg, now_ns)
+
+    def _status(self, state: str, now_ns: int, detail: str = "") -> tuple[str, Message]:
+        assert self.request is not None
+        return ("motion_status", MotionStatus(stamp_ns=now_ns, request_id=self.request.request_id,
+                                              state=state, detail=detail))
+
+    def _on_safety(self, msg: SafetyEvent, now_ns: int) -> list[tuple[str, Message]]:
+        if msg.level == "warn":
+            self.paused = True
+            return []
+        if msg.level == "info" and msg.reason == "clear":
+            self.paused = False
+            self.q_cmd = None  # re-synchronise on the measured position
+            return []
+        if msg.level in ("retract", "fault"):
+            out = []
+            if self.mode != "idle" and self.request is not None:
+                out.append(self._status("aborted", now_ns, f"{msg.level}: {msg.reason}"))
+            self.mode = "idle"
+            self.q_cmd = None
+            self.pi = PIState()
+            self.correction_m = self.correction_target_m = 0.0
+            return out
+        return []
+
+    def _on_request(self, msg: MotionRequest, now_ns: int) -> list[tuple[str, Message]]:
+        out = []
+        if self.mode != "idle" and self.request is not None:
+            out.append(self._status("aborted", now_ns, "superseded"))
+        self.request = msg
+        self.settled = 0
+        if msg.mode == "move":
+            target = np.array([msg.theta1_rad, msg.theta2_rad, msg.d3_m, msg.theta4_rad])
+            if not (bool(self.limits.contains(target)) and 0 < msg.speed_fraction <= 1):
+                self.mode = "idle"
+                return [*out, self._status("refused", now_ns, "target or speed out of range")]
+            self.mode = "move"
+            start = self.q_cmd if self.q_cmd is not None else self.q_meas
+            travel_s = 0.0 if start is None else float(
+                np.max(np.abs(target - start) / (self.limits.velocity * msg.speed_fraction)))
+            self.deadline_ns = now_ns + round((travel_s + MOVE_TIMEOUT_MARGIN_S) * 1e9)
+        elif msg.mode == "follow":
+            traj = f8_array(msg.trajectory, 5)
+            if traj.shape[0] < 2 or not np.all(np.diff(traj[:, 0]) > 0):
+                self.mode = "idle"
+                return [*out, self._status("refused", now_ns, "trajectory needs increasing t")]
+            self.mode = "follow"
+            self.traj = traj
+            self.t_s = float(traj[0, 0])
+            self.pi = reset_to(PIState(), float(traj[0, 3]))
+            self.correction_m = self.correction_target_m = 0.0
+        else:  # hold / stop
+            self.mode = "idle"
+        return out
+
+    # ------------------------------------------------------------ periodic
+
+    def _on_tick(self, tick: Tick, now_ns: int) -> list[tuple[str, Message]]:
+        if self.q_meas is None or self.paused or self.mode == "idle":
+            return []
+        if self.q_cmd is None or self._diverged():
+            self.q_cmd = self.q_meas.copy()
+        if self.mode == "move":
+            return self._tick_move(now_ns)
+        return self._tick_follow(tick, now_ns)
+
+    def _diverged(self) -> bool:
+        """The arm is far from what we commanded (commands refused, a retract): re-sync."""
+        assert self.q_cmd is not None and self.q_meas is not None
+        lag_s = np.abs(self.q_cmd - self.q_meas) / self.limits.velocity
+        return bool(np.max(lag_s) > RESYNC_LAG_S)
+
+    def _command(self, q: np.ndarray, now_ns: int, source: str) -> tuple[str, Message]:
+        self.q_cmd = q
+        return ("motion_command", JointCommand(stamp_ns=now_ns, theta1_rad=float(q[0]),
+                                               theta2_rad=float(q[1]), d3_m=float(q[2]),
+                                               theta4_rad=float(q[3]), source=source))
+
+    def _tick_move(self, now_ns: int) -> list[tuple[str, Message]]:
+        req = self.request
+        assert req is not None and self.q_cmd is not None and self.q_meas is not None
+        target = np.array([req.theta1_rad, req.theta2_rad, req.d3_m, req.theta4_rad])
+        out = []
+        if not np.array_equal(self.q_cmd, target):
+            nxt = step_towards(self.q_cmd, target, self.limits.velocity * req.speed_fraction,
+                               TICK_PERIOD_S)
+            out.append(self._command(nxt, now_ns, "controller:move"))
+        if np.all(np.abs(self.q_meas - target) <= ARRIVAL_TOLERANCE):
+            self.settled += 1
+        else:
+            self.settled = 0
+        if self.settled >= SETTLE_TICKS:
+            self.mode = "idle"
+            out.append(self._status("arrived", now_ns))
+        elif now_ns > self.deadline_ns:
+            self.mode = "idle"
+            err = np.abs(self.q_meas - target)
+            out.append(self._status("aborted", now_ns, f"did not arrive: |q - target| = {err}"))
+        return out
+
+    def _tick_follow(self, tick: Tick, now_ns: int) -> list[tuple[str, Message]]:
+        req, traj = self.request, self.traj
+        assert req is not None and traj is not None
+        self.t_s += TICK_PERIOD_S
+        ff = interpolate_trajectory(traj, self.t_s)
+        if req.distance_control and tick.seq % PI_EVERY_TICKS == 0:
+            est = self.estimate
+            if est is not None and not est.innovation_gated \
+                    and now_ns - est.stamp_ns <= ESTIMATE_MAX_AGE_NS:
+                self.pi, res = pi_step(self.pi, self.pi_config, est.distance_m, float(ff[2]),
+                                       req.setpoint_m)
+                self.correction_target_m = res.correction_m
+        # Spread the 10 Hz correction over the 100 Hz set-points at the PI's rate limit.
+        step = self.pi_config.rate_limit_m_s * TICK_PERIOD_S
+        delta = self.correction_target_m - self.correction_m
+        self.correction_m += max(-step, min(step, delta))
+        q = ff.copy()
+        q[2] = min(max(q[2] + self.correction_m, self.pi_config.d3_min_m),
+                   self.pi_config.d3_max_m)
+        out = [self._command(q, now_ns, "controller:follow")]
+        if self.t_s >= traj[-1, 0]:
+            self.mode = "idle"
+            out.append(self._status("finished", now_ns))
+        return out

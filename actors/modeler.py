@@ -1,0 +1,131 @@
+"""Modeller actor: the capsule model from a V-scan, and its update with
+intraocular points (paper Sec. IV Step 2, Sec. V).
+
+Inputs
+    ``fit_request_modeler`` (FitRequest) from the procedure; ``volume`` (Volume).
+Outputs
+    ``fit_result_modeler`` (FitResult).
+Kinds
+    ``pc_model``: the next Volume whose ``seq`` is the request id is segmented
+    (:func:`capsule_actors.segmentation.segment_vscan`), the cornea fitted and
+    every layer corrected segment by segment (Snell + Fermat,
+    :mod:`capsule_actors.refraction`) with the calibrated medium index
+    (``params.medium_index``, ``params.cornea_index``), the pupil estimated from
+    the iris (:func:`capsule_actors.capsule_model.estimate_pupil`) and the
+    posterior capsule fitted with an ellipsoid under the pupil prior. Values:
+    ``center_m``, ``radii_m``, ``rotation`` (9), ``residual_rms_m``, ``n_points``,
+    ``pupil_center_m``, ``pupil_axis``, ``pupil_radius_m``; ``data`` = the
+    corrected PC cloud (rows of 3, float64) for the fibre-offset fit.
+    ``model_update``: rows of 3 intraocular capsule points (OCT frame) ->
+    :func:`capsule_actors.capsule_model.update_capsule_fit` on the kept fit.
+State
+    The last capsule fit (so an update reuses its points, weights and prior);
+    pending V-scan requests.
+Timing budget
+    Segmentation + correction + fit of one V-scan: about a second of CPU; the
+    virtual clock does not advance meanwhile.
+Failure
+    Any stage that fails on data answers ``ok=False`` naming the stage.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+
+from capsule_actors.messages import Message, Volume
+from capsule_actors.procedure import FitRequest, FitResult, f8_array, f8_bytes
+
+OUT = "fit_result_modeler"
+MAX_PENDING = 16
+
+
+def _ellipsoid_values(fit: Any) -> dict[str, Any]:
+    e = fit.ellipsoid
+    return {"center_m": e.center_m.tolist(), "radii_m": e.radii_m.tolist(),
+            "rotation": e.rotation.ravel().tolist(), "residual_rms_m": float(fit.residual_rms_m),
+            "n_points": int(fit.n_points)}
+
+
+class Modeler:
+    accepts = (FitRequest, Volume)
+
+    def __init__(self) -> None:
+        self.pending: dict[int, dict[str, Any]] = {}
+        self.fit: Any = None
+
+    def handle(self, msg: Message, now_ns: int) -> Iterable[tuple[str, Message]]:
+        if isinstance(msg, Volume):
+            if msg.seq not in self.pending:
+                return ()
+            params = self.pending.pop(msg.seq)
+            ok, reason, values, cloud = self._pc_model(msg, params)
+            return [(OUT, FitResult(stamp_ns=now_ns, request_id=msg.seq, kind="pc_model", ok=ok,
+                                    reason=reason, values_json=json.dumps(values), columns=3,
+                                    data=f8_bytes(cloud)))]
+        assert isinstance(msg, FitRequest)
+        if msg.kind == "pc_model":
+            if len(self.pending) >= MAX_PENDING:
+                return [(OUT, FitResult(stamp_ns=now_ns, request_id=msg.request_id,
+                                        kind=msg.kind, ok=False, reason="too many pending"))]
+            self.pending[msg.request_id] = json.loads(msg.params_json)
+            return ()
+        if msg.kind != "model_update":
+            raise ValueError(f"modeler: unknown fit kind {msg.kind!r}")
+        ok, reason, values = self._update(f8_array(msg.data, 3), json.loads(msg.params_json))
+        return [(OUT, FitResult(stamp_ns=now_ns, request_id=msg.request_id, kind=msg.kind, ok=ok,
+                                reason=reason, values_json=json.dumps(values)))]
+
+    def _pc_model(self, vol: Volume, params: dict[str, Any]
+                  ) -> tuple[bool, str, dict[str, Any], np.ndarray]:
+        from capsule_actors.capsule_model import (
+            CapsulePrior,
+            estimate_pupil,
+            fit_capsule_ellipsoid,
+        )
+        from capsule_actors.refraction import correct_vscan_points, fit_cornea
+        from capsule_actors.segmentation import segment_vscan
+
+        empty = np.zeros((0, 3))
+        voxels = np.frombuffer(vol.voxels, dtype=np.uint8).reshape(vol.shape)
+        seg = segment_vscan(voxels, vol.voxel_size_m, vol.origin_m)
+        if not seg.ok:
+            return False, f"segmentation: {seg.reason}", {}, empty
+        cornea = fit_cornea(seg.cornea_outer.points_m, seg.cornea_inner.points_m,
+                            float(params["cornea_index"]))
+        if not cornea.ok:
+            return False, f"cornea: {cornea.reason}", {}, empty
+        n_medium = float(params["medium_index"])
+        pc = correct_vscan_points(seg.posterior_capsule.points_m, cornea, n_medium)
+        pc_pts = pc.points_m[pc.valid]
+        iris = correct_vscan_points(seg.iris.points_m, cornea, n_medium) \
+            if seg.iris.n_points else None
+        iris_pts = iris.points_m[iris.valid] if iris is not None else empty
+        pupil = estimate_pupil(iris_pts, pc_pts) if iris_pts.shape[0] and pc_pts.shape[0] \
+            else None
+        if pupil is None or not pupil.ok:
+            return False, f"pupil: {pupil.reason if pupil else 'no iris points'}", {}, empty
+        fit = fit_capsule_ellipsoid(pc_pts, pupil.center_m, pupil.axis, CapsulePrior())
+        if not fit.ok:
+            return False, f"capsule fit: {fit.reason}", {}, empty
+        self.fit = fit
+        values = _ellipsoid_values(fit)
+        values.update({"pupil_center_m": pupil.center_m.tolist(),
+                       "pupil_axis": pupil.axis.tolist(), "pupil_radius_m": pupil.radius_m,
+                       "n_iris_points": int(iris_pts.shape[0])})
+        return True, "", values, pc_pts
+
+    def _update(self, points: np.ndarray, params: dict[str, Any]
+                ) -> tuple[bool, str, dict[str, Any]]:
+        from capsule_actors.capsule_model import update_capsule_fit
+
+        if self.fit is None:
+            return False, "no capsule fit to update", {}
+        fit = update_capsule_fit(self.fit, points, float(params.get("intraocular_weight", 1.0)))
+        if not fit.ok:
+            return False, f"capsule refit: {fit.reason}", {}
+        self.fit = fit
+        return True, "", _ellipsoid_values(fit)

@@ -1,0 +1,53 @@
+"""Smoother actor: Kalman filter on the tracker distance, gated before update.
+
+Inputs
+    ``distance`` (Distance) from the tracker; ``joint_state`` (JointState),
+    latest-value, for the d3 input (insertion shortens the distance 1:1).
+Outputs
+    ``distance_estimate`` (DistanceEstimate): one per Distance once the filter
+    is initialised; ``innovation_gated`` True when that measurement was rejected
+    (second tissue, garbage) and the value is a prediction.
+State
+    :class:`capsule_actors.smoother.SmootherState`, the latest d3.
+Timing budget
+    One 2-state predict/update (~50 µs with filterpy) per A-scan at 20 Hz.
+Failure
+    Before the first usable measurement nothing is published (the supervisor's
+    stale deadline applies). A handler exception restarts the actor (the
+    filter re-initialises from the next measurement).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from capsule_actors.messages import Distance, DistanceEstimate, JointState, Message
+from capsule_actors.smoother import SmootherConfig, SmootherState, smoother_step
+
+
+class Smoother:
+    accepts = (Distance, JointState)
+
+    def __init__(self, measurement_sigma_m: float | None = None,
+                 accel_sigma_m_s2: float | None = None, gate_sigma: float | None = None) -> None:
+        kw = {k: v for k, v in (("measurement_sigma_m", measurement_sigma_m),
+                                ("accel_sigma_m_s2", accel_sigma_m_s2),
+                                ("gate_sigma", gate_sigma)) if v is not None}
+        self.config = SmootherConfig(**kw)
+        self.state = SmootherState.empty()
+        self.d3_m: float | None = None
+
+    def handle(self, msg: Message, now_ns: int) -> Iterable[tuple[str, Message]]:
+        if isinstance(msg, JointState):
+            self.d3_m = msg.d3_m
+            return ()
+        assert isinstance(msg, Distance)
+        if self.state.initialised and msg.stamp_ns < self.state.stamp_ns:
+            return ()  # an out-of-order A-scan is older than what we know
+        self.state, out = smoother_step(self.state, msg.distance_m, msg.found, msg.stamp_ns,
+                                        self.config, self.d3_m)
+        if not self.state.initialised:
+            return ()
+        return [("distance_estimate", DistanceEstimate(
+            stamp_ns=msg.stamp_ns, distance_m=out.distance_m, velocity_m_s=out.velocity_m_s,
+            sigma_m=out.sigma_m, innovation_gated=out.gated))]

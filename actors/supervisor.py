@@ -1,0 +1,204 @@
+"""Supervisor actor: the only path to the robot; every interlock lives here.
+
+Inputs
+    ``motion_command`` (JointCommand) from the controller; ``joint_state``
+    (JointState); ``distance`` (Distance: its stamp is the last A-scan's);
+    ``distance_estimate`` (DistanceEstimate); ``pressure`` (Pressure);
+    ``switch_command`` / ``switch_state``; ``procedure_status``
+    (ProcedureStatus: arms the distance interlocks); ``safety_tick`` (Tick,
+    100 Hz, for the deadlines).
+Outputs
+    ``robot_command`` (JointCommand): forwarded commands, the supervisor's own
+    ``supervisor:hold`` and ``supervisor:retract``; ``safety_event``
+    (SafetyEvent) when a finding starts, and ``info/clear`` when all have ended.
+State
+    Latest observations, the active findings, hold / retract latch / fault.
+Timing budget
+    The rules of :mod:`capsule_actors.safety` on each tick and message:
+    a few µs; the 100 Hz tick bounds the reaction latency to 10 ms.
+Failure
+    ``warn`` holds (only pure withdrawal passes), ``retract`` backs out along
+    the shaft and refuses motion until clear for ``retract_hold_s``, ``fault``
+    retracts and refuses everything for the rest of the run (the run command
+    halts the arm and exits 1). This actor is never restarted: its
+    supervision policy escalates, which ends the run as a system fault.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from capsule_actors.messages import (
+    Distance,
+    DistanceEstimate,
+    JointCommand,
+    JointState,
+    Message,
+    Pressure,
+    SafetyEvent,
+    SwitchCommand,
+    SwitchState,
+)
+from capsule_actors.procedure import ProcedureStatus
+from capsule_actors.runtime.records import Tick
+from capsule_actors.safety import (
+    Finding,
+    SafetyLimits,
+    allowed_while_holding,
+    check_command,
+    check_distance,
+    check_iop,
+    check_joint_state,
+    check_switch,
+    encoder_frozen,
+    hold_command,
+    rank,
+    retract_command,
+    worst,
+)
+
+JOINT_STATE_GRACE_NS = 1_000_000_000  # the robot must report within 1 s of start
+SETPOINT_PERIOD_S = 0.01  # the controller's set-point period: credit for the first command
+
+
+class Supervisor:
+    accepts = (JointCommand, JointState, Distance, DistanceEstimate, Pressure, SwitchCommand,
+               SwitchState, ProcedureStatus, Tick)
+
+    def __init__(self, following_error_max_m: float = 200e-6, iop_target_pa: float | None = None,
+                 switch_echo_timeout_s: float = 0.1) -> None:
+        kw = {"following_error_max_m": following_error_max_m,
+              "switch_echo_timeout_s": switch_echo_timeout_s}
+        if iop_target_pa is not None:
+            kw["iop_target_pa"] = iop_target_pa
+        self.limits = SafetyLimits(**kw)
+        self.js: JointState | None = None
+        self.frozen_since_ns: int | None = None
+        self.last_forwarded: JointCommand | None = None
+        self.ascan_ns: int | None = None
+        self.distance_m: float | None = None
+        self.gated = 0
+        self.iop_pa: float | None = None
+        self.switch_requested: int | None = None
+        self.switch_requested_ns: int | None = None
+        self.switch_echo: int | None = None
+        self.guarded = False
+        self.active: dict[str, str] = {}  # reason -> level
+        self.holding = False
+        self.retract_until_ns = -1
+        self.faulted = False
+        self.first_ns: int | None = None
+        self.refused = 0
+        self.forwarded = 0
+        self.refusing: set[str] = set()  # command findings reported since the last forward
+
+    # ------------------------------------------------------------ dispatch
+
+    def handle(self, msg: Message, now_ns: int) -> Iterable[tuple[str, Message]]:
+        if self.first_ns is None:
+            self.first_ns = now_ns
+        if isinstance(msg, JointCommand):
+            return self._gate(msg, now_ns)
+        if isinstance(msg, JointState):
+            if self.js is not None and encoder_frozen(self.js, msg, self.last_forwarded,
+                                                      self.limits):
+                if self.frozen_since_ns is None:
+                    self.frozen_since_ns = self.js.stamp_ns
+            else:
+                self.frozen_since_ns = None
+            self.js = msg
+        elif isinstance(msg, Distance):
+            self.ascan_ns = msg.stamp_ns
+        elif isinstance(msg, DistanceEstimate):
+            self.distance_m = msg.distance_m
+            self.gated = self.gated + 1 if msg.innovation_gated else 0
+        elif isinstance(msg, Pressure):
+            self.iop_pa = msg.iop_pa
+        elif isinstance(msg, SwitchCommand):
+            self.switch_requested = msg.channel
+            self.switch_requested_ns = now_ns
+        elif isinstance(msg, SwitchState):
+            self.switch_echo = msg.channel
+        elif isinstance(msg, ProcedureStatus):
+            if msg.distance_guarded and not self.guarded:
+                self.gated = 0
+            self.guarded = msg.distance_guarded
+            return ()
+        return self._evaluate(now_ns)
+
+    # ------------------------------------------------------------ rules
+
+    def findings(self, now_ns: int) -> list[Finding]:
+        lim = self.limits
+        out: list[Finding] = []
+        if self.js is not None or now_ns - (self.first_ns or now_ns) > JOINT_STATE_GRACE_NS:
+            out += check_joint_state(self.js, now_ns, lim, self.frozen_since_ns)
+        out += check_iop(self.iop_pa, lim)
+        out += check_switch(self.switch_requested, self.switch_echo, self.switch_requested_ns,
+                            now_ns, lim)
+        if self.guarded:
+            out += check_distance(self.distance_m, self.gated, self.ascan_ns, now_ns, lim)
+        return out
+
+    def _event(self, f: Finding, now_ns: int) -> tuple[str, Message]:
+        return ("safety_event", SafetyEvent(stamp_ns=now_ns, level=f.level, reason=f.reason,
+                                            detail=f.detail))
+
+    def _evaluate(self, now_ns: int) -> list[tuple[str, Message]]:
+        if self.faulted:
+            return []
+        findings = self.findings(now_ns)
+        out: list[tuple[str, Message]] = []
+        current: dict[str, str] = {}
+        for f in findings:
+            if rank(f.level) > rank(current.get(f.reason, "")):
+                current[f.reason] = f.level
+            if rank(f.level) > rank(self.active.get(f.reason, "")):
+                out.append(self._event(f, now_ns))
+        self.active = current
+        level = worst(list(current.values()))
+        if level == "fault":
+            self.faulted = True
+            if self.js is not None:
+                out.append(("robot_command", retract_command(self.js, self.limits, now_ns)))
+            return out
+        if level == "retract":
+            if now_ns >= self.retract_until_ns and self.js is not None:
+                out.append(("robot_command", retract_command(self.js, self.limits, now_ns)))
+            self.retract_until_ns = now_ns + round(self.limits.retract_hold_s * 1e9)
+            self.holding = True
+            return out
+        if level == "warn":
+            if not self.holding and self.js is not None:
+                out.append(("robot_command", hold_command(self.js, now_ns)))
+                self.last_forwarded = None
+            self.holding = True
+            return out
+        if self.holding and now_ns >= self.retract_until_ns:
+            self.holding = False
+            out.append(("safety_event", SafetyEvent(stamp_ns=now_ns, level="info", reason="clear",
+                                                    detail="all interlocks clear")))
+        return out
+
+    def _gate(self, cmd: JointCommand, now_ns: int) -> list[tuple[str, Message]]:
+        if self.faulted or now_ns < self.retract_until_ns or self.js is None:
+            self.refused += 1
+            return []
+        # No forwarded command yet (start, after a hold): the measured pose is the reference.
+        if self.last_forwarded is not None:
+            problems = check_command(cmd, self.last_forwarded, self.limits)
+        else:
+            problems = check_command(cmd, hold_command(self.js, self.js.stamp_ns), self.limits,
+                                     SETPOINT_PERIOD_S)
+        if problems:
+            self.refused += 1
+            out = [self._event(f, now_ns) for f in problems if f.reason not in self.refusing]
+            self.refusing |= {f.reason for f in problems}
+            return out
+        if self.holding and not allowed_while_holding(cmd, self.js):
+            self.refused += 1
+            return []
+        self.refusing = set()
+        self.last_forwarded = cmd
+        self.forwarded += 1
+        return [("robot_command", cmd)]

@@ -1,0 +1,61 @@
+"""Tracker actor: the paper's window-search edge tracker on each A-scan.
+
+Inputs
+    ``ascan`` (AScanBlock, validated by acquisition); ``sensor_config``
+    (SensorConfig) from the procedure: refractive index, fibre offset,
+    optional re-centring of the search window.
+Outputs
+    ``distance`` (Distance): physical distance ``optical / n + fiber_offset_m``,
+    i.e. from the fibre end before the fibre-offset calibration and from the
+    metal tooltip after it; ``found`` False when the window search kept its
+    previous value; ``stamp_ns`` is the A-scan's acquisition time.
+State
+    :class:`capsule_actors.tracker.TrackerState`, the tracker config.
+Timing budget
+    One zero-phase filter + derivative over 1024 samples (~0.2 ms) per A-scan
+    at 20 Hz.
+Failure
+    A handler exception is a bug; supervision restarts the actor (fresh
+    state, wide window) with backoff, and the stale-A-scan interlock covers
+    the gap.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from capsule_actors.messages import AScanBlock, Distance, Message, f32_array
+from capsule_actors.procedure import SensorConfig
+from capsule_actors.tracker import TrackerConfig, TrackerState, track
+
+
+class Tracker:
+    accepts = (AScanBlock, SensorConfig)
+
+    def __init__(self, initial_distance_m: float = 2.0e-3, gain: float = 4.0) -> None:
+        self.config = TrackerConfig(gain=gain)
+        self.fiber_offset_m = 0.0
+        self.state = self._acquire(initial_distance_m)
+
+    def _acquire(self, distance_m: float) -> TrackerState:
+        # Start with the widest window: the first A-scans search for the tissue.
+        return TrackerState(distance_m * self.config.refractive_index,
+                            self.config.max_window_half_width_m)
+
+    def handle(self, msg: Message, now_ns: int) -> Iterable[tuple[str, Message]]:
+        if isinstance(msg, SensorConfig):
+            physical_m = self.state.optical_distance_m / self.config.refractive_index
+            self.config = self.config.with_refractive_index(msg.refractive_index)
+            self.fiber_offset_m = msg.fiber_offset_m
+            if msg.expected_distance_m > 0:
+                self.state = self._acquire(msg.expected_distance_m - self.fiber_offset_m)
+            else:  # keep the physical window centre under the new index
+                self.state = TrackerState(physical_m * self.config.refractive_index,
+                                          self.state.window_half_width_m, self.state.misses)
+            return ()
+        assert isinstance(msg, AScanBlock)
+        self.state, res = track(self.state, f32_array(msg.samples), msg.sample_spacing_m,
+                                self.config)
+        return [("distance", Distance(stamp_ns=msg.stamp_ns, seq=msg.seq,
+                                      distance_m=res.distance_m + self.fiber_offset_m,
+                                      found=res.found, window_m=self.state.window_half_width_m))]

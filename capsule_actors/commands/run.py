@@ -1,0 +1,381 @@
+"""``capsule-actors run``: a simulated procedure on the virtual clock, recorded to MCAP.
+
+Exit codes: 0 the procedure completed; 1 the supervisor faulted (unsafe run)
+or the procedure aborted; 2 bad input (scenario, fault spec, output path).
+The recording is closed on every path (errors, faults, Ctrl-C) by the
+runtime; it replays with ``capsule-actors replay FILE --verify``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+# Modules each step's algorithm lives in; a step whose module is missing is skipped.
+STEP_MODULES: dict[str, tuple[str, ...]] = {
+    "registration": ("capsule_actors.tooltip", "capsule_actors.registration"),
+    "refractive_calibration": ("capsule_actors.tracker", "capsule_actors.refractive_calibration"),
+    "pc_modelling": ("capsule_actors.segmentation", "capsule_actors.refraction",
+                     "capsule_actors.capsule_model"),
+    "fiber_offset": ("capsule_actors.fiber_calibration", "capsule_actors.waypoints"),
+    "equatorial_scan": ("capsule_actors.waypoints", "capsule_actors.tour"),
+    "model_update": ("capsule_actors.capsule_model",),
+    "cleaning": ("capsule_actors.cleaning", "capsule_actors.trajectory"),
+}
+PAPER_TRACKING_WITH_CONTROL_UM = 47.0  # paper Sec. VI-D
+PAPER_TRACKING_WITHOUT_CONTROL_UM = 763.0
+DEFAULT_DURATION_S = 900.0  # virtual seconds; a full default run needs far less
+
+
+def add_parser(subparsers: Any) -> None:
+    p = subparsers.add_parser("run", help="run a simulated procedure (virtual clock) and record it",
+                              description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: built-in phantom)")
+    p.add_argument("--seed", type=int, default=None, help="run seed (default: the scenario's)")
+    p.add_argument("--inject", action="append", default=[], metavar="FAULT",
+                   help="fault NAME@T[:DURATION][,KEY=VALUE...], repeatable")
+    p.add_argument("--out", metavar="FILE.mcap", help="recording path (default runs/...)")
+    p.add_argument("--duration", type=float, default=DEFAULT_DURATION_S, metavar="S",
+                   help=f"cap on simulated seconds (default {DEFAULT_DURATION_S:g})")
+    p.add_argument("--realtime", action="store_true", help="wall clock instead of virtual")
+    p.add_argument("--quick", action="store_true", help="fewer poses and waypoints (tests)")
+    p.add_argument("--skip", action="append", default=[], metavar="STEP",
+                   help="skip a procedure step, repeatable")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--no-progress", action="store_true", help="no live progress display")
+    p.set_defaults(func=run)
+
+
+def available_steps() -> tuple[tuple[str, ...], dict[str, str]]:
+    """Steps whose algorithm modules import, and why the others do not."""
+    ok, missing = [], {}
+    for step, modules in STEP_MODULES.items():
+        for name in modules:
+            try:
+                importlib.import_module(name)
+            except ModuleNotFoundError as exc:
+                missing[step] = f"module {exc.name} not available"
+                break
+        else:
+            ok.append(step)
+    return tuple(ok), missing
+
+
+def _out_path(args: argparse.Namespace, seed: int) -> Path:
+    from capsule_actors.errors import BadInput
+
+    if args.out:
+        path = Path(args.out)
+    else:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        path = Path("runs") / f"run-seed{seed}-{stamp}.mcap"
+        for k in range(1, 100):
+            if not path.exists():
+                break
+            path = Path("runs") / f"run-seed{seed}-{stamp}-{k}.mcap"
+    if path.exists():
+        raise BadInput(f"--out {path}: file exists (recordings are never overwritten)")
+    if not path.parent.exists():
+        if args.out:
+            raise BadInput(f"--out {path}: directory {path.parent} does not exist")
+        path.parent.mkdir(parents=True)
+    return path
+
+
+def run(args: argparse.Namespace) -> int:
+    from capsule_actors.errors import BadInput, UnsafeRun
+    from capsule_actors.faults import parse_inject
+    from capsule_actors.procedure import STEPS
+    from capsule_actors.scenario import load_scenario
+
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise BadInput(f"--duration: expected seconds > 0, got {args.duration!r}")
+    unknown = sorted(set(args.skip) - set(STEPS))
+    if unknown:
+        raise BadInput(f"--skip: unknown step(s) {unknown}; steps are {list(STEPS)}")
+    faults = []
+    for text in args.inject:
+        try:
+            faults.append(parse_inject(text))
+        except ValueError as exc:
+            raise BadInput(f"--inject {text!r}: {exc}") from exc
+    scenario = load_scenario(args.scenario, seed=args.seed, faults=tuple(faults))
+    out = _out_path(args, scenario.seed)
+    steps, missing = available_steps()
+    outcome = simulate_procedure(scenario, out, quick=args.quick, available=steps,
+                                 skip=tuple(args.skip), duration_s=args.duration,
+                                 realtime=args.realtime,
+                                 progress=not args.no_progress and sys.stderr.isatty())
+    outcome["missing_algorithms"] = missing
+    error = outcome.pop("error")
+    if args.json:
+        print(json.dumps(outcome, indent=2, sort_keys=True, default=float))
+    else:
+        print_summary(outcome)
+    if error is not None:
+        raise error
+    if outcome["faulted"]:
+        raise UnsafeRun(f"supervisor fault: {outcome['fault_reason']} (recording {out})")
+    if outcome["phase"] != "done":
+        print(f"capsule-actors run: procedure {outcome['phase']}: {outcome['abort_reason']}",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
+                       available: tuple[str, ...], skip: tuple[str, ...] = (),
+                       duration_s: float = DEFAULT_DURATION_S, realtime: bool = False,
+                       progress: bool = False) -> dict[str, Any]:
+    """Run the procedure on the simulated world; return the measured summary."""
+    import anyio
+
+    from capsule_actors.drivers.sim_world import SimWorld
+    from capsule_actors.errors import CapsuleError
+    from capsule_actors.runtime.clock import VirtualClock, WallClock, run_virtual, run_wall
+    from capsule_actors.runtime.graph import GraphError
+    from capsule_actors.runtime.kernel import run_graph
+    from capsule_actors.wiring import Monitor, RunOptions, build_graph, preop_world
+
+    monitor = Monitor()
+    box: dict[str, Any] = {}
+    options = RunOptions(seed=scenario.seed, quick=quick, available_steps=available,
+                         skip_steps=skip,
+                         preop_in_air="registration" in available and "registration" not in skip)
+
+    async def main() -> None:
+        clock = WallClock() if realtime else VirtualClock()
+        monitor.stop = anyio.Event()
+        world = SimWorld.from_scenario(scenario, clock.now_ns)
+        if "registration" in available and "registration" not in skip:
+            preop_world(world, monitor)
+        graph = build_graph(scenario, world, options, monitor)
+        box["world"] = world
+        wall0 = time.monotonic()
+        try:
+            box["result"] = await run_graph(graph, duration_s=duration_s, record=out,
+                                            clock=clock, stop=monitor.stop)
+        except CapsuleError as exc:  # the recording is closed; summarise, then report it
+            if isinstance(exc, GraphError):
+                raise
+            box["error"] = exc
+        box["wall_s"] = time.monotonic() - wall0
+
+    display = _Progress(monitor) if progress else None
+    try:
+        if display is not None:
+            display.start()
+        if realtime:
+            run_wall(main)
+        else:
+            run_virtual(main)
+    finally:
+        if display is not None:
+            display.stop()
+    summary = summarise(scenario, monitor, box["world"], box.get("result"), box["wall_s"], out)
+    summary["error"] = box.get("error")
+    return summary
+
+
+# ------------------------------------------------------------------ summary
+
+
+def _figures(monitor: Any) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for rep in monitor.step_reports:
+        out[rep.step] = {"ok": rep.ok, "reason": rep.reason, **json.loads(rep.figures_json)}
+    return out
+
+
+def _tracking(monitor: Any, world: Any, scenario: Any) -> dict[str, Any]:
+    import numpy as np
+
+    rows = monitor.cleaning_distances
+    if not rows:
+        return {}
+    measured = np.array([r[2] for r in rows])
+    truth_by_seq = {t.seq: t.true_distance_m for t in world.ascan_truth}
+    true_tip = np.array([truth_by_seq[r[1]] + scenario.noise.fiber_offset_m
+                         for r in rows if r[1] in truth_by_seq
+                         and math.isfinite(truth_by_seq[r[1]])])
+    err_m = np.abs(measured - 1e-3)
+    out = {"samples": int(measured.size),
+           "measured_mean_abs_error_um": float(err_m.mean() * 1e6),
+           "measured_rms_error_um": float(np.sqrt(np.mean(err_m**2)) * 1e6)}
+    if true_tip.size:
+        terr = np.abs(true_tip - 1e-3)
+        out.update({"true_samples": int(true_tip.size),
+                    "true_mean_abs_error_um": float(terr.mean() * 1e6),
+                    "true_rms_error_um": float(np.sqrt(np.mean(terr**2)) * 1e6),
+                    "true_min_distance_um": float(true_tip.min() * 1e6)})
+    return out
+
+
+def _capsule_error(figures: dict[str, Any], world: Any) -> dict[str, Any]:
+    """RMS distance from the true capsule surface to the fitted model (hidden truth)."""
+    import numpy as np
+
+    from capsule_actors.geometry import Ellipsoid
+
+    out = {}
+    true_caps = world.eye.capsule
+    u = np.random.default_rng(0).normal(size=(4000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    surface = true_caps.center_m + (u * true_caps.radii_m) @ true_caps.rotation.T
+    for step in ("pc_modelling", "model_update"):
+        v = figures.get(step)
+        if not v or not v.get("ok") or "center_m" not in v:
+            continue
+        fitted = Ellipsoid(np.array(v["center_m"]), np.array(v["radii_m"]),
+                           np.array(v["rotation"]).reshape(3, 3) if "rotation" in v
+                           else np.eye(3))
+        d = np.linalg.norm(fitted.closest_point(surface) - surface, axis=1)
+        out[f"{step}_rms_um"] = float(np.sqrt(np.mean(d**2)) * 1e6)
+        out[f"{step}_radii_mm"] = [r * 1e3 for r in v["radii_m"]]
+    out["true_radii_mm"] = [r * 1e3 for r in true_caps.radii_m]
+    return out
+
+
+def summarise(scenario: Any, monitor: Any, world: Any, result: Any, wall_s: float,
+              out: Path | None) -> dict[str, Any]:
+    from collections import Counter
+
+    from capsule_actors.procedure import STEPS
+
+    status = monitor.status
+    figures = _figures(monitor)
+    step_states = dict(zip(STEPS, status.step_states, strict=True)) if status else {}
+    refr = figures.get("refractive_calibration", {})
+    reg = figures.get("registration", {})
+    events = Counter(f"{e.level}:{e.reason}" for e in monitor.safety_events)
+    drops = {k: v for k, v in result.drops.items() if v} if result is not None else {}
+    now_ns = world.now_ns()
+    return {
+        "recording": str(out) if out else None,
+        "seed": scenario.seed,
+        "phase": status.phase if status else "not started",
+        "abort_reason": status.detail if status else "",
+        "faulted": monitor.faulted,
+        "fault_reason": monitor.fault_reason,
+        "steps": step_states,
+        "step_figures": figures,
+        "refractive_index": refr.get("refractive_index"),
+        "refractive_index_truth": scenario.eye.medium_index,
+        "registration_residual_um": (reg["residual_rms_m"] * 1e6
+                                     if reg.get("residual_rms_m") is not None else None),
+        "capsule_map": _capsule_error(figures, world),
+        "tracking": _tracking(monitor, world, scenario),
+        "coverage": figures.get("cleaning", {}).get("coverage"),
+        "simulated_s": (now_ns - world.start_ns) * 1e-9,
+        "wall_s": wall_s,
+        "safety_events": dict(sorted(events.items())),
+        "drops": drops,
+        "device_errors": dict(sorted(monitor.device_errors.items())),
+        "restarts": {k: v for k, v in result.restarts.items() if v} if result else {},
+    }
+
+
+def _fmt(value: Any, spec: str, unit: str = "") -> str:
+    if value is None:
+        return "n/a"
+    return f"{value:{spec}}{unit}"
+
+
+def print_summary(s: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    table = Table(title=f"capsule-actors run (seed {s['seed']}): {s['phase']}")
+    table.add_column("step")
+    table.add_column("state")
+    table.add_column("figures / reason")
+    for step, state in s["steps"].items():
+        fig = s["step_figures"].get(step, {})
+        reason = fig.get("reason", "") or s["missing_algorithms"].get(step, "")
+        table.add_row(step, state, reason or _step_line(step, fig))
+    console.print(table)
+    t = s["tracking"]
+    cm = s["capsule_map"]
+    lines = [
+        f"refractive index   {_fmt(s['refractive_index'], '.4f')}  "
+        f"(hidden truth {s['refractive_index_truth']:.4f})",
+        f"registration RMS   {_fmt(s['registration_residual_um'], '.1f', ' um')}",
+        f"capsule map RMS    V-scan model {_fmt(cm.get('pc_modelling_rms_um'), '.0f', ' um')}, "
+        f"after update {_fmt(cm.get('model_update_rms_um'), '.0f', ' um')} (vs true surface)",
+        f"distance tracking  |d - 1 mm| measured mean "
+        f"{_fmt(t.get('measured_mean_abs_error_um'), '.1f')} / RMS "
+        f"{_fmt(t.get('measured_rms_error_um'), '.1f', ' um')}; true mean "
+        f"{_fmt(t.get('true_mean_abs_error_um'), '.1f')} / RMS "
+        f"{_fmt(t.get('true_rms_error_um'), '.1f', ' um')}  (paper: "
+        f"{PAPER_TRACKING_WITH_CONTROL_UM:g} um with control, "
+        f"{PAPER_TRACKING_WITHOUT_CONTROL_UM:g} um without)",
+        f"coverage           {_fmt(s['coverage'], '.1%')}",
+        f"duration           {s['simulated_s']:.1f} s simulated, {s['wall_s']:.1f} s wall",
+        f"safety events      {s['safety_events'] or 'none'}",
+        f"drops              {s['drops'] or 'none'}",
+        f"recording          {s['recording']}",
+    ]
+    if s["faulted"]:
+        lines.append(f"FAULT              {s['fault_reason']}")
+    for line in lines:
+        console.print(line, highlight=False)
+
+
+def _step_line(step: str, fig: dict[str, Any]) -> str:
+    keys = {"registration": ("residual_rms_m", "n_poses"),
+            "refractive_calibration": ("refractive_index", "n_points"),
+            "pc_modelling": ("residual_rms_m", "n_points"),
+            "fiber_offset": ("fiber_offset_m", "residual_rms_m"),
+            "equatorial_scan": ("waypoints", "measured"),
+            "model_update": ("residual_rms_m", "n_points"),
+            "cleaning": ("coverage", "duration_s")}
+    parts = []
+    for k in keys.get(step, ()):
+        if k in fig and fig[k] is not None:
+            v = fig[k]
+            parts.append(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}")
+    return ", ".join(parts)
+
+
+class _Progress:
+    """A rich live view of the procedure (stderr, TTY only)."""
+
+    def __init__(self, monitor: Any) -> None:
+        self.monitor = monitor
+        self.live: Any = None
+
+    def _render(self) -> Any:
+        from rich.table import Table
+
+        from capsule_actors.procedure import STEPS
+
+        st = self.monitor.status
+        table = Table(title="procedure", expand=False)
+        table.add_column("step")
+        table.add_column("state")
+        states = st.step_states if st else ("pending",) * len(STEPS)
+        for step, state in zip(STEPS, states, strict=True):
+            mark = "->" if st and st.step == step and st.phase == "running" else ""
+            table.add_row(f"{mark} {step}", state)
+        table.caption = (f"safety events {len(self.monitor.safety_events)}, "
+                         f"cleaning samples {len(self.monitor.cleaning_distances)}")
+        return table
+
+    def start(self) -> None:
+        from rich.console import Console
+        from rich.live import Live
+
+        self.live = Live(get_renderable=self._render, console=Console(stderr=True),
+                         refresh_per_second=4, transient=True)
+        self.live.start()
+
+    def stop(self) -> None:
+        if self.live is not None:
+            self.live.stop()
