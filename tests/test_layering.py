@@ -9,7 +9,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FORBIDDEN = ("anyio", "asyncio", "mcap", "serial", "capsule_actors.drivers",
              "capsule_actors.actors", "capsule_actors.runtime")
 # Modules of capsule_actors/ that are not pure algorithms.
-NOT_PURE = {"cli.py", "__init__.py", "messages.py", "errors.py"}
+NOT_PURE = {"cli.py", "__init__.py", "messages.py", "errors.py", "wiring.py"}
 
 
 def _imports(path: Path) -> set[str]:
