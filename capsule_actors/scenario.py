@@ -539,6 +539,10 @@ def _check_eye(eye: EyeConfig) -> None:
     if eye.limbus_diameter_m / 2.0 >= eye.cornea_inner_radius_m:
         raise ScenarioError("eye.limbus_diameter_mm: the limbus radius must be smaller than "
                             "eye.cornea_inner_radius_mm")
+    if eye.residual_lens_thickness_m >= eye.capsule_thickness_m / 4.0:
+        um, quarter_mm = eye.residual_lens_thickness_m * 1e6, eye.capsule_thickness_m * mm / 4
+        raise ScenarioError(f"eye.residual_lens_thickness_um: {um:g} must be below a quarter "
+                            f"of eye.capsule_thickness_mm ({quarter_mm:g} mm)")
     anterior_pole_m = eye.capsule_equator_depth_m - eye.capsule_thickness_m / 2.0
     if anterior_pole_m <= eye.cornea_thickness_m:
         raise ScenarioError(f"eye.capsule_equator_depth_mm: the capsule's anterior pole "

@@ -110,6 +110,9 @@ def test_medium_index_custom_round_trips() -> None:
         ({"transpupillary_oct": {"lateral_step_um": 1.0}}, "transpupillary_oct.lateral_step_um"),
         ({"switch": {"echo_timeout_ms": 2.0}}, "switch.echo_timeout_ms"),
         ({"motion": {"direction": [0.0, 0.0, 0.0]}}, "motion.direction"),
+        ({"eye": {"residual_lens_thickness_um": 1500.0}}, "eye.residual_lens_thickness_um"),
+        ({"eye": {"limbus_diameter_mm": 14.0}}, "eye.limbus_diameter_mm"),
+        ({"eye": {"capsulorhexis_diameter_mm": 9.0}}, "eye.capsulorhexis_diameter_mm"),
     ],
 )
 def test_bad_values_name_the_key(table: dict, message: str) -> None:
@@ -286,3 +289,13 @@ def test_every_key_and_fault_kind_is_documented() -> None:
     assert missing == []
     for section in _SECTIONS:
         assert f"## [{section}]" in doc
+
+
+def test_every_valid_scenario_builds_the_optics_eye() -> None:
+    """Scenario cross-checks cover the eye model's own validation (no traceback later)."""
+    from capsule_actors.eye import EyeModel
+
+    for table in ({}, {"eye": {"kind": "pig"}},
+                  {"eye": {"residual_lens_thickness_um": 1300.0, "medium": "bss"}},
+                  {"eye": {"pupil_diameter_mm": 10.9, "capsulorhexis_diameter_mm": 7.9}}):
+        EyeModel.from_scenario(scenario_from_dict(table))
