@@ -278,12 +278,50 @@ def detect_tooltip(
     if threshold is not None and not np.isfinite(threshold):
         raise ValueError(f"threshold: expected a finite number, got {threshold}")
     thr = automatic_threshold(vol) if threshold is None else float(threshold)
-    mask = vol > thr
-    tool = largest_surface_component(mask, vox)
-    if tool is None:
+    seen = _tool_columns(vol, thr)
+    if seen is None:
         return TooltipDetection(False, f"no voxel above the threshold {thr:.3g}")
-    pts = surface_points_first_peak(vol, tool, vox, org)
-    return _fit_tool(pts, tool.any(axis=2), vol.shape, vox, org, hint)
+    pts = _column_surface_points(vol, seen, thr, vox, org)
+    return _fit_tool(pts, seen, vol.shape, vox, org, hint)
+
+
+def _tool_columns(vol: NDArray, thr: float) -> NDArray[np.bool_] | None:
+    """A-scans that see the tool: the largest 8-connected patch of columns whose
+    brightest voxel exceeds ``thr`` (isolated speckle columns fall away)."""
+    colmax = vol.max(axis=2).astype(np.float64)
+    # The brightest of ~1000 speckle voxels is itself a random variable: the
+    # columns' maxima (mostly background) give its spread.
+    med = float(np.median(colmax))
+    sigma = 1.4826 * float(np.median(np.abs(colmax - med)))
+    seen = colmax > max(thr, med + _NOISE_SIGMAS * sigma)
+    labels, n = ndimage.label(seen, structure=np.ones((3, 3), dtype=bool))
+    if n == 0:
+        return None
+    sizes = np.bincount(labels.ravel())[1:]
+    return labels == (1 + int(np.argmax(sizes)))
+
+
+def _column_surface_points(vol: NDArray, seen: NDArray[np.bool_], thr: float,
+                           vox: NDArray[np.float64], org: NDArray[np.float64]
+                           ) -> NDArray[np.float64]:
+    """One sub-voxel point per tool A-scan: its brightest voxel (the opaque metal
+    is far brighter than any speckle and shadows everything below), refined by a
+    parabola through the voxel and its neighbours."""
+    ii, jj = np.nonzero(seen)
+    nz = vol.shape[2]
+    cols = vol[ii, jj, :].astype(np.float64)
+    k = np.clip(np.argmax(cols, axis=1), 1, nz - 2)
+    r = np.arange(k.size)
+    delta = _parabola_offset(cols[r, k - 1], cols[r, k], cols[r, k + 1])
+    idx = np.column_stack([ii.astype(np.float64), jj.astype(np.float64), k + delta])
+    return org + idx * vox
+
+
+def _parabola_offset(y0: NDArray, y1: NDArray, y2: NDArray) -> NDArray[np.float64]:
+    den = y0 - 2.0 * y1 + y2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        delta = np.where(den < 0, 0.5 * (y0 - y2) / den, 0.0)
+    return np.clip(delta, -0.5, 0.5)
 
 
 def _fit_tool(
@@ -307,6 +345,7 @@ def _fit_tool(
         rms = float(np.sqrt(np.mean(res**2)))
         all_res = _cylinder_residuals_world(pts, c, a, radius)
         new_keep = np.abs(all_res) <= max(_OUTLIER_SIGMAS * rms, float(vox.min()))
+        new_keep &= _incidence_cos(pts, c, a) >= _MIN_INCIDENCE_COS
         if new_keep.sum() < MIN_SURFACE_POINTS:
             return TooltipDetection(False, "too few points left after outlier rejection",
                                     n_points=int(new_keep.sum()))
@@ -385,6 +424,27 @@ def _shaft_end(
     if not np.any(beyond):
         return t_seen_max
     return 0.5 * (t_seen_max + float(np.min(t_hit[beyond])))
+
+
+# Where the beam grazes the shaft the lateral point-spread smears the surface
+# over depth (the OCT draws it shallower by up to ~100 um at 70+ degrees
+# incidence); only A-scans within ~53 degrees (around the shaft) of its top
+# line are fitted.
+_MIN_INCIDENCE_COS = 0.6
+
+
+def _incidence_cos(pts: NDArray[np.float64], c: NDArray[np.float64],
+                   a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Cosine of each point's angle around the shaft from its top line (the
+    generator nearest the OCT, where the beam meets the surface most squarely)."""
+    up = -(np.array([0.0, 0.0, 1.0]) - a[2] * a)
+    n_up = np.linalg.norm(up)
+    if n_up < 1e-9:  # shaft along the beam: every generator is alike
+        return np.ones(pts.shape[0])
+    rel = pts - c
+    radial = rel - np.outer(rel @ a, a)
+    nrm = np.linalg.norm(radial, axis=1)
+    return (radial @ (up / n_up)) / np.where(nrm > 0, nrm, 1.0)
 
 
 def _cylinder_residuals_world(
