@@ -524,7 +524,8 @@ class EyeModel:
             ok = (t > t_min) & self.capsule_mask_eye(pt)
             best = np.where(ok, t, best)
         pt = o + np.nan_to_num(best)[:, None] * d
-        return best, ell.normal(pt)
+        with np.errstate(invalid="ignore", divide="ignore"):  # missed rays: NaN normal
+            return best, ell.normal(pt)
 
     def surface_hits(
         self, origins_m: NDArray[np.float64], directions: NDArray[np.float64],

@@ -363,8 +363,14 @@ def _noise_volume(config: VScanConfig, rng: np.random.Generator) -> NDArray[np.u
     (memoryless tail: ``ln 256 + Exp(1)``).
     """
     n = config.n_x * config.n_y * config.n_z
-    raw = np.frombuffer(rng.bytes(n), dtype=np.uint8)
-    vol = _noise_lut(config)[raw]
+    n_even = n + (n % 2)
+    raw = np.frombuffer(rng.bytes(n_even), dtype=np.uint8)
+    lut = _noise_lut(config)
+    # Look bytes up in pairs (a 128 KiB table, little-endian): half the gathers.
+    pair = np.arange(65536)
+    lut2 = lut[pair & 255].astype(np.uint16) | (lut[pair >> 8].astype(np.uint16) << 8)
+    vol = lut2[raw.view("<u2")].view(np.uint8)[:n]
+    raw = raw[:n]
     top = np.flatnonzero(raw == 255)
     vol[top] = _to_display(np.log(256.0) + rng.standard_exponential(top.size), config)
     return vol
@@ -425,6 +431,13 @@ def _window_length(ev: Any, gain: float, config: VScanConfig) -> NDArray[np.int6
 
 def _group_splat(ev: Any, sel: NDArray, rel: NDArray, n_k: int, config: VScanConfig,
                  gain: float, rolloff: NDArray[np.float32]) -> _Splat:
+    """Mean signal on a window of ``n_k`` samples from 5 sigma above each edge.
+
+    The edge region (the first ~12 sigma) gets the full PSF-convolved
+    profiles; below it an opaque layer is the pure exponential tail of
+    :func:`~capsule_actors.optics.layer_profile` (``Phi = 1`` there), which is
+    much cheaper to evaluate.
+    """
     dz = config.axial_pixel_m
     f32 = np.float32
     sig = ev.sigma_m[sel].astype(f32)[:, None]
@@ -432,16 +445,24 @@ def _group_splat(ev: Any, sel: NDArray, rel: NDArray, n_k: int, config: VScanCon
     k = start[:, None] + np.arange(n_k)[None, :]
     z = (k * dz).astype(f32)
     c = rel.astype(f32)[:, None]
-    val = np.zeros(k.shape, dtype=f32)
     amp_l, amp_d, amp_s = (x[sel].astype(f32)[:, None] for x in (
         ev.layer_amplitude, ev.diffuse_amplitude, ev.specular_amplitude))
+    decay = ev.layer_decay_m[sel].astype(f32)[:, None]
+    thick = ev.layer_thickness_m[sel].astype(f32)[:, None]
+    head = n_k
+    if np.all(thick >= n_k * dz):  # layers end below the window: split head / tail
+        head = int(min(n_k, np.ceil(12.5 * float(sig.max()) / dz) + 2))
+    val = np.zeros(k.shape, dtype=f32)
+    zh, ch, sh = z[:, :head], c, sig
     if np.any(amp_l > 0):
-        val += amp_l * layer_profile(z, c, sig, ev.layer_decay_m[sel].astype(f32)[:, None],
-                                     ev.layer_thickness_m[sel].astype(f32)[:, None], fast=True)
+        val[:, :head] = amp_l * layer_profile(zh, ch, sh, decay, thick, fast=True)
+        if head < n_k:
+            a = f32(1.0) / decay
+            val[:, head:] = amp_l * np.exp(-a * (z[:, head:] - c) + f32(0.5) * (a * sig) ** 2)
     if np.any(amp_d > 0):
-        val += amp_d * peak_profile(z, c, sig)
+        val[:, :head] += amp_d * peak_profile(zh, ch, sh)
     if np.any(amp_s > 0):
-        val += amp_s * peak_profile(z, c, f32(ev.specular_sigma_m))
+        val[:, :head] += amp_s * peak_profile(zh, ch, f32(ev.specular_sigma_m))
     val *= f32(gain) * rolloff[np.clip(k, 0, rolloff.size - 1)]
     valid = (k >= 0) & (k < config.n_z) & (val > 1e-4)
     return _Splat(sel.astype(np.int64), k, val, valid)
