@@ -280,6 +280,11 @@ def speckle_average(
     (noise split into components parallel and orthogonal to each ``a_k``).
     Samples are independent (speckle grain ~ the PSF ~ one sample).
     """
+    mean_intensity = np.asarray(mean_intensity, dtype=np.float64)
+    if mean_intensity.ndim != 1 or not np.all(np.isfinite(mean_intensity)):
+        raise ValueError("mean_intensity: expected a finite 1-D array")
+    if np.any(mean_intensity < 0):
+        raise ValueError("mean_intensity: expected intensities >= 0")
     n = config.lines_averaged
     looks = speckle_looks(n, config.line_correlation)
     shape = mean_intensity.shape

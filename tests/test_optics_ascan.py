@@ -17,6 +17,7 @@ from scipy.signal import butter, filtfilt
 from capsule_actors.ascan_model import (
     AScanConfig,
     decorrelation_time_for_precision,
+    speckle_average,
     speckle_looks,
     synthesize_ascan,
 )
@@ -222,3 +223,7 @@ def test_inputs_are_validated() -> None:
             dataclasses.replace(cfg, **{field: value})
     with pytest.raises(ValueError, match="precision_m"):
         decorrelation_time_for_precision(-1.0)
+    with pytest.raises(ValueError, match="mean_intensity"):
+        speckle_average(np.array([1.0, np.nan]), cfg, rng)
+    with pytest.raises(ValueError, match="mean_intensity"):
+        speckle_average(np.array([-1.0]), cfg, rng)

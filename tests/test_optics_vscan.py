@@ -10,6 +10,7 @@ import pytest
 from capsule_actors.eye import (
     SURFACE_CAPSULE,
     SURFACE_IRIS,
+    SURFACE_RESIDUAL_LENS,
     SURFACE_TOOL,
     EyeModel,
     EyeParameters,
@@ -152,6 +153,25 @@ def test_tool_inside_the_eye_is_seen_through_the_cornea() -> None:
     # cornea's extra optical path at least; outside the eye it is where it is.
     assert np.all(apparent[inside, 2] - true[inside, 2] > 0.3 * 0.45 * 0.8e-3)
     np.testing.assert_allclose(apparent[outside, 2], true[outside, 2], atol=1e-12)
+
+
+def test_pig_capsule_is_transparent_and_carries_residual_lens() -> None:
+    eye = _eye(kind="pig", medium="gel", medium_index=1.384, cornea_index=1.38,
+               residual_lens_thickness_m=150e-6)
+    rays = trace_vscan_rays(eye, None, BSCAN, Z_ACT_M + 3e-3)
+    centre = BSCAN.n_x // 2
+    kinds = rays.trace.kind[centre].tolist()
+    assert kinds[:4] == [1, 2, SURFACE_RESIDUAL_LENS, SURFACE_CAPSULE]
+    # The thin capsule does not stop the beam: it goes on into the vitreous.
+    assert rays.trace.n_after[centre, 3] == 1.384
+    gap = rays.apparent_m[centre, 3, 2] - rays.apparent_m[centre, 2, 2]
+    assert gap == pytest.approx(1.40 * 150e-6, rel=1e-9)
+    # A rotated eye is traced in its own frame: its axial ray still hits the pole.
+    tilted = EyeModel.from_parameters(EyeParameters(), eye_position_m=APEX_M,
+                                      eye_rotation_rad=(0.0, 0.05, 0.0))
+    rays = trace_vscan_rays(tilted, None, BSCAN, Z_ACT_M)
+    _, _, true = rays.first_hits(SURFACE_CAPSULE)
+    assert np.all(np.abs(tilted.capsule.implicit(true)) < 1e-9)
 
 
 def test_z_actuator_moves_the_window() -> None:
