@@ -62,6 +62,7 @@ MAX_PATH_SAMPLES = 400_000
 _PHI_STEP_RAD = np.deg2rad(4.0)  # 90 path samples per period of the sweep
 
 
+SLOW_AXES = ("theta1", "theta2", "auto")
 LOOP_UPDATES_PER_WIDTH = 3.0  # outer distance-loop corrections per working width travelled
 
 
@@ -80,8 +81,11 @@ class CleaningConfig:
     surface_accel_m_s2: float = 0.02
     region_step_rad: float = float(np.deg2rad(0.25))
     rate_hz: float = DEFAULT_RATE_HZ
+    slow_axis: str = "auto"  # "theta1", "theta2" or "auto" (the shorter sweep)
 
     def __post_init__(self) -> None:
+        if self.slow_axis not in SLOW_AXES:
+            raise ValueError(f"slow_axis: expected one of {SLOW_AXES}, got {self.slow_axis!r}")
         speed = self.speed_m_s
         checks = {
             "working_width_m": 0.05e-3 <= self.working_width_m <= 5e-3,
@@ -156,6 +160,7 @@ class CleaningPlan:
     mapped_area_m2: float
     passes: int
     path_length_m: float
+    slow_axis: str = "theta1"
 
 
 def trace_region(
@@ -203,13 +208,16 @@ def trace_region(
                         target_in_oct_m=res.target_in_oct_m, area_m2=area, region=res.region)
 
 
-def _row_envelope(region: MappedRegion) -> tuple[NDArray[np.float64], ...]:
-    """Per theta1 row: theta1, lower and upper theta2 of the longest OK run, and
-    the largest surface stretch |dp/dtheta1| (m/rad) in the row."""
-    n1, n2 = region.shape
-    ok = region.ok.reshape(n1, n2)
-    aims = region.aims_rad.reshape(n1, n2, 2)
-    pts = region.target_in_oct_m.reshape(n1, n2, 3)
+def _row_envelope(region: MappedRegion, slow: int) -> tuple[NDArray[np.float64], ...]:
+    """Per row of the slow axis: its angle, lower and upper fast-axis angle of the
+    longest OK run, and the largest surface stretch |dp/d slow| (m/rad) in the row."""
+    ok = region.ok.reshape(region.shape)
+    aims = region.aims_rad.reshape(*region.shape, 2)
+    pts = region.target_in_oct_m.reshape(*region.shape, 3)
+    if slow == 1:  # rows of constant theta2; (slow, fast) angle order
+        ok, pts = ok.T, pts.transpose(1, 0, 2)
+        aims = aims.transpose(1, 0, 2)[..., ::-1]
+    n1 = ok.shape[0]
     step = aims[1, 0, 0] - aims[0, 0, 0] if n1 > 1 else 1.0
     rows, lo, hi, stretch = [], [], [], []
     for i in range(n1):
@@ -253,9 +261,15 @@ def _longest_run(mask: NDArray[np.bool_]) -> tuple[int, int] | None:
     return int(starts[k]), int(ends[k])
 
 
-def sweep_aims(region: MappedRegion, spacing_m: float) -> tuple[NDArray[np.float64], int]:
-    """The sinusoidal sweep as nominal aims ``(theta1, theta2)``, and its number of passes."""
-    rows, lo, hi, stretch = _row_envelope(region)
+def sweep_aims(region: MappedRegion, spacing_m: float, slow_axis: int = 0
+               ) -> tuple[NDArray[np.float64], int]:
+    """The sinusoidal sweep as nominal aims ``(theta1, theta2)``, and its number of passes.
+
+    ``slow_axis`` 0: theta1 advances, theta2 oscillates; 1: the other way round.
+    """
+    if slow_axis not in (0, 1):
+        raise ValueError(f"slow_axis: expected 0 or 1, got {slow_axis!r}")
+    rows, lo, hi, stretch = _row_envelope(region, slow_axis)
     keep = hi > lo
     if np.sum(keep) < 2:
         raise ValueError("capsule: mapped region too narrow to sweep")
@@ -286,7 +300,8 @@ def sweep_aims(region: MappedRegion, spacing_m: float) -> tuple[NDArray[np.float
     c = 0.5 * (np.interp(th1, rows, lo) + np.interp(th1, rows, hi))
     amp = 0.5 * (np.interp(th1, rows, hi) - np.interp(th1, rows, lo))
     passes = int(np.ceil((ph[-1] - ph[0]) / np.pi - 1e-9))
-    return np.column_stack([th1, c + amp * np.sin(ph)]), passes
+    out = np.column_stack([th1, c + amp * np.sin(ph)])
+    return (out if slow_axis == 0 else out[:, ::-1].copy()), passes
 
 
 def footprints(
@@ -345,7 +360,17 @@ def plan_cleaning(
     cfg = config or CleaningConfig()
     region = trace_region(capsule, pupil, oct_from_base, params, limits, waypoint_config,
                           cfg.region_step_rad, stage_m)
-    aims, passes = sweep_aims(region, cfg.spacing_m)
+    axes = ("theta1", "theta2") if cfg.slow_axis == "auto" else (cfg.slow_axis,)
+    plans = [_sweep_plan(region, SLOW_AXES.index(a), capsule, pupil, oct_from_base, params,
+                         limits, waypoint_config, cfg, stage_m) for a in axes]
+    return min(plans, key=lambda p: p.trajectory.duration_s)
+
+
+def _sweep_plan(region: MappedRegion, slow: int, capsule: Ellipsoid, pupil: PupilAperture,
+                oct_from_base: ArrayLike, params: KinematicParams, limits: JointLimits,
+                waypoint_config: WaypointConfig, cfg: CleaningConfig, stage_m: ArrayLike
+                ) -> CleaningPlan:
+    aims, passes = sweep_aims(region, cfg.spacing_m, slow)
     res = classify_aims(aims, capsule, pupil, oct_from_base, params, limits, waypoint_config,
                         stage_m)
     bad = res.status != STATUS_OK
@@ -359,4 +384,4 @@ def plan_cleaning(
     length = float(np.sum(np.linalg.norm(np.diff(res.target_in_oct_m, axis=0), axis=1)))
     return CleaningPlan(trajectory=traj, path_q=res.q, footprint_in_oct_m=fp, coverage=coverage,
                         coverage_by_region=by_region, mapped_area_m2=region.total_area_m2,
-                        passes=passes, path_length_m=length)
+                        passes=passes, path_length_m=length, slow_axis=SLOW_AXES[slow])
