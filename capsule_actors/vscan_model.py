@@ -59,6 +59,7 @@ MAX_VOXELS = 128 * 1024 * 1024  # same cap as the scenario loader
 MAX_WINDOW_SAMPLES = 512  # longest splatted profile (4.7 mm at 9.18 um)
 # Below this mean signal (noise-floor units) a profile is invisible in the noise.
 _VISIBLE_FRACTION = 0.02
+MAX_SUPERSAMPLING = 5
 _CHUNK_RAYS = 4096  # dense accumulation buffer: 4096 x 1024 float32 = 16 MiB
 
 
@@ -88,8 +89,16 @@ class VScanConfig:
     display_max_db: float = 40.0
     max_events: int = 6
     z_actuator_range_m: float = 40e-3
+    # Sub-rays per axis sampling the Gaussian beam (Gauss-Hermite nodes): 1 =
+    # one ray per A-scan (the lateral PSF then only widens tilted edges); 3 =
+    # 9 sub-rays, which also blurs occluding edges (partial volume), ~5x slower.
+    lateral_supersampling: int = 1
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.lateral_supersampling, int)
+                and 1 <= self.lateral_supersampling <= MAX_SUPERSAMPLING):
+            raise ValueError(f"lateral_supersampling: expected an int in 1..{MAX_SUPERSAMPLING}, "
+                             f"got {self.lateral_supersampling!r}")
         fov = tuple(float(v) for v in self.field_of_view_m)
         if len(fov) != 2 or not all(np.isfinite(v) and v >= 0 for v in fov):
             raise ValueError(f"field_of_view_m: expected two lengths >= 0, got "
@@ -312,10 +321,16 @@ def trace_vscan_rays(
     travelling along ``+z``; the apparent depth of an event is ``z_top_m`` plus
     its optical path, which equals ``z_actuator_m`` plus the optical path from
     the window top, as the OCT measures it (the path above the window is in
-    air, n = 1).
+    air, n = 1). These are the beam-centre rays.
     """
     _check_common(eye, tool, config, z_actuator_m)
-    z_act = float(z_actuator_m)
+    return _trace_grid(eye, tool, config, float(z_actuator_m), (0.0, 0.0))
+
+
+def _trace_grid(eye: EyeModel | None, tool: ToolGeometry | None, config: VScanConfig,
+                z_act: float, offset_m: tuple[float, float]) -> VScanRays:
+    """The galvo grid traced with every ray shifted laterally by ``offset_m``
+    (a sub-ray of the beam); apparent positions stay at the galvo positions."""
     gx, gy = config.galvo_grid_m()
     tops = [z_act]
     if tool is not None:
@@ -325,7 +340,8 @@ def trace_vscan_rays(
                     - eye.parameters.capsule_thickness_m)
     z_top = min(tops) - 1e-3
     xx, yy = np.meshgrid(gx, gy, indexing="ij")
-    o = np.stack([xx.ravel(), yy.ravel(), np.full(xx.size, z_top)], axis=1)
+    o = np.stack([xx.ravel() + offset_m[0], yy.ravel() + offset_m[1],
+                  np.full(xx.size, z_top)], axis=1)
     d = np.tile([0.0, 0.0, 1.0], (o.shape[0], 1))
     if eye is None:
         trace = _tool_only_trace(tool, o, d)
@@ -333,13 +349,29 @@ def trace_vscan_rays(
         occ = () if tool is None else (tool,)
         trace = eye.trace(o, d, start_index=1.0, max_events=config.max_events, occluders=occ)
     apparent = np.empty(trace.point_m.shape)
-    apparent[..., 0] = o[:, 0, None]
-    apparent[..., 1] = o[:, 1, None]
+    apparent[..., 0] = xx.ravel()[:, None]
+    apparent[..., 1] = yy.ravel()[:, None]
     apparent[..., 2] = z_top + trace.optical_path_m
     rel = apparent[..., 2] - z_act
     in_window = (trace.kind != SURFACE_NONE) & (rel >= 0) & (
         rel < config.n_z * config.axial_pixel_m)
     return VScanRays(gx, gy, z_top, z_act, trace, apparent, in_window)
+
+
+def beam_subrays(config: VScanConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Lateral offsets ``(K*K, 2)`` and weights ``(K*K,)`` sampling the beam.
+
+    Gauss-Hermite nodes of the Gaussian intensity profile whose FWHM is
+    ``lateral_resolution_m``; weights sum to 1. ``K = 1``: the centre ray.
+    """
+    k = config.lateral_supersampling
+    if k == 1:
+        return np.zeros((1, 2)), np.ones(1)
+    nodes, w = np.polynomial.hermite_e.hermegauss(k)
+    sigma = config.lateral_resolution_m / FWHM_PER_SIGMA
+    ox, oy = np.meshgrid(nodes * sigma, nodes * sigma, indexing="ij")
+    ww = np.outer(w, w).ravel()
+    return np.stack([ox.ravel(), oy.ravel()], axis=1), ww / ww.sum()
 
 
 def _noise_lut(config: VScanConfig) -> NDArray[np.uint8]:
@@ -387,13 +419,19 @@ class _Splat:
 
 
 def _event_splats(
-    eye: EyeModel | None, rays: VScanRays, config: VScanConfig, tissue: TissueOptics
+    eye: EyeModel | None, rays: VScanRays, config: VScanConfig, tissue: TissueOptics,
+    weight: float = 1.0,
 ) -> list[_Splat]:
-    """Mean-signal windows of every event, grouped by slot, kind and window length."""
+    """Mean-signal windows of every event, grouped by slot, kind and window length.
+
+    ``weight`` is the share of the beam carried by these rays (sub-rays).
+    """
     trace = rays.trace
     sigma_psf = config.axial_resolution_m / FWHM_PER_SIGMA
-    beam_sigma = config.lateral_resolution_m / FWHM_PER_SIGMA
-    gain = 10.0 ** (config.snr_db / 10.0)
+    # With sub-rays the beam footprint is sampled explicitly: no analytic widening.
+    beam_sigma = (config.lateral_resolution_m / FWHM_PER_SIGMA
+                  if config.lateral_supersampling == 1 else 0.0)
+    gain = weight * 10.0 ** (config.snr_db / 10.0)
     z = np.arange(config.n_z + MAX_WINDOW_SAMPLES + 1) * config.axial_pixel_m
     rolloff = rolloff_factor(z, config.rolloff_m).astype(np.float32)
     depth_m = config.n_z * config.axial_pixel_m
@@ -405,7 +443,7 @@ def _event_splats(
         ev = event_backscatter(eye, trace, e, sigma_psf, beam_sigma, config.specular_lobe_rad,
                                tissue)
         rel = rays.apparent_m[:, e, 2] - rays.z_actuator_m  # window-relative optical depth
-        length = _window_length(ev, gain, config)
+        length = _window_length(ev, gain / max(weight, 1e-12), config)  # whole beam
         near = (kinds != SURFACE_NONE) & np.isfinite(rel) & (rel < depth_m + 8 * ev.sigma_m) & (
             rel + length * config.axial_pixel_m > 0)
         # Bucket by kind and by window length (steps of 16 samples) so no group
@@ -534,7 +572,12 @@ def render_vscan(
     rays = trace_vscan_rays(eye, tool, config, z_actuator_m)
     tissue = eye.tissue if eye is not None else TissueOptics()
     vol = _noise_volume(config, rng)
-    splats = _event_splats(eye, rays, config, tissue)
+    offsets, weights = beam_subrays(config)
+    splats: list[_Splat] = []
+    for off, w in zip(offsets, weights, strict=True):  # bounded: <= 25 sub-rays
+        sub = rays if not np.any(off) else _trace_grid(eye, tool, config,
+                                                       float(z_actuator_m), tuple(off))
+        splats += _event_splats(eye, sub, config, tissue, float(w))
     _composite(vol, splats, config, rays.trace.kind.shape[0], rng)
     return VolumeData(
         voxels=vol.reshape(config.shape),

@@ -19,6 +19,7 @@ from capsule_actors.scenario import load_scenario
 from capsule_actors.vscan_model import (
     ToolGeometry,
     VScanConfig,
+    beam_subrays,
     render_vscan,
     trace_vscan_rays,
 )
@@ -137,6 +138,32 @@ def test_tool_in_air_is_bright_at_its_tip_and_shadows_below() -> None:
     assert np.any(vol.rays.trace.kind == SURFACE_TOOL)
 
 
+def test_beam_supersampling_blurs_the_tool_edge_by_the_lateral_psf() -> None:
+    cfg = VScanConfig(field_of_view_m=(1.0e-3, 0.2e-3), lateral_step_m=10e-6,
+                      depth_range_m=2.5e-3)
+    tip = np.array([0.203e-3, 0.0, 1.5e-3])
+    tool = ToolGeometry(tip_m=tip, axis=np.array([1.0, 0.0, 0.0]), radius_m=0.3e-3)
+
+    def edge_profile(k: int) -> tuple[np.ndarray, np.ndarray]:
+        c = dataclasses.replace(cfg, lateral_supersampling=k)
+        vol = render_vscan(None, tool, c, 0.0, np.random.default_rng(7))
+        x = vol.origin_m[0] + np.arange(c.n_x) * c.lateral_step_m
+        return x, vol.voxels.max(axis=2).mean(axis=1)
+
+    x, sharp = edge_profile(1)
+    _, blurred = edge_profile(3)
+    past = (x > tip[0] + 5e-6) & (x < tip[0] + 25e-6)  # just beyond the tip face
+    noise = sharp[x > tip[0] + 100e-6].mean()
+    assert np.all(sharp[past] < noise + 10)  # one ray per A-scan: a hard edge
+    assert np.all(blurred[past] > noise + 30)  # the 25 um beam still grazes the tool
+    inside = x < tip[0] - 60e-6  # far from the edge both see the same tube
+    assert blurred[inside].mean() == pytest.approx(sharp[inside].mean(), abs=6.0)
+    offsets, weights = beam_subrays(dataclasses.replace(cfg, lateral_supersampling=3))
+    assert weights.sum() == pytest.approx(1.0)
+    sigma = 25e-6 / (2 * np.sqrt(2 * np.log(2)))
+    assert np.sqrt(np.sum(weights * offsets[:, 0] ** 2)) == pytest.approx(sigma)
+
+
 def test_tool_inside_the_eye_is_seen_through_the_cornea() -> None:
     eye = _eye()
     tip = APEX_M + np.array([1.0e-3, 0.0, 2.5e-3])
@@ -215,6 +242,8 @@ def test_config_from_scenario_and_validation() -> None:
         dataclasses.replace(BSCAN, lateral_step_m=0.0)
     with pytest.raises(ValueError, match="display_max_db"):
         dataclasses.replace(BSCAN, display_max_db=-5.0)
+    with pytest.raises(ValueError, match="lateral_supersampling"):
+        dataclasses.replace(BSCAN, lateral_supersampling=0)
     with pytest.raises(ValueError, match="axis"):
         ToolGeometry(tip_m=np.zeros(3), axis=np.zeros(3))
     with pytest.raises(ValueError, match="radius_m"):
