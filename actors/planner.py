@@ -21,11 +21,11 @@ Determinism
     The tour uses the reproducible solver by default (``solver="local"``:
     serpentine + 2-opt/Or-opt, or Held-Karp up to 12 waypoints), so the same
     request gives the same bytes, as replay requires. ``solver="fast_tsp"``
-    finds shorter tours (about 3 % at 2-3 deg, see docs/planning.md) but
+    finds shorter tours (0.2-4.4 % shorter, measured, see docs/planning.md) but
     works to a wall-clock budget with its own seeds: it is not reproducible
     and breaks replay verification.
 Timing budget
-    A scan plan at 3 deg: ~50 ms (local solver); a cleaning plan: ~0.5-1 s
+    A scan plan: 0.1 s at 3 deg, 0.8 s at 2 deg (local solver); a cleaning plan: ~1-2 s
     of CPU (fine region trace and coverage). The virtual clock does not
     advance meanwhile.
 Failure
