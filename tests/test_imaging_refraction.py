@@ -1,0 +1,204 @@
+"""Spatial calibration (paper Sec. IV Step 2): cornea fit and Snell/Fermat correction.
+
+Known answers three ways: points traced with this module's own forward model
+(exact inverse), volumes drawn by a small test renderer from the eye's ray
+tracer, and volumes from ``capsule_actors.vscan_model`` (speckle, dB display).
+Measured on the default phantom V-scan (seed 0): apparent posterior capsule
+~334 um RMS from the truth, corrected ~11 um; a tilted gel-filled eye with a
+13 mm window: ~3.3 mm -> ~10 um.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _imaging_sim import render_eye_volume
+from scipy.spatial import cKDTree
+
+from capsule_actors.eye import EyeModel, EyeParameters
+from capsule_actors.geometry import Ellipsoid
+from capsule_actors.refraction import (
+    apparent_points,
+    correct_vscan_points,
+    fit_cornea,
+    fit_sphere,
+    refract,
+    simple_depth_correction,
+    spatially_calibrate_vscan,
+)
+from capsule_actors.segmentation import segment_vscan
+
+
+def _tilted_gel_eye() -> EyeModel:
+    return EyeModel.from_parameters(EyeParameters(medium="gel", medium_index=1.384),
+                                    eye_position_m=(0.3e-3, -0.2e-3, 10e-3),
+                                    eye_rotation_rad=np.deg2rad([7.0, -5.0, 0.0]))
+
+
+def _surfaces(eye: EyeModel) -> tuple[Ellipsoid, Ellipsoid]:
+    p = eye.parameters
+    outer = Ellipsoid(eye.cornea_outer_center_m, np.full(3, p.cornea_outer_radius_m))
+    inner = Ellipsoid(eye.cornea_inner_center_m, np.full(3, p.cornea_inner_radius_m))
+    return outer, inner
+
+
+def _grid(half_m: float, n: int) -> np.ndarray:
+    g = np.linspace(-half_m, half_m, n)
+    xx, yy = np.meshgrid(g, g)
+    return np.column_stack([xx.ravel(), yy.ravel()])
+
+
+def test_refract_obeys_snell() -> None:
+    d = np.array([[np.sin(0.4), 0.0, np.cos(0.4)]])
+    n = np.array([[0.0, 0.0, -1.0]])
+    t = refract(d, n, 1.0, 1.45)
+    assert np.isclose(np.linalg.norm(t), 1.0)
+    assert np.isclose(np.sin(0.4), 1.45 * t[0, 0])
+    assert np.all(np.isnan(refract(np.array([[np.sin(1.2), 0, np.cos(1.2)]]), n, 1.45, 1.0)))
+
+
+def test_fit_sphere_recovers_cap_and_reports_degenerate() -> None:
+    rng = np.random.default_rng(1)
+    c, r = np.array([0.2e-3, -0.1e-3, 17.8e-3]), 7.8e-3
+    xy = rng.uniform(-4e-3, 4e-3, (2000, 2))
+    z = c[2] - np.sqrt(r**2 - np.sum((xy - c[:2]) ** 2, axis=1))
+    pts = np.column_stack([xy, z + rng.normal(0, 3e-6, 2000)])
+    pts[:20, 2] += 0.5e-3  # segmentation outliers
+    fit = fit_sphere(pts)
+    assert fit.ok
+    assert abs(fit.radius_m - r) < 5e-6
+    assert np.linalg.norm(fit.center_m - c) < 10e-6
+    assert fit.n_points <= 1980
+    flat = np.column_stack([xy, np.zeros(2000)])
+    assert not fit_sphere(flat).ok
+    assert not fit_sphere(pts[:5]).ok
+
+
+@pytest.mark.parametrize("which", ["default", "tilted_gel"])
+def test_correction_inverts_the_forward_model_exactly(which: str) -> None:
+    eye = EyeModel.from_parameters(eye_position_m=(0, 0, 10e-3)) if which == "default" \
+        else _tilted_gel_eye()
+    p = eye.parameters
+    outer, inner = _surfaces(eye)
+    xy = _grid(2.4e-3, 25) + eye.capsule.center_m[:2]
+    app = apparent_points(xy, outer, inner, eye.capsule, p.cornea_index, p.medium_index, 9.8e-3)
+    app = app[np.isfinite(app[:, 2])]
+    outer_pts = _outer_points(_grid(4e-3, 30), outer)
+    # Apparent inner boundary = outer entry + cornea optical path.
+    inner_app = _inner_apparent(_grid(4e-3, 30), outer, inner, p.cornea_index)
+    cornea = fit_cornea(outer_pts, inner_app, p.cornea_index)
+    assert cornea.ok, cornea.reason
+    out = correct_vscan_points(app, cornea, p.medium_index)
+    assert out.valid.all()
+    before = np.sqrt(np.mean(eye.capsule.signed_distance(app) ** 2))
+    after = np.sqrt(np.mean(eye.capsule.signed_distance(out.points_m) ** 2))
+    assert before > 100e-6
+    assert after < 1e-8, f"after {after:.3g} m"
+
+
+def _outer_points(xy, outer):
+    from capsule_actors.refraction import _entry_points
+    return _entry_points(outer, xy, 9.8e-3)
+
+
+def _inner_apparent(xy, outer, inner, n_c):
+    from capsule_actors.refraction import BEAM_DIRECTION, _entry_points, _first_hit
+    p1 = _entry_points(outer, xy, 9.8e-3)
+    d1 = refract(np.broadcast_to(BEAM_DIRECTION, p1.shape), outer.normal(p1), 1.0, n_c)
+    s1 = _first_hit(inner, p1, d1)
+    return np.column_stack([xy, p1[:, 2] + n_c * s1])
+
+
+def test_simple_depth_formula_is_worse_than_snell_off_axis() -> None:
+    eye = _tilted_gel_eye()
+    p = eye.parameters
+    outer, inner = _surfaces(eye)
+    cornea_fit = fit_cornea(
+        _outer_points(_grid(4e-3, 30), outer),
+        _inner_apparent(_grid(4e-3, 30), outer, inner, p.cornea_index), p.cornea_index)
+    c = eye.capsule.center_m[:2]
+    rho = np.linalg.norm(_grid(2.4e-3, 25), axis=1)
+    xy = _grid(2.4e-3, 25)[rho > 1.5e-3] + c
+    app = apparent_points(xy, outer, inner, eye.capsule, p.cornea_index, p.medium_index, 9.8e-3)
+    app = app[np.isfinite(app[:, 2])]
+    snell = correct_vscan_points(app, cornea_fit, p.medium_index).points_m
+    simple = simple_depth_correction(app, cornea_fit.outer.surface(), p.medium_index).points_m
+    e_snell = np.sqrt(np.mean(eye.capsule.signed_distance(snell) ** 2))
+    e_simple = np.sqrt(np.mean(eye.capsule.signed_distance(simple) ** 2))
+    assert e_simple > 50e-6, f"simple formula {e_simple * 1e6:.1f} um"
+    assert e_snell < 0.1 * e_simple
+
+
+def _rms_to_truth(eye: EyeModel, pts: np.ndarray) -> float:
+    tree = cKDTree(eye.posterior_capsule_points(20e-6))
+    return float(np.sqrt(np.mean(tree.query(pts)[0] ** 2)))
+
+
+def test_test_renderer_volume_tilted_gel_eye() -> None:
+    eye = _tilted_gel_eye()
+    rng = np.random.default_rng(5)
+    shape, vox, org = (90, 90, 1400), (90e-6, 90e-6, 9.18e-6), (-4e-3, -4e-3, 9.85e-3)
+    vol = render_eye_volume(eye, shape, vox, org, rng)
+    seg = segment_vscan(vol, vox, org)
+    assert seg.ok, seg.reason
+    cornea = fit_cornea(seg.cornea_outer.points_m, seg.cornea_inner.points_m, 1.45)
+    assert cornea.ok
+    assert abs(cornea.outer.radius_m - 7.8e-3) < 10e-6
+    assert np.linalg.norm(cornea.outer.center_m - eye.cornea_outer_center_m) < 30e-6
+    out = correct_vscan_points(seg.posterior_capsule.points_m, cornea, 1.384)
+    before = _rms_to_truth(eye, seg.posterior_capsule.points_m)
+    after = _rms_to_truth(eye, out.points_m[out.valid])
+    assert before > 1e-3
+    assert after < 15e-6, f"{before * 1e6:.0f} -> {after * 1e6:.1f} um"
+
+
+vscan_model = pytest.importorskip("capsule_actors.vscan_model")
+
+
+def _scenario_volume(medium: str, rotation_deg, depth_mm: float, seed: int,
+                     lateral_step_um: float = 50.0):
+    from capsule_actors.scenario import load_scenario, scenario_from_dict
+    d = load_scenario().to_dict()
+    d["eye"]["medium"] = medium
+    d["eye"]["eye_rotation_deg"] = list(rotation_deg)
+    d["transpupillary_oct"]["depth_range_mm"] = depth_mm
+    d["transpupillary_oct"]["lateral_step_um"] = lateral_step_um
+    s = scenario_from_dict(d)
+    eye = EyeModel.from_scenario(s)
+    cfg = vscan_model.VScanConfig.from_scenario(s)
+    vd = vscan_model.render_vscan(eye, None, cfg, s.transpupillary_oct.z_actuator_m,
+                                  np.random.default_rng(seed))
+    return s, eye, vd
+
+
+@pytest.mark.parametrize(("medium", "rotation", "depth_mm", "step_um", "before_min_m"), [
+    ("air", (0.0, 0.0, 0.0), 9.4, 50.0, 250e-6),     # the default phantom
+    ("gel", (6.0, -4.0, 0.0), 13.0, 100.0, 2e-3),    # tilted, gel-filled, deeper window
+])
+def test_rendered_vscan_spatial_calibration(medium, rotation, depth_mm, step_um,
+                                            before_min_m) -> None:
+    s, eye, vd = _scenario_volume(medium, rotation, depth_mm, seed=0, lateral_step_um=step_um)
+    sc = spatially_calibrate_vscan(vd.voxels, vd.voxel_size_m, vd.origin_m, s.eye.cornea_index,
+                                   s.eye.medium_index)
+    assert sc.ok, sc.reason
+    assert sc.capsule_points_m.shape[0] > 1000
+    before = _rms_to_truth(eye, sc.capsule_apparent_m)
+    after = _rms_to_truth(eye, sc.capsule_points_m)
+    assert before > before_min_m
+    assert after < 20e-6, f"{before * 1e6:.0f} -> {after * 1e6:.1f} um"
+
+
+def test_gel_eye_with_capsule_out_of_window_is_reported() -> None:
+    # 9.4 mm of optical depth does not reach the posterior capsule through gel.
+    s, _, vd = _scenario_volume("gel", (6.0, -4.0, 0.0), 9.4, seed=0, lateral_step_um=100.0)
+    sc = spatially_calibrate_vscan(vd.voxels, vd.voxel_size_m, vd.origin_m, s.eye.cornea_index,
+                                   s.eye.medium_index)
+    assert not sc.ok
+    assert "posterior capsule" in sc.reason
+
+
+def test_bad_arguments_raise() -> None:
+    with pytest.raises(ValueError, match="points_m"):
+        fit_sphere(np.zeros((10, 2)))
+    with pytest.raises(ValueError, match="cornea_index"):
+        fit_cornea(np.zeros((10, 3)), np.zeros((10, 3)), 0.5)
