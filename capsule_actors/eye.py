@@ -468,8 +468,8 @@ class EyeModel:
 
     def _sphere_cap_hit(
         self, o: NDArray, d: NDArray, apex_z: float, radius: float, t_min: float
-    ) -> tuple[NDArray, NDArray]:
-        """First hit with the front cap of a cornea sphere (eye frame), and outward normal."""
+    ) -> NDArray:
+        """Distance to the front cap of a cornea sphere (eye frame), NaN if missed."""
         p = self.parameters
         centre = np.array([0.0, 0.0, apex_z + radius])
         t0, t1 = sphere_intersect(o, d, centre, radius)
@@ -479,23 +479,22 @@ class EyeModel:
             rho = np.hypot(pt[:, 0], pt[:, 1])
             ok = (t > t_min) & (pt[:, 2] < centre[2]) & (rho <= p.limbus_radius_m)
             best = np.where(ok, t, best)
-        pt = o + np.nan_to_num(best)[:, None] * d
-        return best, (pt - centre) / radius
+        return best
 
-    def _iris_hit(self, o: NDArray, d: NDArray, t_min: float) -> tuple[NDArray, NDArray]:
+    def _iris_hit(self, o: NDArray, d: NDArray, t_min: float) -> NDArray:
+        """Distance to the iris slab (faces and pupil-margin wall), NaN if missed."""
         p = self.parameters
         r_p = 0.5 * p.pupil_diameter_m
         r_out = p.limbus_radius_m
         z_f, z_b = p.iris_front_depth_m, p.iris_back_depth_m
         ez = np.array([0.0, 0.0, 1.0])
-        cands, normals = [], []
-        for z_plane, nz in ((z_f, -1.0), (z_b, 1.0)):
+        best = np.full(o.shape[0], np.inf)
+        for z_plane in (z_f, z_b):
             t = plane_intersect(o, d, np.array([0.0, 0.0, z_plane]), ez)
             pt = o + np.nan_to_num(t)[:, None] * d
             rho = np.hypot(pt[:, 0], pt[:, 1])
-            cands.append(np.where((t > t_min) & (rho >= r_p) & (rho <= r_out), t, np.nan))
-            normals.append(np.broadcast_to([0.0, 0.0, nz], o.shape))
-        # Pupil margin: the cylinder rho = r_p between the faces (normal towards the axis).
+            best = np.where((t > t_min) & (rho >= r_p) & (rho <= r_out) & (t < best), t, best)
+        # Pupil margin: the cylinder rho = r_p between the faces.
         a = d[:, 0] ** 2 + d[:, 1] ** 2
         b = o[:, 0] * d[:, 0] + o[:, 1] * d[:, 1]
         c = o[:, 0] ** 2 + o[:, 1] ** 2 - r_p * r_p
@@ -503,29 +502,64 @@ class EyeModel:
         with np.errstate(invalid="ignore", divide="ignore"):
             root = np.sqrt(np.where((disc >= 0) & (a > 1e-15), disc, np.nan))
             for t in ((-b - root) / a, (-b + root) / a):
-                pt = o + np.nan_to_num(t)[:, None] * d
-                ok = (t > t_min) & (pt[:, 2] >= z_f) & (pt[:, 2] <= z_b)
-                cands.append(np.where(ok, t, np.nan))
-                rad = np.stack([pt[:, 0], pt[:, 1], np.zeros(len(t))], axis=1)
-                nrm = np.linalg.norm(rad, axis=1, keepdims=True)
-                normals.append(-rad / np.where(nrm > 0, nrm, 1.0))
-        return _pick_first(np.stack(cands), np.stack(normals))
+                z = o[:, 2] + np.nan_to_num(t) * d[:, 2]
+                ok = (t > t_min) & (z >= z_f) & (z <= z_b) & (t < best)
+                best = np.where(ok, t, best)
+        return np.where(np.isinf(best), np.nan, best)
 
-    def _ellipsoid_hit(
-        self, o: NDArray, d: NDArray, radii: NDArray, t_min: float
-    ) -> tuple[NDArray, NDArray]:
-        """First hit with the modelled part of an eye-frame ellipsoid, and outward normal."""
+    def _ellipsoid_hit(self, o: NDArray, d: NDArray, radii: NDArray, t_min: float) -> NDArray:
+        """Distance to the modelled part of an eye-frame ellipsoid, NaN if missed."""
         centre = np.array([0.0, 0.0, self.parameters.capsule_equator_depth_m])
-        ell = Ellipsoid(centre, radii)
-        t0, t1 = ell.ray_intersect(o, d)
+        t0, t1 = Ellipsoid(centre, radii).ray_intersect(o, d)
         best = np.full(o.shape[0], np.nan)
         for t in (t1, t0):
             pt = o + np.nan_to_num(t)[:, None] * d
             ok = (t > t_min) & self.capsule_mask_eye(pt)
             best = np.where(ok, t, best)
-        pt = o + np.nan_to_num(best)[:, None] * d
-        with np.errstate(invalid="ignore", divide="ignore"):  # missed rays: NaN normal
-            return best, ell.normal(pt)
+        return best
+
+    def _surface_distances(self, o: NDArray, d: NDArray, t_min: float) -> NDArray:
+        """Eye-frame rays: distances ``(5, N)`` to surface codes 1..5 (NaN: missed)."""
+        p = self.parameters
+        nan = np.full(o.shape[0], np.nan)
+        rl = (self._ellipsoid_hit(o, d, self.residual_lens_surface.radii_m, t_min)
+              if self.residual_lens_surface is not None else nan)
+        return np.stack([
+            self._sphere_cap_hit(o, d, 0.0, p.cornea_outer_radius_m, t_min),
+            self._sphere_cap_hit(o, d, p.cornea_thickness_m, p.cornea_inner_radius_m, t_min),
+            self._iris_hit(o, d, t_min),
+            rl,
+            self._ellipsoid_hit(o, d, self.capsule.radii_m, t_min),
+        ])
+
+    def _normals_eye(self, code: NDArray, pt: NDArray) -> NDArray:
+        """Outward unit normals (eye frame) of surface ``code`` at eye-frame points ``pt``."""
+        p = self.parameters
+        out = np.full(pt.shape, np.nan)
+        for c, apex, radius in ((SURFACE_CORNEA_OUTER, 0.0, p.cornea_outer_radius_m),
+                                (SURFACE_CORNEA_INNER, p.cornea_thickness_m,
+                                 p.cornea_inner_radius_m)):
+            m = code == c
+            out[m] = (pt[m] - [0.0, 0.0, apex + radius]) / radius
+        m = code == SURFACE_IRIS
+        if np.any(m):
+            q = pt[m]
+            rad = np.stack([q[:, 0], q[:, 1], np.zeros(len(q))], axis=1)
+            nrm = np.linalg.norm(rad, axis=1, keepdims=True)
+            wall = -rad / np.where(nrm > 0, nrm, 1.0)  # margin: towards the axis
+            front = np.abs(q[:, 2] - p.iris_front_depth_m) <= 1e-10
+            back = np.abs(q[:, 2] - p.iris_back_depth_m) <= 1e-10
+            wall[front] = [0.0, 0.0, -1.0]
+            wall[back] = [0.0, 0.0, 1.0]
+            out[m] = wall
+        centre = np.array([0.0, 0.0, p.capsule_equator_depth_m])
+        for c, ell in ((SURFACE_RESIDUAL_LENS, self.residual_lens_surface),
+                       (SURFACE_CAPSULE, self.capsule)):
+            m = code == c
+            if ell is not None and np.any(m):
+                g = (pt[m] - centre) / ell.radii_m**2
+                out[m] = g / np.linalg.norm(g, axis=1, keepdims=True)
+        return out
 
     def surface_hits(
         self, origins_m: NDArray[np.float64], directions: NDArray[np.float64],
@@ -536,22 +570,15 @@ class EyeModel:
         Row ``s`` is surface code ``s + 1`` (cornea outer, cornea inner, iris,
         residual lens, capsule). NaN where a ray misses that surface.
         """
-        p = self.parameters
-        o = self._to_eye(origins_m)
-        d = self._dir_to_eye(directions)
-        hits = [
-            self._sphere_cap_hit(o, d, 0.0, p.cornea_outer_radius_m, t_min_m),
-            self._sphere_cap_hit(o, d, p.cornea_thickness_m, p.cornea_inner_radius_m, t_min_m),
-            self._iris_hit(o, d, t_min_m),
-        ]
-        if self.residual_lens_surface is not None:
-            hits.append(self._ellipsoid_hit(o, d, self.residual_lens_surface.radii_m, t_min_m))
-        else:
-            hits.append((np.full(o.shape[0], np.nan), np.full(o.shape, np.nan)))
-        hits.append(self._ellipsoid_hit(o, d, self.capsule.radii_m, t_min_m))
-        t = np.stack([h[0] for h in hits])
-        n = np.stack([self._dir_to_oct(np.nan_to_num(h[1])) for h in hits])
-        return t, n
+        o = self._to_eye(np.asarray(origins_m, dtype=np.float64))
+        d = self._dir_to_eye(np.asarray(directions, dtype=np.float64))
+        t = self._surface_distances(o, d, t_min_m)
+        normals = []
+        for s in range(t.shape[0]):
+            pt = o + np.nan_to_num(t[s])[:, None] * d
+            n_e = self._normals_eye(np.where(np.isfinite(t[s]), s + 1, SURFACE_NONE), pt)
+            normals.append(self._dir_to_oct(n_e))
+        return t, np.stack(normals)
 
     def _index_after(self, code: NDArray, entering: NDArray) -> NDArray[np.float64]:
         """Index on the far side of a surface; NaN for opaque surfaces."""
@@ -620,15 +647,6 @@ class EyeModel:
         return _trace_loop(self, o, d, n_cur, max_events, occluders)
 
 
-def _pick_first(t: NDArray, normals: NDArray) -> tuple[NDArray, NDArray]:
-    """Smallest finite t over candidates (K, N) and its normal (K, N, 3)."""
-    tt = np.where(np.isnan(t), np.inf, t)
-    k = np.argmin(tt, axis=0)
-    cols = np.arange(t.shape[1])
-    best = tt[k, cols]
-    return np.where(np.isinf(best), np.nan, best), normals[k, cols]
-
-
 def _trace_loop(
     eye: EyeModel, o: NDArray, d: NDArray, n_cur: NDArray, max_events: int,
     occluders: Sequence[Occluder],
@@ -651,17 +669,24 @@ def _trace_loop(
     for ev in range(max_events):
         if idx.size == 0:
             break
-        t_eye, n_eye = eye.surface_hits(o, d)
-        t_list, n_list = [t_eye], [n_eye]
+        o_e, d_e = eye._to_eye(o), eye._dir_to_eye(d)
+        t_list = [eye._surface_distances(o_e, d_e, _T_MIN_M)]
+        occ_normals = []
         for occ in occluders:
             t_o, n_o = occ.intersect(o, d, _T_MIN_M)
             t_list.append(t_o[None])
-            n_list.append(n_o[None])
+            occ_normals.append(n_o)
         t_all = np.concatenate(t_list)
-        t_best, normal = _pick_first(t_all, np.concatenate(n_list))
-        code = np.argmin(np.where(np.isnan(t_all), np.inf, t_all), axis=0) + 1
-        code = np.minimum(code, SURFACE_TOOL)  # every occluder reports as the tool
+        t_inf = np.where(np.isnan(t_all), np.inf, t_all)
+        winner = np.argmin(t_inf, axis=0)
+        t_best = t_inf[winner, np.arange(winner.size)]
+        code = np.minimum(winner + 1, SURFACE_TOOL)  # every occluder reports as the tool
         hit = np.isfinite(t_best)
+        normal = eye._dir_to_oct(eye._normals_eye(
+            np.where(hit, code, SURFACE_NONE), o_e + np.where(hit, t_best, 0.0)[:, None] * d_e))
+        for j, n_o in enumerate(occ_normals):
+            m = winner == 5 + j
+            normal[m] = n_o[m]
         keep = np.flatnonzero(hit)
         if keep.size == 0:
             break
