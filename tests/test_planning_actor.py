@@ -66,3 +66,12 @@ def test_unplannable_request_is_answered_not_raised() -> None:
     assert not msg.ok and "kind" in msg.reason
     _, msg = _run("scan", alpha_deg=0.0)
     assert not msg.ok and "alpha" in msg.reason
+
+
+def test_degenerate_capsule_model_is_answered_not_raised() -> None:
+    import msgspec
+
+    req = msgspec.structs.replace(_request("scan"), capsule_radii_m=(4e-3, 0.0, 2.75e-3))
+    [(_, msg)] = list(Planner().handle(req, now_ns=1))
+    assert not msg.ok
+    assert "radii" in msg.reason
