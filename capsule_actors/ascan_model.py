@@ -64,6 +64,9 @@ PRECISION_LOOKS_EXPONENT = 0.766
 REFERENCE_LINES = 100
 REFERENCE_LINE_RATE_HZ = 2000.0
 _TAU_MIN_S, _TAU_MAX_S = 1e-6, 10.0
+# One look (fully correlated lines) is the worst precision the law can give.
+assert PRECISION_AT_ONE_LOOK_M > 5.6e-6
+assert 0.0 < PRECISION_LOOKS_EXPONENT < 1.0
 
 
 @dataclass(frozen=True)

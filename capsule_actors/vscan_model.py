@@ -61,6 +61,10 @@ MAX_WINDOW_SAMPLES = 512  # longest splatted profile (4.7 mm at 9.18 um)
 _VISIBLE_FRACTION = 0.02
 MAX_SUPERSAMPLING = 5
 _CHUNK_RAYS = 4096  # dense accumulation buffer: 4096 x 1024 float32 = 16 MiB
+# Windows come in steps of 16 samples; a profile fainter than the visibility
+# fraction of the noise floor changes the dB display by < 0.1 dB.
+assert MAX_WINDOW_SAMPLES % 16 == 0
+assert 0.0 < _VISIBLE_FRACTION < 0.05
 
 
 @dataclass(frozen=True)
