@@ -43,6 +43,13 @@ DISTANCE_WAIT_S = 2.0  # a pose whose tracker finds nothing for 2 s is skipped
 MAX_INDEX = 2.0  # no ocular medium is optically denser: bounds the physical distance
 APPROACH_OPTICAL_M = 2.5e-3  # refractive calibration starts at <= 2.5 mm optical
 APPROACH_MARGIN_M = 1.0e-3
+# Centre of a whole-range search: with the tracker's widest window (5 mm
+# half-width) it covers 0..8.8 mm, the probe's working range (80 % of 9.6 mm).
+SEARCH_CENTRE_M = 3.8e-3
+# Where the plan puts the tissue (1 mm stand-off), the model is good to a few
+# hundred um: search +-0.8 mm around it, not from the fibre face.
+PLANNED_WINDOW_M = 0.8e-3
+REGISTRATION_SETTLE_S = 0.5  # the tool must be still for the whole 0.1 s V-scan
 
 Script = Generator[Any, Any, tuple[bool, str, dict[str, Any]]]
 
@@ -172,11 +179,12 @@ class StepContext:
         return result
 
     def sensor(self, refractive_index: float, fiber_offset_m: float,
-               expected_distance_m: float = 0.0) -> None:
+               expected_distance_m: float = 0.0, window_m: float = 0.0) -> None:
         self.emit("sensor_config", SensorConfig(stamp_ns=self.now_ns,
                                                 refractive_index=refractive_index,
                                                 fiber_offset_m=fiber_offset_m,
-                                                expected_distance_m=expected_distance_m))
+                                                expected_distance_m=expected_distance_m,
+                                                window_m=window_m))
 
     # ------------------------------------------------------------ geometry
 
@@ -241,7 +249,7 @@ def _register(ctx: StepContext) -> Script:
         status = yield from ctx.move_to(q)
         if status.state != "arrived":
             return False, f"move to a registration pose: {status.state} {status.detail}", {}
-        yield from ctx.wait_s(SETTLE_S)
+        yield from ctx.wait_s(REGISTRATION_SETTLE_S)
         tip_b, axis_b = ctx.tool_in_base(ctx.q_now())
         hint = (guess[:3, :3] @ axis_b).tolist()
         res = yield from ctx.fit("calibrator", "tooltip", params={"axis_hint": hint}, volume=True)
@@ -277,7 +285,7 @@ def refractive_calibration(ctx: StepContext) -> Script:
     n_steps = int(cfg.get("refractive_steps", N_STEPS))
     yield from ctx.switch_to(1)
     yield ("joints",)
-    ctx.sensor(1.0, 0.0)  # optical distances from the fibre end
+    ctx.sensor(1.0, 0.0, SEARCH_CENTRE_M)  # optical distances from the fibre end, wide search
     q = ctx.q_now()
     for _ in range(8):  # approach the tissue the probe aims at, bounded
         got = yield from ctx.distances()
@@ -314,7 +322,9 @@ def refractive_calibration(ctx: StepContext) -> Script:
     v = json.loads(res.values_json)
     if not res.ok:
         return False, f"refractive index fit: {res.reason}", v
-    ctx.results["refractive_index"] = float(v["refractive_index"])
+    # Applied index: the measured slope, but never below vacuum (air measures
+    # 0.9995-1.009; the tracker and the Snell correction need n >= 1).
+    ctx.results["refractive_index"] = max(float(v["refractive_index"]), 1.0)
     ctx.sensor(ctx.results["refractive_index"], 0.0)
     q = ctx.q_now()
     q[2] = d3_start
@@ -397,7 +407,7 @@ def fiber_offset(ctx: StepContext) -> Script:
         return False, f"only {pupillary.size} pupillary waypoints", {}
     pick = pupillary[np.linspace(0, pupillary.size - 1, min(n, pupillary.size)).astype(int)]
     yield from ctx.switch_to(1)
-    ctx.sensor(ctx.results.get("refractive_index", 1.0), 0.0, 1.0e-3)
+    ctx.sensor(ctx.results.get("refractive_index", 1.0), 0.0, 1.0e-3, PLANNED_WINDOW_M)
     ctx.guarded = True
     rows, err = yield from _visit(ctx, wp.q[pick], DISTANCES_PER_POSE)
     if err:
@@ -432,7 +442,7 @@ def equatorial_scan(ctx: StepContext) -> Script:
     cap = int(ctx.config.get("scan_max_waypoints", 10_000))
     order = order[:cap]
     offset = ctx.results.get("fiber_offset_m", 0.0)
-    ctx.sensor(ctx.results.get("refractive_index", 1.0), 0.0, 1.0e-3 - offset)
+    ctx.sensor(ctx.results.get("refractive_index", 1.0), 0.0, 1.0e-3 - offset, PLANNED_WINDOW_M)
     ctx.guarded = True
     rows, err = yield from _visit(ctx, wp.q[order], 3)
     ctx.sensor(ctx.results.get("refractive_index", 1.0), offset)
@@ -490,7 +500,7 @@ def cleaning(ctx: StepContext) -> Script:
     status = yield from ctx.move_to(q[0])
     if status.state != "arrived":
         return False, f"move to the sweep start: {status.state} {status.detail}", {}
-    ctx.sensor(ctx.results.get("refractive_index", 1.0), offset, 1.0e-3)
+    ctx.sensor(ctx.results.get("refractive_index", 1.0), offset, 1.0e-3, PLANNED_WINDOW_M)
     yield from ctx.wait_s(SETTLE_S)
     ctx.guarded = True
     start_ns = ctx.now_ns

@@ -41,6 +41,7 @@ from capsule_actors.procedure import FitRequest, FitResult, f8_array, f8_bytes
 
 OUT = "fit_result_modeler"
 MAX_PENDING = 16
+MIN_MEDIUM_INDEX = 1.0 + 1e-6
 
 
 def _ellipsoid_values(fit: Any) -> dict[str, Any]:
@@ -98,7 +99,9 @@ class Modeler:
                             float(params["cornea_index"]))
         if not cornea.ok:
             return False, f"cornea: {cornea.reason}", {}, empty
-        n_medium = float(params["medium_index"])
+        # A calibration of air can land a hair under 1 (0.9995 measured); no
+        # medium is below vacuum, and the correction needs n > 1 strictly.
+        n_medium = max(float(params["medium_index"]), MIN_MEDIUM_INDEX)
         pc = correct_vscan_points(seg.posterior_capsule.points_m, cornea, n_medium)
         pc_pts = pc.points_m[pc.valid]
         iris = correct_vscan_points(seg.iris.points_m, cornea, n_medium) \

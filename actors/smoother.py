@@ -24,6 +24,11 @@ from collections.abc import Iterable
 from capsule_actors.messages import Distance, DistanceEstimate, JointState, Message
 from capsule_actors.smoother import SmootherConfig, SmootherState, smoother_step
 
+# Lever from the RCM to the tissue the beam meets (tip at up to 25 mm of d3 in
+# a 10-20 mm eye): a rotation by dtheta sweeps the spot by ~lever * dtheta, and
+# on a surface tilted up to 45 deg the distance changes by as much.
+SWEEP_LEVER_M = 15e-3
+
 
 class Smoother:
     accepts = (Distance, JointState)
@@ -36,16 +41,24 @@ class Smoother:
         self.config = SmootherConfig(**kw)
         self.state = SmootherState.empty()
         self.d3_m: float | None = None
+        self.angles: tuple[float, float] | None = None  # (theta1, theta2) now
+        self.angles_at_last: tuple[float, float] | None = None
 
     def handle(self, msg: Message, now_ns: int) -> Iterable[tuple[str, Message]]:
         if isinstance(msg, JointState):
             self.d3_m = msg.d3_m
+            self.angles = (msg.theta1_rad, msg.theta2_rad)
             return ()
         assert isinstance(msg, Distance)
         if self.state.initialised and msg.stamp_ns < self.state.stamp_ns:
             return ()  # an out-of-order A-scan is older than what we know
+        sweep_m = 0.0
+        if self.angles is not None and self.angles_at_last is not None:
+            dtheta = max(abs(a - b) for a, b in zip(self.angles, self.angles_at_last, strict=True))
+            sweep_m = SWEEP_LEVER_M * dtheta
+        self.angles_at_last = self.angles
         self.state, out = smoother_step(self.state, msg.distance_m, msg.found, msg.stamp_ns,
-                                        self.config, self.d3_m)
+                                        self.config, self.d3_m, sweep_m)
         if not self.state.initialised:
             return ()
         return [("distance_estimate", DistanceEstimate(

@@ -91,16 +91,25 @@ class Supervisor:
         self.refused = 0
         self.forwarded = 0
         self.refusing: set[str] = set()  # command findings reported since the last forward
+        self.last_sent: JointCommand | None = None  # whatever went to the robot last
 
     # ------------------------------------------------------------ dispatch
 
     def handle(self, msg: Message, now_ns: int) -> Iterable[tuple[str, Message]]:
         if self.first_ns is None:
             self.first_ns = now_ns
+        out = self._handle(msg, now_ns)
+        for topic, m in out:
+            if topic == "robot_command":
+                assert isinstance(m, JointCommand)
+                self.last_sent = m
+        return out
+
+    def _handle(self, msg: Message, now_ns: int) -> list[tuple[str, Message]]:
         if isinstance(msg, JointCommand):
             return self._gate(msg, now_ns)
         if isinstance(msg, JointState):
-            if self.js is not None and encoder_frozen(self.js, msg, self.last_forwarded,
+            if self.js is not None and encoder_frozen(self.js, msg, self.last_sent,
                                                       self.limits):
                 if self.frozen_since_ns is None:
                     self.frozen_since_ns = self.js.stamp_ns
@@ -123,7 +132,7 @@ class Supervisor:
             if msg.distance_guarded and not self.guarded:
                 self.gated = 0
             self.guarded = msg.distance_guarded
-            return ()
+            return []
         return self._evaluate(now_ns)
 
     # ------------------------------------------------------------ rules

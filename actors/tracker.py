@@ -37,10 +37,11 @@ class Tracker:
         self.fiber_offset_m = 0.0
         self.state = self._acquire(initial_distance_m)
 
-    def _acquire(self, distance_m: float) -> TrackerState:
-        # Start with the widest window: the first A-scans search for the tissue.
-        return TrackerState(distance_m * self.config.refractive_index,
-                            self.config.max_window_half_width_m)
+    def _acquire(self, distance_m: float, window_m: float = 0.0) -> TrackerState:
+        # Default: the widest window; the first A-scans search for the tissue.
+        n = self.config.refractive_index
+        half = self.config.max_window_half_width_m if window_m <= 0 else window_m * n
+        return TrackerState(max(distance_m, 0.0) * n, half)
 
     def handle(self, msg: Message, now_ns: int) -> Iterable[tuple[str, Message]]:
         if isinstance(msg, SensorConfig):
@@ -48,7 +49,8 @@ class Tracker:
             self.config = self.config.with_refractive_index(msg.refractive_index)
             self.fiber_offset_m = msg.fiber_offset_m
             if msg.expected_distance_m > 0:
-                self.state = self._acquire(msg.expected_distance_m - self.fiber_offset_m)
+                self.state = self._acquire(msg.expected_distance_m - self.fiber_offset_m,
+                                           msg.window_m)
             else:  # keep the physical window centre under the new index
                 self.state = TrackerState(physical_m * self.config.refractive_index,
                                           self.state.window_half_width_m, self.state.misses)

@@ -225,12 +225,14 @@ class SensorConfig(Message, frozen=True):
 
     ``refractive_index`` converts optical to physical distance;
     ``fiber_offset_m`` (d_tip) is added so the distance is from the metal tip;
-    ``expected_distance_m`` > 0 re-centres the search window (0: keep).
+    ``expected_distance_m`` > 0 re-centres the search window (0: keep) with
+    half-width ``window_m`` (physical; 0: the tracker's widest window).
     """
 
     refractive_index: float
     fiber_offset_m: float
     expected_distance_m: float = 0.0
+    window_m: float = 0.0
 
 
 class SwitchRequest(Message, frozen=True):

@@ -43,6 +43,11 @@ from numpy.typing import NDArray
 ASCAN_PRECISION_M = 5.6e-6  # paper Sec. III-B: repeatability of one A-scan distance
 TISSUE_ACCEL_SIGMA_M_S2 = 2.0e-3  # see the module docstring for the arithmetic
 MAX_GAP_S = 0.5  # 10 A-scan periods without data: the old estimate is meaningless
+# After 10 rejected A-scans in a row (0.5 s) the prediction is no longer worth
+# defending: re-initialise from the next measurement. The supervisor has been
+# holding the arm since the 4th (SafetyLimits.gated_hold_count), and a
+# re-acquired distance goes through the same interlocks as any other.
+MAX_COAST = 10
 INITIAL_VELOCITY_SIGMA_M_S = 1.0e-3  # tissue does not move faster than ~1 mm/s
 assert INITIAL_VELOCITY_SIGMA_M_S > TISSUE_ACCEL_SIGMA_M_S2 * 0.05  # one period of accel
 
@@ -55,8 +60,11 @@ class SmootherConfig:
     accel_sigma_m_s2: float = TISSUE_ACCEL_SIGMA_M_S2
     gate_sigma: float = 5.0
     max_gap_s: float = MAX_GAP_S
+    max_coast: int = MAX_COAST
 
     def __post_init__(self) -> None:
+        if self.max_coast < 1:
+            raise ValueError(f"max_coast: expected >= 1, got {self.max_coast!r}")
         for name in ("measurement_sigma_m", "accel_sigma_m_s2", "gate_sigma", "max_gap_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -109,8 +117,8 @@ def _initial(distance_m: float, stamp_ns: int, d3_m: float | None,
 
 
 def smoother_step(state: SmootherState, distance_m: float, found: bool, stamp_ns: int,
-                  config: SmootherConfig, d3_m: float | None = None
-                  ) -> tuple[SmootherState, SmootherOutput]:
+                  config: SmootherConfig, d3_m: float | None = None,
+                  input_sigma_m: float = 0.0) -> tuple[SmootherState, SmootherOutput]:
     """Fold one tracker distance into the filter.
 
     Parameters
@@ -128,6 +136,10 @@ def smoother_step(state: SmootherState, distance_m: float, found: bool, stamp_ns
     d3_m : float, optional
         Measured insertion at that time; its change since the last call is the
         known input. None: no input (the robot is assumed still).
+    input_sigma_m : float
+        1-sigma of the distance change the input does not explain since the
+        last call (m): when the arm also rotated, the tip swept sideways over
+        a curved surface, which changes the distance by up to the sweep.
 
     Returns
     -------
@@ -135,8 +147,11 @@ def smoother_step(state: SmootherState, distance_m: float, found: bool, stamp_ns
     """
     if d3_m is not None and not math.isfinite(d3_m):
         raise ValueError(f"d3_m: expected finite, got {d3_m!r}")
+    if not (math.isfinite(input_sigma_m) and input_sigma_m >= 0):
+        raise ValueError(f"input_sigma_m: expected finite >= 0, got {input_sigma_m!r}")
     usable = bool(found) and math.isfinite(distance_m)
-    if not state.initialised or (stamp_ns - state.stamp_ns) * 1e-9 > config.max_gap_s:
+    stale = (stamp_ns - state.stamp_ns) * 1e-9 > config.max_gap_s
+    if not state.initialised or stale or (usable and state.consecutive_rejects >= config.max_coast):
         if not usable:
             return state, SmootherOutput(math.nan, math.nan, math.inf, True, math.nan)
         return _initial(distance_m, stamp_ns, d3_m, config, state)
@@ -146,6 +161,7 @@ def smoother_step(state: SmootherState, distance_m: float, found: bool, stamp_ns
     kf = _filter(state, config)
     kf.F = np.array([[1.0, dt_s], [0.0, 1.0]])
     kf.Q = Q_discrete_white_noise(2, dt=max(dt_s, 1e-6), var=config.accel_sigma_m_s2**2)
+    kf.Q[0, 0] += input_sigma_m**2
     u = 0.0 if d3_m is None or state.d3_m is None else d3_m - state.d3_m
     kf.predict(u=np.array([[u]]))
     d3_next = state.d3_m if d3_m is None else d3_m
