@@ -143,7 +143,7 @@ class AScanConfig:
         return float(np.exp(-1.0 / (self.line_rate_hz * self.speckle_decorrelation_time_s)))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare by identity
 class AScanSynthesis:
     """One synthesized A-scan and the truth behind it.
 

@@ -205,7 +205,7 @@ class Occluder(Protocol):
         ...
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare by identity
 class RayTrace:
     """Result of :meth:`EyeModel.trace`: per ray, per event (surface crossing).
 
@@ -243,7 +243,7 @@ def _vec3(value: ArrayLike, name: str) -> NDArray[np.float64]:
     return v
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare by identity
 class EyeModel:
     """The true scene in the OCT frame: construct with :meth:`from_parameters`.
 
@@ -716,7 +716,7 @@ def _trace_loop(
     return RayTrace(origins_m=origins, directions=directions0, **rec)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare by identity
 class EventBackscatter:
     """What one traced event contributes to an OCT line, vectorised over rays.
 

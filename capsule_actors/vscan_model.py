@@ -95,7 +95,7 @@ class VScanConfig:
     z_actuator_range_m: float = 40e-3
     # Sub-rays per axis sampling the Gaussian beam (Gauss-Hermite nodes): 1 =
     # one ray per A-scan (the lateral PSF then only widens tilted edges); 3 =
-    # 9 sub-rays, which also blurs occluding edges (partial volume), ~5x slower.
+    # 9 sub-rays, which also blurs occluding edges (partial volume), ~8x slower.
     lateral_supersampling: int = 1
 
     def __post_init__(self) -> None:
@@ -163,7 +163,7 @@ class VScanConfig:
         return x, y
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare by identity
 class ToolGeometry:
     """The metal needle: a cylinder of ``radius_m`` ending in a flat face at ``tip_m``.
 
@@ -224,7 +224,7 @@ class ToolGeometry:
         return t_all[k, cols], np.stack(normals)[k, cols]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare by identity
 class VScanRays:
     """The true and the apparent geometry of every A-scan of a V-scan.
 
@@ -253,7 +253,7 @@ class VScanRays:
         return rays, self.apparent_m[rays, ev], self.trace.point_m[rays, ev]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare by identity
 class VolumeData:
     """A rendered V-scan, as the OCT sees it (uncorrected).
 
@@ -412,7 +412,7 @@ def _noise_volume(config: VScanConfig, rng: np.random.Generator) -> NDArray[np.u
     return vol
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare by identity
 class _Splat:
     """Window entries of one (event slot, surface kind) group."""
 
