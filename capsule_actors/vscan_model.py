@@ -137,6 +137,7 @@ class VScanConfig:
                    axial_resolution_m=float(n.oct_axial_pixel_m),
                    lateral_resolution_m=float(n.oct_lateral_resolution_m),
                    snr_db=snr, display_max_db=snr + 5.0,
+                   rolloff_m=float(t.depth_range_m),  # assumption: -6 dB at the window bottom
                    z_actuator_range_m=float(t.z_actuator_range_m))
 
     @property
