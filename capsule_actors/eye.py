@@ -95,6 +95,10 @@ class EyeParameters:
     medium_index: float = 1.0
     residual_lens_thickness_m: float = 0.0
     residual_lens_index: float = LENS_INDEX
+    # The paper's ground truth is imaged with the cornea and iris removed
+    # (Sec. IV-B, V-B): :meth:`EyeModel.without`.
+    cornea_present: bool = True
+    iris_present: bool = True
 
     def __post_init__(self) -> None:
         if self.kind not in EYE_KINDS:
@@ -342,6 +346,19 @@ class EyeModel:
         t[:3, 3] += off
         return replace(self, oct_from_eye=t)
 
+    def without(self, cornea: bool = True, iris: bool = True, medium: bool = True) -> EyeModel:
+        """The eye with parts removed, as for the paper's ground-truth V-scans.
+
+        ``cornea``/``iris``: drop those surfaces; ``medium``: drain the
+        chamber and the bag (air). Sec. IV-B: "acquired when the cornea was
+        removed with no medium present"; Sec. V-B: cornea and iris removed.
+        """
+        p = replace(self.parameters, cornea_present=self.parameters.cornea_present and not cornea,
+                    iris_present=self.parameters.iris_present and not iris)
+        if medium:
+            p = replace(p, medium="air", medium_index=AIR_INDEX)
+        return replace(self, parameters=p)
+
     def with_medium(self, medium: str, medium_index: float) -> EyeModel:
         """The same eye with another fluid in the chamber and the bag."""
         return replace(self, parameters=replace(self.parameters, medium=medium,
@@ -457,7 +474,7 @@ class EyeModel:
             rho <= p.limbus_radius_m)
         out = np.full(pts.shape[0], p.medium_index)
         out[air | (front & (rho > p.limbus_radius_m) & ~cornea)] = AIR_INDEX
-        out[cornea] = p.cornea_index
+        out[cornea] = p.cornea_index if p.cornea_present else p.medium_index
         if self.residual_lens_surface is not None:
             inside_bag = self.capsule.implicit(pts) < 0
             in_layer = inside_bag & (self.residual_lens_surface.implicit(pts) > 0)
@@ -525,9 +542,11 @@ class EyeModel:
         rl = (self._ellipsoid_hit(o, d, self.residual_lens_surface.radii_m, t_min)
               if self.residual_lens_surface is not None else nan)
         return np.stack([
-            self._sphere_cap_hit(o, d, 0.0, p.cornea_outer_radius_m, t_min),
-            self._sphere_cap_hit(o, d, p.cornea_thickness_m, p.cornea_inner_radius_m, t_min),
-            self._iris_hit(o, d, t_min),
+            self._sphere_cap_hit(o, d, 0.0, p.cornea_outer_radius_m, t_min)
+            if p.cornea_present else nan,
+            self._sphere_cap_hit(o, d, p.cornea_thickness_m, p.cornea_inner_radius_m, t_min)
+            if p.cornea_present else nan,
+            self._iris_hit(o, d, t_min) if p.iris_present else nan,
             rl,
             self._ellipsoid_hit(o, d, self.capsule.radii_m, t_min),
         ])

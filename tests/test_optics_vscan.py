@@ -109,6 +109,18 @@ def test_iris_shadows_the_equator() -> None:
     assert pupil.max(axis=1).mean() > 150  # the bright capsule line
 
 
+def test_ground_truth_scan_without_cornea_iris_and_medium_is_undistorted() -> None:
+    eye = _eye(medium="gel", medium_index=1.384).without()
+    assert eye.medium_index == 1.0
+    cfg = VScanConfig(field_of_view_m=(10e-3, 10e-3), lateral_step_m=250e-6)
+    rays = trace_vscan_rays(eye, None, cfg, Z_ACT_M)
+    assert not np.any(np.isin(rays.trace.kind, [1, 2, SURFACE_IRIS]))
+    _, apparent, true = rays.first_hits(SURFACE_CAPSULE)
+    np.testing.assert_allclose(apparent, true, atol=1e-12)
+    # With the iris gone the beam reaches the capsule out to the equator band.
+    assert np.hypot(true[:, 0], true[:, 1]).max() > 3.8e-3
+
+
 def test_tool_in_air_is_bright_at_its_tip_and_shadows_below() -> None:
     cfg = VScanConfig(field_of_view_m=(4e-3, 2e-3), lateral_step_m=50e-6, depth_range_m=3e-3)
     tip = np.array([0.55e-3, 0.0, 1.5e-3])
