@@ -153,8 +153,10 @@ class StepContext:
         yield ("until", self.now_ns + round(seconds * 1e9))
 
     def switch_to(self, channel: int) -> Generator[Any, Any, None]:
-        if self.switch_echo != channel:
-            self.emit("switch_request", SwitchRequest(stamp_ns=self.now_ns, channel=channel))
+        """Command the switch (always: a step never trusts an old echo) and wait
+        for its echo; the supervisor faults if it does not come."""
+        self.switch_echo = None
+        self.emit("switch_request", SwitchRequest(stamp_ns=self.now_ns, channel=channel))
         yield ("switch", channel)
 
     def distances(self, n: int = DISTANCES_PER_POSE) -> Generator[Any, Any,
@@ -306,6 +308,9 @@ def refractive_calibration(ctx: StepContext) -> Script:
         yield from ctx.wait_s(SETTLE_S)
     rows = []
     d3_start = ctx.q_now()[2]
+    # Guarded from here: the probe sits >= 1 mm (optical >= physical) from the
+    # tissue, so stale A-scans and a closing distance stop the arm.
+    ctx.guarded = True
     for k in range(n_steps):
         q = ctx.q_now()
         q[2] = d3_start + k * STEP_M
@@ -326,6 +331,7 @@ def refractive_calibration(ctx: StepContext) -> Script:
     # 0.9995-1.009; the tracker and the Snell correction need n >= 1).
     ctx.results["refractive_index"] = max(float(v["refractive_index"]), 1.0)
     ctx.sensor(ctx.results["refractive_index"], 0.0)
+    ctx.guarded = False
     q = ctx.q_now()
     q[2] = d3_start
     yield from ctx.move_to(q, 0.3)

@@ -45,15 +45,13 @@ class Tracker:
 
     def handle(self, msg: Message, now_ns: int) -> Iterable[tuple[str, Message]]:
         if isinstance(msg, SensorConfig):
-            physical_m = self.state.optical_distance_m / self.config.refractive_index
+            # The window lives on the A-scan's optical axis: a new index changes
+            # the reported distance, not where the tissue is in the A-scan.
             self.config = self.config.with_refractive_index(msg.refractive_index)
             self.fiber_offset_m = msg.fiber_offset_m
             if msg.expected_distance_m > 0:
                 self.state = self._acquire(msg.expected_distance_m - self.fiber_offset_m,
                                            msg.window_m)
-            else:  # keep the physical window centre under the new index
-                self.state = TrackerState(physical_m * self.config.refractive_index,
-                                          self.state.window_half_width_m, self.state.misses)
             return ()
         assert isinstance(msg, AScanBlock)
         self.state, res = track(self.state, f32_array(msg.samples), msg.sample_spacing_m,

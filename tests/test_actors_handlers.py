@@ -1,0 +1,125 @@
+"""Actor handlers in isolation: acquisition, tracker, smoother, controller."""
+
+from __future__ import annotations
+
+import numpy as np
+from capsule_actors.actors.acquisition import Acquisition
+from capsule_actors.actors.controller import Controller
+from capsule_actors.actors.smoother import Smoother
+from capsule_actors.actors.tracker import Tracker
+
+from capsule_actors.messages import (
+    AScanBlock,
+    Distance,
+    DistanceEstimate,
+    JointState,
+    SafetyEvent,
+    SwitchState,
+    f32_bytes,
+)
+from capsule_actors.procedure import MotionRequest, SensorConfig, SwitchRequest, f8_bytes
+from capsule_actors.runtime.records import Tick
+
+MS = 1_000_000
+SPACING = 9.4e-6
+
+
+def _ascan(seq, optical_m, nan=False):
+    z = np.arange(1024) * SPACING
+    rng = np.random.default_rng(seq)
+    s = 0.02 + 0.002 * rng.standard_normal(1024)
+    s = s + np.where(z >= optical_m, np.exp(-(z - optical_m) / 200e-6), 0.0)
+    if nan:
+        s[100] = np.nan
+    return AScanBlock(stamp_ns=seq * 50 * MS, seq=seq, sample_spacing_m=SPACING,
+                      lines_averaged=100, samples=f32_bytes(s))
+
+
+def test_acquisition_forwards_only_valid_blocks_on_the_intraocular_channel():
+    acq = Acquisition()
+    assert list(acq.handle(_ascan(0, 2e-3), 0)) == []  # no echo yet
+    acq.handle(SwitchState(stamp_ns=0, channel=1), 0)
+    assert [t for t, _ in acq.handle(_ascan(1, 2e-3), 0)] == ["ascan"]
+    assert list(acq.handle(_ascan(2, 2e-3, nan=True), 0)) == []
+    assert acq.rejected == 1
+    assert list(acq.handle(_ascan(1, 2e-3), 0)) == []  # repeated seq
+    out = list(acq.handle(SwitchRequest(stamp_ns=0, channel=2), 0))
+    assert [t for t, _ in out] == ["switch_command"]
+    assert list(acq.handle(_ascan(3, 2e-3), 0)) == []  # engine on the other head
+
+
+def test_tracker_applies_index_and_fibre_offset():
+    tr = Tracker(initial_distance_m=2e-3)
+    (_, d), = tr.handle(_ascan(0, 2.0e-3), 0)
+    assert d.found
+    assert abs(d.distance_m - 2.0e-3) < 20e-6
+    tr.handle(SensorConfig(stamp_ns=0, refractive_index=1.333, fiber_offset_m=-0.3e-3), 0)
+    (_, d), = tr.handle(_ascan(1, 2.0e-3), 0)
+    assert abs(d.distance_m - (2.0e-3 / 1.333 - 0.3e-3)) < 20e-6
+
+
+def test_smoother_actor_uses_d3_input():
+    sm = Smoother()
+    out = []
+    for k in range(20):
+        d3 = 5e-3 + (1e-4 if k >= 10 else 0.0)
+        sm.handle(JointState(stamp_ns=k * 50 * MS, theta1_rad=-0.8, theta2_rad=0.1, d3_m=d3,
+                             theta4_rad=0.0), k * 50 * MS)
+        out += sm.handle(Distance(stamp_ns=k * 50 * MS, seq=k, distance_m=6e-3 - d3, found=True,
+                                  window_m=1e-4), k * 50 * MS)
+    est = [m for _, m in out]
+    assert not any(e.innovation_gated for e in est)
+    assert abs(est[-1].distance_m - 0.9e-3) < 2e-6
+
+
+def _js(t, q):
+    return JointState(stamp_ns=t, theta1_rad=q[0], theta2_rad=q[1], d3_m=q[2], theta4_rad=q[3])
+
+
+def test_controller_move_respects_speed_and_reports_arrival():
+    c = Controller()
+    q = np.array([-0.8, 0.1, 5e-3, 0.0])
+    c.handle(_js(0, q), 0)
+    target = q + np.array([0.0, 0.0, 1e-3, 0.0])
+    c.handle(MotionRequest(stamp_ns=0, request_id=7, mode="move", theta1_rad=target[0],
+                           theta2_rad=target[1], d3_m=target[2], theta4_rad=target[3],
+                           speed_fraction=0.5), 0)
+    cmds, status = [], []
+    meas = q.copy()
+    for k in range(1, 200):
+        t = k * 10 * MS
+        for topic, m in c.handle(Tick(stamp_ns=t, seq=k, period_ns=10 * MS), t):
+            (cmds if topic == "motion_command" else status).append(m)
+        if cmds:
+            meas = np.array([cmds[-1].theta1_rad, cmds[-1].theta2_rad, cmds[-1].d3_m,
+                             cmds[-1].theta4_rad])
+        c.handle(_js(t, meas), t)
+        if status:
+            break
+    steps = np.diff([q[2]] + [m.d3_m for m in cmds])
+    assert np.all(steps <= 0.5 * 5e-3 * 0.01 + 1e-12)  # half the 5 mm/s limit, 10 ms ticks
+    assert status[0].state == "arrived"
+    assert status[0].request_id == 7
+
+
+def test_controller_follow_applies_pi_correction_and_pauses_on_hold():
+    c = Controller()
+    q0 = np.array([-0.8, 0.1, 5e-3, 0.0])
+    c.handle(_js(0, q0), 0)
+    traj = np.array([[0.0, *q0], [10.0, *q0]])
+    c.handle(MotionRequest(stamp_ns=0, request_id=3, mode="follow", distance_control=True,
+                           setpoint_m=1e-3, trajectory=f8_bytes(traj)), 0)
+    d3 = []
+    for k in range(1, 150):
+        t = k * 10 * MS
+        c.handle(DistanceEstimate(stamp_ns=t, distance_m=1.5e-3, velocity_m_s=0.0,
+                                  sigma_m=5e-6), t)
+        for topic, m in c.handle(Tick(stamp_ns=t, seq=k, period_ns=10 * MS), t):
+            if topic == "motion_command":
+                d3.append(m.d3_m)
+    assert d3[-1] > q0[2] + 0.2e-3  # 0.5 mm too far: the PI inserts
+    c.handle(SafetyEvent(stamp_ns=0, level="warn", reason="ascan_stale"), 1500 * MS)
+    assert list(c.handle(Tick(stamp_ns=1510 * MS, seq=151, period_ns=10 * MS), 1510 * MS)) == []
+    out = list(c.handle(SafetyEvent(stamp_ns=0, level="retract", reason="distance_min"),
+                        1520 * MS))
+    assert [m.state for _, m in out] == ["aborted"]

@@ -1,0 +1,167 @@
+"""Supervisor actor handler: gating, hold, retract latch, fault, clear (pure, no runtime)."""
+
+from __future__ import annotations
+
+from capsule_actors.actors.supervisor import Supervisor
+
+from capsule_actors.messages import (
+    Distance,
+    DistanceEstimate,
+    JointCommand,
+    JointState,
+    Pressure,
+    SwitchCommand,
+    SwitchState,
+)
+from capsule_actors.procedure import ProcedureStatus
+from capsule_actors.runtime.records import Tick
+from capsule_actors.safety import PA_PER_MMHG
+
+MS = 1_000_000
+
+
+def _js(t, d3=5e-3, **kw):
+    return JointState(stamp_ns=t, theta1_rad=-0.8, theta2_rad=0.1, d3_m=d3, theta4_rad=0.0, **kw)
+
+
+def _cmd(t, d3=5e-3, t1=-0.8):
+    return JointCommand(stamp_ns=t, theta1_rad=t1, theta2_rad=0.1, d3_m=d3, theta4_rad=0.0,
+                        source="controller:move")
+
+
+def _status(guarded):
+    return ProcedureStatus(stamp_ns=0, phase="running", step="cleaning",
+                           step_states=("running",) * 7, distance_guarded=guarded)
+
+
+def _topics(out):
+    return [t for t, _ in out]
+
+
+def _events(out):
+    return [(m.level, m.reason) for t, m in out if t == "safety_event"]
+
+
+class _Recording(Supervisor):
+    """The supervisor, keeping every output (events fire on whichever message
+    made the finding true, not only on ticks)."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.log = []
+
+    def handle(self, msg, now_ns):
+        out = list(super().handle(msg, now_ns))
+        self.log += out
+        return out
+
+    def take(self):
+        out, self.log = self.log, []
+        return out
+
+
+def _ready(sup=None, t=0, **kw):
+    sup = sup or _Recording(**kw)
+    sup.handle(_js(t), t)
+    sup.handle(Pressure(stamp_ns=t, iop_pa=15 * PA_PER_MMHG), t)
+    sup.take()
+    return sup
+
+
+def _tick(sup, t):
+    sup.handle(Tick(stamp_ns=t, seq=0, period_ns=10 * MS), t)
+    return sup.take()
+
+
+def test_forwards_a_command_within_limits_and_refuses_a_jump():
+    sup = _ready()
+    out = list(sup.handle(_cmd(10 * MS, d3=5.02e-3), 10 * MS))
+    assert _topics(out) == ["robot_command"]
+    out = list(sup.handle(_cmd(20 * MS, d3=6e-3), 20 * MS))  # 1 mm in 10 ms: 100 mm/s
+    assert _events(out) == [("warn", "command_velocity")]
+    assert "robot_command" not in _topics(out)
+    # the same refusal is not re-reported on every command
+    assert _events(sup.handle(_cmd(30 * MS, d3=6e-3), 30 * MS)) == []
+
+
+def test_stale_ascan_holds_then_retracts_then_clears():
+    sup = _ready()
+    sup.handle(_status(True), 0)
+    sup.handle(Distance(stamp_ns=0, seq=0, distance_m=1e-3, found=True, window_m=1e-4), 0)
+    sup.handle(DistanceEstimate(stamp_ns=0, distance_m=1e-3, velocity_m_s=0, sigma_m=5e-6), 0)
+    t = 160 * MS
+    sup.handle(_js(t), t)
+    out = _tick(sup, t)
+    assert ("warn", "ascan_stale") in _events(out)
+    assert any(m.source == "supervisor:hold" for tp, m in out if tp == "robot_command")
+    # while holding, a deeper command is refused, a withdrawal passes
+    assert "robot_command" not in _topics(sup.handle(_cmd(t + 1 * MS, d3=5.01e-3), t + MS))
+    assert "robot_command" in _topics(sup.handle(_cmd(t + 2 * MS, d3=4.99e-3), t + 2 * MS))
+    t = 510 * MS
+    sup.take()
+    sup.handle(_js(t), t)
+    out = _tick(sup, t)
+    assert ("retract", "ascan_stale") in _events(out)
+    retract = [m for tp, m in out if tp == "robot_command"]
+    assert retract and retract[0].source == "supervisor:retract"
+    assert retract[0].d3_m < 5e-3
+    # A-scans come back: clear only after the retract hold time
+    for k in range(1, 200):
+        tk = t + k * 10 * MS
+        sup.handle(_js(tk, d3=3e-3), tk)
+        sup.handle(Distance(stamp_ns=tk, seq=k, distance_m=3e-3, found=True, window_m=1e-4), tk)
+        sup.handle(DistanceEstimate(stamp_ns=tk, distance_m=3e-3, velocity_m_s=0,
+                                    sigma_m=5e-6), tk)
+        out = _tick(sup, tk)
+        if ("info", "clear") in _events(out):
+            break
+    assert 0.95 <= (tk - t) * 1e-9 <= 1.1
+
+
+def test_fault_latches_and_refuses_everything():
+    sup = _ready()
+    t = 10 * MS
+    sup.handle(_js(t, following_error_m=500e-6), t)
+    out = _tick(sup, t)
+    assert ("fault", "following_error") in _events(out)
+    assert sup.faulted
+    assert list(sup.handle(_cmd(20 * MS, d3=4.9e-3), 20 * MS)) == []
+
+
+def test_switch_without_echo_faults_after_the_deadline():
+    sup = _ready(switch_echo_timeout_s=0.1)
+    sup.handle(SwitchState(stamp_ns=0, channel=1), 0)
+    sup.handle(SwitchCommand(stamp_ns=0, channel=2), 0)
+    sup.handle(_js(50 * MS), 50 * MS)
+    assert _events(_tick(sup, 50 * MS)) == []
+    sup.handle(_js(110 * MS), 110 * MS)
+    assert ("fault", "switch_echo") in _events(_tick(sup, 110 * MS))
+
+
+def test_iop_excursion_retracts():
+    sup = _ready()
+    out = list(sup.handle(Pressure(stamp_ns=10 * MS, iop_pa=24 * PA_PER_MMHG), 10 * MS))
+    assert ("retract", "iop_band") in _events(out)
+
+
+def test_encoder_freeze_faults():
+    sup = _ready()
+    sup.handle(_cmd(10 * MS, d3=5.02e-3), 10 * MS)
+    far = _cmd(20 * MS, d3=5.04e-3)
+    sup.handle(far, 20 * MS)
+    events = []
+    for k in range(3, 40):  # encoders stuck at 5 mm while the commands ramp on
+        t = k * 10 * MS
+        sup.handle(_cmd(t, d3=5e-3 + k * 20e-6), t)
+        events += _events(sup.handle(_js(t), t))
+    assert ("fault", "encoder_frozen") in events
+
+
+def test_distance_interlocks_only_when_guarded():
+    sup = _ready()
+    sup.handle(DistanceEstimate(stamp_ns=0, distance_m=0.1e-3, velocity_m_s=0, sigma_m=5e-6), 0)
+    assert _events(_tick(sup, 10 * MS)) == []
+    sup.handle(_status(True), 10 * MS)
+    sup.handle(Distance(stamp_ns=20 * MS, seq=1, distance_m=0.1e-3, found=True, window_m=1e-4),
+               20 * MS)
+    assert ("retract", "distance_min") in _events(_tick(sup, 20 * MS))
