@@ -129,7 +129,7 @@ class ExperimentConfig:
     @classmethod
     def quick(cls) -> ExperimentConfig:
         """A smoke-test size: fewer steps, poses and media (not for the targets)."""
-        return cls(distance_steps=6, precision_repeats=6, refractive_steps=8, scans_per_step=2,
+        return cls(distance_steps=6, precision_repeats=6, scans_per_step=3,
                    media=("air", "gel"), registration_poses=8, fiber_poses=8, alpha_deg=6.0,
                    truth_spacing_m=20e-6)
 
@@ -690,6 +690,8 @@ def _in_situ(world: _World, base: Knowledge, setup: _Setup, config: ExperimentCo
              ) -> tuple[Knowledge | None, dict[str, Any], dict[str, Any]]:
     """Steps 2-3 in ``world``'s medium: V-scan correction with the calibrated index,
     capsule fit, pupil, then fibre-offset calibration. Returns the knowledge."""
+    # An index estimate below 1 is noise around air: no medium is faster than vacuum.
+    refractive_index = max(float(refractive_index), 1.0)
     spatial = spatial_calibration(world, setup, refractive_index, truth, rng)
     if not spatial["ok"]:
         return None, spatial, {"ok": False, "reason": f"V-scan: {spatial['reason']}"}

@@ -30,6 +30,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="write a Markdown report with plots into DIR")
     p.add_argument("--quick", action="store_true",
                    help="smaller experiments (fewer poses/scans): a smoke test, not the targets")
+    p.add_argument("--jobs", type=int, default=None, metavar="J",
+                   help="worker processes (default: min(2, CPUs)); seeds run in parallel")
     p.add_argument("--no-progress", action="store_true", help="do not show a progress bar")
     p.set_defaults(func=run)
 
@@ -115,7 +117,19 @@ def _json_ready(obj: Any) -> Any:
     return obj
 
 
+def _run_one(scenario_path: str | None, seed: int, quick: bool) -> dict[str, Any]:
+    """One seed in a worker process (module-level so it pickles)."""
+    from capsule_actors import experiments
+    from capsule_actors.scenario import load_scenario
+
+    config = experiments.ExperimentConfig.quick() if quick else experiments.ExperimentConfig()
+    return experiments.run_seed(load_scenario(scenario_path, seed=seed), config)
+
+
 def run(args: argparse.Namespace) -> int:
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -125,19 +139,31 @@ def run(args: argparse.Namespace) -> int:
 
     if not 1 <= args.seeds <= MAX_SEEDS:
         raise BadInput(f"--seeds: expected 1..{MAX_SEEDS}, got {args.seeds}")
-    scenario = load_scenario(args.scenario)
+    jobs = min(2, os.cpu_count() or 1) if args.jobs is None else args.jobs
+    if not 1 <= jobs <= 64:
+        raise BadInput(f"--jobs: expected 1..64, got {jobs}")
+    scenario = load_scenario(args.scenario)  # validates the file before any work
     config = experiments.ExperimentConfig.quick() if args.quick else experiments.ExperimentConfig()
-    console = Console(stderr=False)
+    console = Console()
     seeds = [scenario.seed + k for k in range(args.seeds)]
-    runs = []
-    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/"
-                  "{task.total}"), TimeElapsedColumn(), console=console,
-                  disable=args.no_progress) as progress:
-        task = progress.add_task("reproduce", total=len(seeds) * experiments.N_STAGES)
-        for seed in seeds:
-            def step(name: str, _seed: int = seed) -> None:
-                progress.update(task, advance=1, description=f"seed {_seed}: {name}")
-            runs.append(experiments.run_seed(scenario.with_seed(seed), config, step))
+    columns = (TextColumn("{task.description}"), BarColumn(),
+               TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn())
+    with Progress(*columns, console=console, disable=args.no_progress) as progress:
+        if jobs == 1 or len(seeds) == 1:
+            task = progress.add_task("reproduce", total=len(seeds) * experiments.N_STAGES)
+            runs = []
+            for seed in seeds:
+                def step(name: str, _seed: int = seed) -> None:
+                    progress.update(task, advance=1, description=f"seed {_seed}: {name}")
+                runs.append(experiments.run_seed(scenario.with_seed(seed), config, step))
+        else:
+            task = progress.add_task(f"reproduce ({jobs} processes)", total=len(seeds))
+            with ProcessPoolExecutor(max_workers=jobs) as pool:
+                futures = [pool.submit(_run_one, args.scenario, seed, args.quick)
+                           for seed in seeds]
+                for fut in futures:
+                    fut.add_done_callback(lambda _f: progress.update(task, advance=1))
+                runs = [f.result() for f in futures]
     summary = experiments.summarise(runs)
     summary["scenario"] = args.scenario or "built-in phantom"
     summary["seeds"] = seeds
@@ -221,7 +247,7 @@ def _plots(out_dir: Path, summary: dict[str, Any], runs: list[dict[str, Any]]) -
     models = ("threshold", "peak", "edge")
     data = [np.concatenate([r["distance_models"]["errors_m"][m] for r in runs]) * 1e6
             for m in models]
-    ax.boxplot(data, labels=models)
+    ax.boxplot(data, tick_labels=models)
     ax.axhline(0.0, color="k", lw=0.5)
     ax.set_ylabel("distance error [um]")
     ax.set_title("Distance models vs ground truth")
@@ -234,7 +260,7 @@ def _plots(out_dir: Path, summary: dict[str, Any], runs: list[dict[str, Any]]) -
     media = list(summary["refractive_index"])
     err = [100 * np.array([r["refractive_index"][m]["error_fraction"] for r in runs])
            for m in media]
-    ax.boxplot(err, labels=media)
+    ax.boxplot(err, tick_labels=media)
     ax.axhline(0.5, color="r", ls="--", lw=0.8)
     ax.axhline(-0.5, color="r", ls="--", lw=0.8)
     ax.set_ylabel("index error [%]")
