@@ -196,6 +196,22 @@ def correct_inner_points(points_apparent_m: ArrayLike, outer: Ellipsoid,
     return p1 + (opl / n_c)[:, None] * d1
 
 
+# A cornea bulges towards the OCT: its sphere's centre lies behind the points,
+# and its radius is comparable to the imaged patch (7-8 mm over a few mm), not
+# a near-plane. A fit violating either comes from a failed segmentation.
+_MAX_RADIUS_PER_EXTENT = 10.0
+
+
+def _implausible_cornea(fit: SphereFit, points: NDArray[np.float64]) -> str:
+    extent = float(np.max(np.ptp(points[:, :2], axis=0)))
+    if fit.center_m[2] <= float(np.mean(points[:, 2])):
+        return "fitted sphere does not bulge towards the OCT"
+    if fit.radius_m > _MAX_RADIUS_PER_EXTENT * max(extent, 1e-9):
+        return (f"fitted sphere is nearly flat (radius {fit.radius_m * 1e3:.1f} mm over a "
+                f"{extent * 1e3:.1f} mm patch): segmentation probably failed")
+    return ""
+
+
 def fit_cornea(outer_points_m: ArrayLike, inner_points_apparent_m: ArrayLike,
                cornea_index: float) -> CorneaModel:
     """Fit the cornea's outer and (corrected) inner surfaces (Step 2).
@@ -213,14 +229,15 @@ def fit_cornea(outer_points_m: ArrayLike, inner_points_apparent_m: ArrayLike,
     inner_pts = _as_points("inner_points_apparent_m", inner_points_apparent_m)
     n_c = _check_index("cornea_index", cornea_index)
     outer = fit_sphere(outer_pts)
-    if not outer.ok:
-        return CorneaModel(False, f"outer surface: {outer.reason}", outer, SphereFit(False, ""),
-                           n_c)
+    why = outer.reason if not outer.ok else _implausible_cornea(outer, outer_pts)
+    if why:
+        return CorneaModel(False, f"outer surface: {why}", outer, SphereFit(False, ""), n_c)
     corrected = correct_inner_points(inner_pts, outer.surface(), n_c)
     good = np.all(np.isfinite(corrected), axis=1)
     inner = fit_sphere(corrected[good])
-    if not inner.ok:
-        return CorneaModel(False, f"inner surface: {inner.reason}", outer, inner, n_c)
+    why = inner.reason if not inner.ok else _implausible_cornea(inner, corrected[good])
+    if why:
+        return CorneaModel(False, f"inner surface: {why}", outer, inner, n_c)
     return CorneaModel(True, "", outer, inner, n_c)
 
 

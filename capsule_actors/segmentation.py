@@ -42,8 +42,9 @@ _NOISE_SIGMAS = 5.0
 # Structures kept per A-scan: cornea (2), a few speckle blips, the chamber layer.
 MAX_RUNS_PER_ASCAN = 12
 # A scattering layer in the chamber (capsule, iris) stays above the noise for
-# many samples; speckle blips and thin specular peaks do not.
-MIN_LAYER_VOXELS = 4
+# many samples (its backscatter decays over 40-150 um); speckle blips and thin
+# specular peaks (cornea: a 9 um PSF, ~4 samples wide even at 45 dB) do not.
+MIN_LAYER_VOXELS = 6
 # Columns processed at once (bounds the float32 working copy of the volume).
 _CHUNK_COLUMNS = 4096
 # Search windows (voxels) around a structure's first sample.
@@ -400,17 +401,21 @@ def _assign_layers(runs: _Runs, shape: tuple[int, int], vox: NDArray[np.float64]
         ok = capsule.n_points > 0
         return VScanSegmentation(ok, "" if ok else "not found: posterior capsule", LayerPoints(),
                                  LayerPoints(), capsule, iris, thr, pieces)
-    everything = np.ones(runs.col.size, dtype=bool)
-    keep0, d0, surf0 = _cornea_layer(runs, everything, shape, dz, tol)
-    # The inner boundary: structures clearly behind the outer one (its smooth
-    # surface, so an A-scan whose outer peak was lost still counts).
+    # The cornea's boundaries are thin specular peaks in front of the first
+    # long run (the chamber layer: iris or capsule). Outer = the first thin
+    # run, inner = the first thin run behind the outer boundary's smooth
+    # surface (so an A-scan whose outer peak was lost still counts). A faint
+    # cornea is then never replaced by the iris or the capsule.
+    long_run = runs.length >= MIN_LAYER_VOXELS
+    chamber_start = _first_per_column(runs, long_run, runs.start.astype(np.float64), n)
+    with np.errstate(invalid="ignore"):
+        before_chamber = ~(runs.start >= chamber_start[runs.col])
+    thin = ~long_run & before_chamber
+    keep0, d0, surf0 = _cornea_layer(runs, thin, shape, dz, tol)
     with np.errstate(invalid="ignore"):
         behind = runs.start > surf0[runs.col] + _OUTLIER_FLOOR_VOXELS
-    keep1, d1, surf1 = _cornea_layer(runs, behind, shape, dz, tol)
-    inner_end = surf1[runs.col] + _OUTLIER_FLOOR_VOXELS
-    with np.errstate(invalid="ignore"):
-        chamber = (runs.start > inner_end) & (runs.length >= MIN_LAYER_VOXELS)
-    d2 = _first_per_column(runs, chamber, runs.edge, n)
+    keep1, d1, _ = _cornea_layer(runs, behind & thin, shape, dz, tol)
+    d2 = _first_per_column(runs, long_run, runs.edge, n)
     capsule, iris, pieces = _chamber_layers(d2, shape, vox, org, tol)
     outer = _layer(d0.reshape(shape), keep0.reshape(shape), vox, org)
     inner = _layer(d1.reshape(shape), keep1.reshape(shape), vox, org)
