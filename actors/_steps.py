@@ -50,6 +50,7 @@ SEARCH_CENTRE_M = 3.8e-3
 # hundred um: search +-0.8 mm around it, not from the fibre face.
 PLANNED_WINDOW_M = 0.8e-3
 REGISTRATION_SETTLE_S = 0.5  # the tool must be still for the whole 0.1 s V-scan
+SCAN_SETTLE_S = 0.1  # the tracker follows a 3-deg hop within one A-scan
 
 Script = Generator[Any, Any, tuple[bool, str, dict[str, Any]]]
 
@@ -381,15 +382,15 @@ def _waypoints(ctx: StepContext, alpha_deg: float) -> Any:
                               ctx.stage_m())
 
 
-def _visit(ctx: StepContext, q_list: np.ndarray, n_distances: int
-           ) -> Generator[Any, Any, tuple[list[np.ndarray], str]]:
+def _visit(ctx: StepContext, q_list: np.ndarray, n_distances: int, settle_s: float = SETTLE_S,
+           speed_fraction: float = 0.5) -> Generator[Any, Any, tuple[list[np.ndarray], str]]:
     """Visit poses; at each, the median fibre distance -> (tip_oct, axis_oct, distance)."""
     rows = []
     for q in q_list:
-        status = yield from ctx.move_to(q)
+        status = yield from ctx.move_to(q, speed_fraction)
         if status.state != "arrived":
             return rows, f"move: {status.state} {status.detail}"
-        yield from ctx.wait_s(SETTLE_S)
+        yield from ctx.wait_s(settle_s)
         got = yield from ctx.distances(n_distances)
         if not got:
             continue
@@ -450,7 +451,8 @@ def equatorial_scan(ctx: StepContext) -> Script:
     offset = ctx.results.get("fiber_offset_m", 0.0)
     ctx.sensor(ctx.results.get("refractive_index", 1.0), 0.0, 1.0e-3 - offset, PLANNED_WINDOW_M)
     ctx.guarded = True
-    rows, err = yield from _visit(ctx, wp.q[order], 3)
+    # Neighbouring waypoints are 3 deg apart: short hops; 0.1 s settle, 3 A-scans.
+    rows, err = yield from _visit(ctx, wp.q[order], 3, SCAN_SETTLE_S, 0.8)
     ctx.sensor(ctx.results.get("refractive_index", 1.0), offset)
     if err:
         return False, err, {}

@@ -54,6 +54,7 @@ ESTIMATE_MAX_AGE_NS = 200_000_000  # 4 A-scan periods
 ARRIVAL_TOLERANCE = np.array([2e-5, 2e-5, 5e-6, 2e-5])  # rad, rad, m, rad
 SETTLE_TICKS = 10  # 100 ms inside the tolerance
 MOVE_TIMEOUT_MARGIN_S = 3.0
+FOLLOW_PAUSE_BUDGET_S = 30.0  # total hold time a trajectory may accumulate
 RESYNC_LAG_S = 0.2  # commanded pose this far ahead of the arm (at full speed): start over
 assert PI_EVERY_TICKS * TICK_PERIOD_S == 0.1
 
@@ -146,6 +147,9 @@ class Controller:
             self.mode = "follow"
             self.traj = traj
             self.t_s = float(traj[0, 0])
+            # Holds pause the trajectory clock; more than this much pausing is stuck.
+            self.deadline_ns = now_ns + round((float(traj[-1, 0] - traj[0, 0])
+                                               + FOLLOW_PAUSE_BUDGET_S) * 1e9)
             self.pi = reset_to(PIState(), float(traj[0, 3]))
             self.correction_m = self.correction_target_m = 0.0
         else:  # hold / stop
@@ -220,4 +224,7 @@ class Controller:
         if self.t_s >= traj[-1, 0]:
             self.mode = "idle"
             out.append(self._status("finished", now_ns))
+        elif now_ns > self.deadline_ns:
+            self.mode = "idle"
+            out.append(self._status("aborted", now_ns, "trajectory paused for too long"))
         return out

@@ -107,7 +107,9 @@ class Procedure:
         if st.phase == "running" and self.script is None:
             self._begin(st.current_step)
             changed = True
-        if st.phase == "running" and self.script is not None and \
+        # Motions carry their own deadlines (the controller reports "aborted").
+        waiting_motion = self.waiting is not None and self.waiting[0] == "motion"
+        if st.phase == "running" and self.script is not None and not waiting_motion and \
                 ctx.now_ns - self.progress_ns > STEP_TIMEOUT_S * 1e9:
             self._finish(False, f"no progress for {STEP_TIMEOUT_S:g} s (waiting for "
                          f"{self.waiting!r})", {})
