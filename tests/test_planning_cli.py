@@ -61,3 +61,24 @@ def test_full_plan_with_mapping_and_cleaning(tmp_path: Path) -> None:
     assert c["within_joint_limits"] and c["within_velocity_limits"]
     assert 0.0 < c["coverage"] <= 1.0
     assert c["duration_s"] > 0
+
+
+def test_bench_plan_target_runs(tmp_path: Path, capsys) -> None:
+    import argparse
+
+    from capsule_actors.commands import bench_plan
+
+    parser = argparse.ArgumentParser()
+    bench_plan.add_target(parser.add_subparsers())
+    out = tmp_path / "bench.json"
+    args = parser.parse_args(["plan", "--scenario", "pig", "--alpha-sweep", "5",
+                              "--ref-time", "0.05", "--restarts", "1", "--bound-iterations", "20",
+                              "--json", str(out)])
+    assert args.func(args) == 0
+    data = json.loads(out.read_text())["scenarios"][0]
+    row = data["alphas"][0]
+    assert row["best_known"] <= row["tour_cost"]
+    assert row["lower_bound"] <= row["best_known"] + 1e-9
+    # fast_tsp solves <= 20 nodes exactly on the rounded costs: only rounding is left
+    assert data["small"]["max_gap"] < 1e-3
+    assert "target cleaning" in capsys.readouterr().out

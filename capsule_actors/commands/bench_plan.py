@@ -32,6 +32,7 @@ from typing import Any
 
 BUILTIN = ("phantom", "pig")
 SMALL_TRIALS = 20
+BUDGETS_S = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
 
 
 def add_target(subparsers: argparse._SubParsersAction) -> None:
@@ -62,6 +63,15 @@ def _bench_alpha(scene: Any, alpha_deg: float, args: argparse.Namespace) -> dict
     t0 = time.perf_counter()
     local = tour_mod.solve_local(costs, res["waypoints"].q)
     t_local = time.perf_counter() - t0
+    # the smallest fast_tsp budget (one run each) that lands within 1 % of the best known
+    to_1pct = None
+    for budget in BUDGETS_S:
+        t0 = time.perf_counter()
+        c_b = tour_mod.solve_fast_tsp(costs, budget).cost
+        if c_b <= 1.01 * best:
+            to_1pct = {"budget_s": budget, "wall_s": time.perf_counter() - t0,
+                       "gap": c_b / best - 1.0}
+            break
     rec: dict[str, Any] = {
         "alpha_deg": alpha_deg, "waypoints": res["n"], "tour_cost": tour.cost,
         "tour_method": tour.method, "planning_time_s": res["planning_time_s"],
@@ -70,6 +80,7 @@ def _bench_alpha(scene: Any, alpha_deg: float, args: argparse.Namespace) -> dict
         "local_cost": local.cost, "local_time_s": t_local,
         "local_gap_to_best_known": local.cost / best - 1.0,
         "quantisation_bound": tour.quantisation_bound,
+        "within_1pct": to_1pct,
     }
     if args.bound_iterations > 0 and not tour.exact:
         t0 = time.perf_counter()
@@ -160,7 +171,10 @@ def run(args: argparse.Namespace) -> int:
                   f"{r['best_known']:.2f}, gap {100 * r['gap_to_best_known']:.3f} %"
                   + (f", best known <= {100 * gb:.3f} % above optimum" if gb is not None else "")
                   + f"; reproducible local {100 * r['local_gap_to_best_known']:.2f} % "
-                  f"in {r['local_time_s']:.3f} s", flush=True)
+                  f"in {r['local_time_s']:.3f} s; within 1 % from a "
+                  + (f"{r['within_1pct']['budget_s']:g} s budget "
+                     f"({r['within_1pct']['wall_s']:.3f} s wall)" if r["within_1pct"]
+                     else "budget above 0.3 s"), flush=True)
         small = _bench_small(scene, np.random.default_rng(scenario.seed))
         print(f"small instances (<= 12 waypoints): {small['equal_to_optimum']}/{small['trials']}"
               f" equal to the Held-Karp optimum, max gap {100 * small['max_gap']:.4f} %",
