@@ -71,7 +71,10 @@ def test_bench_plan_target_runs(tmp_path: Path, capsys) -> None:
     parser = argparse.ArgumentParser()
     bench_plan.add_target(parser.add_subparsers())
     out = tmp_path / "bench.json"
-    args = parser.parse_args(["plan", "--scenario", "pig", "--alpha-sweep", "5",
+    from importlib import resources
+
+    phantom = str(resources.files("capsule_actors").joinpath("data/phantom.toml"))
+    args = parser.parse_args(["plan", "--scenario", phantom, "--alpha-sweep", "5",
                               "--ref-time", "0.05", "--restarts", "1", "--bound-iterations", "20",
                               "--json", str(out)])
     assert args.func(args) == 0
