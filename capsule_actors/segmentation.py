@@ -249,6 +249,7 @@ def segment_vscan(
     bridge_m: float = 20e-6,
     jump_tolerance_m: float | None = None,
     cornea_in_view: bool = True,
+    cornea_lateral_smoothing: float = 1.0,
 ) -> VScanSegmentation:
     """Segment cornea outer/inner boundaries, posterior capsule and iris.
 
@@ -293,10 +294,35 @@ def segment_vscan(
     nx, ny, nz = vol.shape
     flat = vol.reshape(nx * ny, nz)
     bridge = round(float(bridge_m / vox[2]))
-    runs = _concat_runs([_structures_chunk(flat[s:s + _CHUNK_COLUMNS], smoothing_voxels, thr,
+    runs = _runs_of(flat, smoothing_voxels, thr, bridge)
+    plain = _assign_layers(runs, runs, (nx, ny), vox, org, tol, thr, cornea_in_view)
+    if cornea_in_view and cornea_lateral_smoothing > 0:
+        # The cornea is faint (diffuse backscatter near the noise floor away
+        # from the apex): average neighbouring A-scans before looking for it.
+        # A smooth surface stays centred (bias ~ curvature x sigma^2 / 2, well
+        # below a micrometre for a 7.8 mm radius and one 50 um step).
+        lat = ndimage.gaussian_filter(vol.astype(np.float32), (cornea_lateral_smoothing,
+                                                              cornea_lateral_smoothing, 0.0))
+        thr_lat = _noise_threshold(lat, smoothing_voxels)
+        runs_cornea = _runs_of(lat.reshape(nx * ny, nz), smoothing_voxels, thr_lat, bridge)
+        del lat
+        averaged = _assign_layers(runs, runs_cornea, (nx, ny), vox, org, tol, thr,
+                                  cornea_in_view)
+        # Averaging helps a faint cornea and smears a steep one (coarse steps,
+        # a tilted eye): keep whichever finds more of both boundaries.
+        if _cornea_count(averaged) > _cornea_count(plain):
+            return averaged
+    return plain
+
+
+def _cornea_count(seg: VScanSegmentation) -> int:
+    return min(seg.cornea_outer.n_points, seg.cornea_inner.n_points)
+
+
+def _runs_of(flat: NDArray, smoothing_voxels: float, thr: float, bridge: int) -> _Runs:
+    return _concat_runs([_structures_chunk(flat[s:s + _CHUNK_COLUMNS], smoothing_voxels, thr,
                                            bridge, s)
-                         for s in range(0, nx * ny, _CHUNK_COLUMNS)])
-    return _assign_layers(runs, (nx, ny), vox, org, tol, thr, cornea_in_view)
+                         for s in range(0, flat.shape[0], _CHUNK_COLUMNS)])
 
 
 def _first_per_column(runs: _Runs, sel: NDArray[np.bool_], values: NDArray[np.float64],
@@ -371,27 +397,46 @@ def _poly_clean(depth: NDArray[np.float64], keep: NDArray[np.bool_], shape: tupl
     return out, pred
 
 
-def _cornea_layer(runs: _Runs, sel: NDArray[np.bool_], shape: tuple[int, int],
-                  dz_m: float, tol_m: float
+def _cornea_layer(guide: _Runs, guide_sel: NDArray[np.bool_], pick: _Runs,
+                  pick_sel: NDArray[np.bool_], shape: tuple[int, int], dz_m: float, tol_m: float
                   ) -> tuple[NDArray[np.bool_], NDArray[np.float64], NDArray[np.float64]]:
-    """Thin boundary: first selected run per column, then re-picked next to the
-    fitted smooth surface (which recovers A-scans where a speckle blip came first).
+    """A thin boundary. The first selected ``guide`` run per column (laterally
+    averaged A-scans) gives a smooth surface; every A-scan is then re-picked at
+    its own (``pick``) run nearest that surface, or the guide's where it has
+    none (which also recovers A-scans where a speckle blip came first).
     Returns (kept columns, depth map, smooth surface predicted at every column)."""
     n = shape[0] * shape[1]
-    first = _first_per_column(runs, sel, runs.peak, n)
+    first = _first_per_column(guide, guide_sel, guide.peak, n)
     keep, pred = _surface_model(first, shape, dz_m, tol_m)
     if not keep.any() or not np.all(np.isfinite(pred)):
         return keep, first, pred
     resid = first[keep] - pred[keep]
     window = max(_OUTLIER_SIGMAS * 1.4826 * float(np.median(np.abs(resid))),
                  _OUTLIER_FLOOR_VOXELS)
-    near = _nearest_per_column(runs, np.where(sel, runs.peak, np.nan), pred, window, n)
+    near = _nearest_per_column(pick, np.where(pick_sel, pick.peak, np.nan), pred, window, n)
+    near_guide = _nearest_per_column(guide, np.where(guide_sel, guide.peak, np.nan), pred,
+                                     window, n)
+    near = np.where(np.isfinite(near), near, near_guide)
     keep2, pred2 = _poly_clean(near, np.isfinite(near), shape, dz_m)
     return keep2, near, pred2
 
 
-def _assign_layers(runs: _Runs, shape: tuple[int, int], vox: NDArray[np.float64],
-                   org: NDArray[np.float64], tol: float, thr: float,
+def _thin_runs(r: _Runs, n: int) -> NDArray[np.bool_]:
+    """Short runs in front of each column's first long run (the chamber layer)."""
+    long_r = r.length >= MIN_LAYER_VOXELS
+    chamber_start = _first_per_column(r, long_r, r.start.astype(np.float64), n)
+    with np.errstate(invalid="ignore"):
+        before = ~(r.start >= chamber_start[r.col])
+    return ~long_r & before
+
+
+def _behind(r: _Runs, surface: NDArray[np.float64]) -> NDArray[np.bool_]:
+    with np.errstate(invalid="ignore"):
+        return r.start > surface[r.col] + _OUTLIER_FLOOR_VOXELS
+
+
+def _assign_layers(runs: _Runs, runs_cornea: _Runs, shape: tuple[int, int],
+                   vox: NDArray[np.float64], org: NDArray[np.float64], tol: float, thr: float,
                    cornea_in_view: bool) -> VScanSegmentation:
     n = shape[0] * shape[1]
     dz = float(vox[2])
@@ -406,16 +451,14 @@ def _assign_layers(runs: _Runs, shape: tuple[int, int], vox: NDArray[np.float64]
     # run, inner = the first thin run behind the outer boundary's smooth
     # surface (so an A-scan whose outer peak was lost still counts). A faint
     # cornea is then never replaced by the iris or the capsule.
-    long_run = runs.length >= MIN_LAYER_VOXELS
-    chamber_start = _first_per_column(runs, long_run, runs.start.astype(np.float64), n)
-    with np.errstate(invalid="ignore"):
-        before_chamber = ~(runs.start >= chamber_start[runs.col])
-    thin = ~long_run & before_chamber
-    keep0, d0, surf0 = _cornea_layer(runs, thin, shape, dz, tol)
-    with np.errstate(invalid="ignore"):
-        behind = runs.start > surf0[runs.col] + _OUTLIER_FLOOR_VOXELS
-    keep1, d1, _ = _cornea_layer(runs, behind & thin, shape, dz, tol)
-    d2 = _first_per_column(runs, long_run, runs.edge, n)
+    rc = runs_cornea
+    thin_c = _thin_runs(rc, n)
+    # Re-pick on the averaged A-scans too: at a low SNR a single A-scan's run
+    # near the surface is as likely speckle as cornea (measured: 28 dB).
+    keep0, d0, surf0 = _cornea_layer(rc, thin_c, rc, thin_c, shape, dz, tol)
+    inner_sel = thin_c & _behind(rc, surf0)
+    keep1, d1, _ = _cornea_layer(rc, inner_sel, rc, inner_sel, shape, dz, tol)
+    d2 = _first_per_column(runs, runs.length >= MIN_LAYER_VOXELS, runs.edge, n)
     capsule, iris, pieces = _chamber_layers(d2, shape, vox, org, tol)
     outer = _layer(d0.reshape(shape), keep0.reshape(shape), vox, org)
     inner = _layer(d1.reshape(shape), keep1.reshape(shape), vox, org)
