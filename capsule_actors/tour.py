@@ -255,12 +255,19 @@ def solve_fast_tsp(costs: ArrayLike, time_limit_s: float = 0.5, polish_result: b
 def serpentine_order(q: ArrayLike) -> NDArray[np.int64]:
     """Boustrophedon order of grid waypoints: by theta1 rows, theta2 alternating.
 
-    Rows are grouped by theta1 rounded to 1e-6 rad, so a perturbed arm's IK
-    angles still fall in their grid row.
+    Rows are found by gaps in the sorted theta1 values larger than half the
+    largest gap, so a calibrated arm's IK angles, scattered slightly about
+    their grid row, still fall in it.
     """
     a = _as_poses(q, "q")
-    rows = np.round(a[:, 0] * 1e6).astype(np.int64)
-    _, row_of = np.unique(rows, return_inverse=True)
+    if a.shape[0] < 2:
+        return np.arange(a.shape[0], dtype=np.int64)
+    by_t1 = np.argsort(a[:, 0], kind="stable")
+    gaps = np.diff(a[by_t1, 0])
+    new_row = gaps > 0.5 * float(gaps.max()) if gaps.max() > 0 else np.zeros_like(gaps, bool)
+    row_sorted = np.concatenate([[0], np.cumsum(new_row)])
+    row_of = np.empty(a.shape[0], dtype=np.int64)
+    row_of[by_t1] = row_sorted
     key2 = np.where(row_of % 2 == 0, a[:, 1], -a[:, 1])
     return np.lexsort((key2, row_of)).astype(np.int64)
 

@@ -112,3 +112,15 @@ def test_bad_cost_matrices_are_rejected() -> None:
         T.joint_costs(np.zeros(4), np.zeros((2, 4)), weights=(1.0, -1.0, 10.0))
     with pytest.raises(ValueError, match="non-finite"):
         T.joint_costs(np.zeros(4), np.full((2, 4), np.nan))
+
+
+def test_serpentine_keeps_scattered_rows_together() -> None:
+    g1, g2 = np.meshgrid(np.deg2rad(np.arange(-60.0, -40.0, 3.0)),
+                         np.deg2rad(np.arange(-20.0, 20.0, 3.0)), indexing="ij")
+    q = np.column_stack([g1.ravel(), g2.ravel(), np.full(g1.size, 0.01), np.zeros(g1.size)])
+    q[:, :2] += np.random.default_rng(0).normal(0.0, 1e-4, (g1.size, 2))  # calibrated-arm IK
+    o = T.serpentine_order(q)
+    rows = np.round(np.rad2deg(q[o, 0]) / 3.0)
+    assert np.all(np.diff(rows) >= 0)  # one row after the other
+    t2 = q[o, 1].reshape(g1.shape)
+    assert np.all(np.diff(t2[0]) > 0) and np.all(np.diff(t2[1]) < 0)  # alternating
