@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-TARGETS: tuple[str, ...] = ("runtime",)
+TARGETS: tuple[str, ...] = ("runtime", "plan")
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
