@@ -156,9 +156,10 @@ vscan_model = pytest.importorskip("capsule_actors.vscan_model")
 
 
 def _scenario_volume(medium: str, rotation_deg, depth_mm: float, seed: int,
-                     lateral_step_um: float = 50.0):
+                     lateral_step_um: float = 50.0, eye_overrides=None):
     from capsule_actors.scenario import load_scenario, scenario_from_dict
     d = load_scenario().to_dict()
+    d["eye"].update(eye_overrides or {})
     d["eye"]["medium"] = medium
     d["eye"]["eye_rotation_deg"] = list(rotation_deg)
     d["transpupillary_oct"]["depth_range_mm"] = depth_mm
@@ -171,13 +172,21 @@ def _scenario_volume(medium: str, rotation_deg, depth_mm: float, seed: int,
     return s, eye, vd
 
 
-@pytest.mark.parametrize(("medium", "rotation", "depth_mm", "step_um", "before_min_m"), [
-    ("air", (0.0, 0.0, 0.0), 9.4, 50.0, 250e-6),     # the default phantom
-    ("gel", (6.0, -4.0, 0.0), 13.0, 100.0, 2e-3),    # tilted, gel-filled, deeper window
+# A larger, flatter bag behind a steeper human-like cornea and a smaller pupil.
+BIG_BAG = {"capsule_equatorial_diameter_mm": 9.5, "capsule_thickness_mm": 4.5,
+           "capsule_equator_depth_mm": 5.8, "pupil_diameter_mm": 5.0,
+           "cornea_outer_radius_mm": 7.5, "cornea_inner_radius_mm": 6.4, "cornea_index": 1.376}
+
+
+@pytest.mark.parametrize(("medium", "rotation", "depth_mm", "step_um", "anatomy", "before_min_m"), [
+    ("air", (0.0, 0.0, 0.0), 9.4, 50.0, None, 250e-6),     # the default phantom
+    ("gel", (6.0, -4.0, 0.0), 13.0, 100.0, None, 2e-3),    # tilted, gel-filled, deeper window
+    ("air", (4.0, 6.0, 0.0), 9.4, 100.0, BIG_BAG, 200e-6),  # other anatomy, tilted
 ])
-def test_rendered_vscan_spatial_calibration(medium, rotation, depth_mm, step_um,
+def test_rendered_vscan_spatial_calibration(medium, rotation, depth_mm, step_um, anatomy,
                                             before_min_m) -> None:
-    s, eye, vd = _scenario_volume(medium, rotation, depth_mm, seed=0, lateral_step_um=step_um)
+    s, eye, vd = _scenario_volume(medium, rotation, depth_mm, seed=0, lateral_step_um=step_um,
+                                  eye_overrides=anatomy)
     sc = spatially_calibrate_vscan(vd.voxels, vd.voxel_size_m, vd.origin_m, s.eye.cornea_index,
                                    s.eye.medium_index)
     assert sc.ok, sc.reason
