@@ -37,12 +37,19 @@ from capsule_actors.runtime.records import Tick
 
 NOT_YET = object()
 AWAITING_EYE = "awaiting eye placement"  # procedure_status detail the operator acts on
+OPEN_LOOP = "open-loop comparison pass"  # procedure_status detail during that pass
 SETTLE_S = 0.25  # inner loop (18 Hz) settles in ~50 ms; the tracker needs 2-3 A-scans
 DISTANCES_PER_POSE = 5  # median of 5 A-scans (0.25 s at 20 Hz)
 DISTANCE_WAIT_S = 2.0  # a pose whose tracker finds nothing for 2 s is skipped
 MAX_INDEX = 2.0  # no ocular medium is optically denser: bounds the physical distance
 APPROACH_OPTICAL_M = 2.5e-3  # refractive calibration starts at <= 2.5 mm optical
 APPROACH_MARGIN_M = 1.0e-3
+APPROACH_MAX_MOVES = 12
+# Working range of the probe: 80 % of 1024 x 9.4 um = 7.7 mm optical, at least
+# 7.7 / MAX_INDEX = 3.85 mm physical. No echo in it means nothing that close.
+BLIND_RANGE_M = 3.85e-3
+BLIND_STEP_M = 2.5e-3
+assert BLIND_STEP_M <= BLIND_RANGE_M - APPROACH_MARGIN_M
 # Centre of a whole-range search: with the tracker's widest window (5 mm
 # half-width) it covers 0..8.8 mm, the probe's working range (80 % of 9.6 mm).
 SEARCH_CENTRE_M = 3.8e-3
@@ -50,6 +57,7 @@ SEARCH_CENTRE_M = 3.8e-3
 # hundred um: search +-0.8 mm around it, not from the fibre face.
 PLANNED_WINDOW_M = 0.8e-3
 REGISTRATION_SETTLE_S = 0.5  # the tool must be still for the whole 0.1 s V-scan
+FRESH_ASCAN_S = 0.2  # after a switch echo: the first whole intraocular A-scans are in
 SCAN_SETTLE_S = 0.1  # the tracker follows a 3-deg hop within one A-scan
 
 Script = Generator[Any, Any, tuple[bool, str, dict[str, Any]]]
@@ -141,11 +149,12 @@ class StepContext:
         status = yield ("motion", rid)
         return status
 
-    def follow(self, trajectory: np.ndarray, setpoint_m: float) -> Generator[Any, Any,
-                                                                             MotionStatus]:
+    def follow(self, trajectory: np.ndarray, setpoint_m: float, distance_control: bool = True
+               ) -> Generator[Any, Any, MotionStatus]:
         rid = self.new_id()
         self.emit("motion_request", MotionRequest(
-            stamp_ns=self.now_ns, request_id=rid, mode="follow", distance_control=True,
+            stamp_ns=self.now_ns, request_id=rid, mode="follow",
+            distance_control=distance_control,
             setpoint_m=setpoint_m, trajectory=f8_bytes(trajectory)))
         status = yield ("motion", rid)
         return status
@@ -289,24 +298,33 @@ def refractive_calibration(ctx: StepContext) -> Script:
     yield from ctx.switch_to(1)
     yield ("joints",)
     ctx.sensor(1.0, 0.0, SEARCH_CENTRE_M)  # optical distances from the fibre end, wide search
-    q = ctx.q_now()
-    for _ in range(8):  # approach the tissue the probe aims at, bounded
+    for _ in range(APPROACH_MAX_MOVES):  # approach the tissue the probe aims at, bounded
         got = yield from ctx.distances()
-        if not got:
-            return False, "the tracker finds no tissue in front of the probe", {}
-        optical, _ = _median(got)
-        if optical <= APPROACH_OPTICAL_M:
-            break
-        # physical >= optical / MAX_INDEX: advancing by this keeps >= 1 mm margin.
-        step = min(optical / MAX_INDEX - APPROACH_MARGIN_M, 2e-3)
-        if step <= 0:
-            break
         q = ctx.q_now()
-        q[2] = min(q[2] + step, float(ctx.limits.upper[2]) - n_steps * STEP_M)
+        if got:
+            optical, _ = _median(got)
+            if optical <= APPROACH_OPTICAL_M:
+                break
+            # physical >= optical / MAX_INDEX: advancing by this keeps >= 1 mm margin.
+            step = min(optical / MAX_INDEX - APPROACH_MARGIN_M, 2e-3)
+            if step <= 0:
+                break
+        else:
+            # Nothing within the working range: no tissue nearer than
+            # BLIND_RANGE_M (physical), so this advance keeps a 1.35 mm margin.
+            step = BLIND_STEP_M
+        top = float(ctx.limits.upper[2]) - n_steps * STEP_M
+        if q[2] >= top:
+            return False, "the tracker finds no tissue within reach of d3", {}
+        q[2] = min(q[2] + step, top)
         status = yield from ctx.move_to(q, 0.3)
         if status.state != "arrived":
             return False, f"approach: {status.state} {status.detail}", {}
+        ctx.sensor(1.0, 0.0, SEARCH_CENTRE_M)
         yield from ctx.wait_s(SETTLE_S)
+    else:
+        return False, f"no tissue within {APPROACH_OPTICAL_M * 1e3:g} mm after " \
+                      f"{APPROACH_MAX_MOVES} approach moves", {}
     rows = []
     d3_start = ctx.q_now()[2]
     # Guarded from here: the probe sits >= 1 mm (optical >= physical) from the
@@ -415,6 +433,7 @@ def fiber_offset(ctx: StepContext) -> Script:
     pick = pupillary[np.linspace(0, pupillary.size - 1, min(n, pupillary.size)).astype(int)]
     yield from ctx.switch_to(1)
     ctx.sensor(ctx.results.get("refractive_index", 1.0), 0.0, 1.0e-3, PLANNED_WINDOW_M)
+    yield from ctx.wait_s(FRESH_ASCAN_S)
     ctx.guarded = True
     rows, err = yield from _visit(ctx, wp.q[pick], DISTANCES_PER_POSE)
     if err:
@@ -450,6 +469,8 @@ def equatorial_scan(ctx: StepContext) -> Script:
     order = order[:cap]
     offset = ctx.results.get("fiber_offset_m", 0.0)
     ctx.sensor(ctx.results.get("refractive_index", 1.0), 0.0, 1.0e-3 - offset, PLANNED_WINDOW_M)
+    yield from ctx.switch_to(1)
+    yield from ctx.wait_s(FRESH_ASCAN_S)
     ctx.guarded = True
     # Neighbouring waypoints are 3 deg apart: short hops; 0.1 s settle, 3 A-scans.
     rows, err = yield from _visit(ctx, wp.q[order], 3, SCAN_SETTLE_S, 0.8)
@@ -516,9 +537,24 @@ def cleaning(ctx: StepContext) -> Script:
     ctx.guarded = False
     if status.state != "finished":
         return False, f"sweep: {status.state} {status.detail}", {}
-    return True, "", {"coverage": float(plan.coverage), "planned_duration_s": float(t[-1]),
-                      "duration_s": (ctx.now_ns - start_ns) * 1e-9, "setpoints": int(k),
-                      "truncated": bool(k < q.shape[0])}
+    figures = {"coverage": float(plan.coverage), "planned_duration_s": float(t[-1]),
+               "duration_s": (ctx.now_ns - start_ns) * 1e-9, "setpoints": int(k),
+               "truncated": bool(k < q.shape[0])}
+    if ctx.config.get("compare_open_loop", False):
+        # The paper's comparison: the same sweep on the feed-forward alone
+        # (interlocks still armed), distances recorded under detail "open_loop".
+        status = yield from ctx.move_to(q[0])
+        if status.state != "arrived":
+            return False, f"open-loop pass start: {status.state} {status.detail}", figures
+        ctx.sensor(ctx.results.get("refractive_index", 1.0), offset, 1.0e-3, PLANNED_WINDOW_M)
+        yield from ctx.wait_s(SETTLE_S)
+        ctx.guarded = True
+        ctx.detail = OPEN_LOOP
+        status = yield from ctx.follow(rows, 1.0e-3, distance_control=False)
+        ctx.guarded = False
+        ctx.detail = ""
+        figures["open_loop_pass"] = status.state
+    return True, "", figures
 
 
 SCRIPTS: dict[str, Callable[[StepContext], Script]] = {

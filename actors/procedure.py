@@ -72,6 +72,8 @@ class Procedure:
         self.progress_ns = 0
         self.guarded = False
         self.detail = ""
+        self.eye_placed = False
+        self.announced = False  # the first message of the run announces the idle state
 
     # ------------------------------------------------------------ dispatch
 
@@ -114,9 +116,12 @@ class Procedure:
             self._finish(False, f"no progress for {STEP_TIMEOUT_S:g} s (waiting for "
                          f"{self.waiting!r})", {})
             changed = True
-        if changed or ctx.guarded != self.guarded or ctx.detail != self.detail:
+        if changed or ctx.guarded != self.guarded or ctx.detail != self.detail \
+                or ctx.eye_placed != self.eye_placed or not self.announced:
+            self.announced = True
             self.guarded = ctx.guarded
             self.detail = ctx.detail
+            self.eye_placed = ctx.eye_placed
             self._status()
 
     def _status(self) -> None:
@@ -125,7 +130,8 @@ class Procedure:
         self.ctx.emit("procedure_status", ProcedureStatus(
             stamp_ns=self.ctx.now_ns, phase=st.phase, step=st.current_step or "",
             step_states=st.steps, distance_guarded=self.ctx.guarded and st.phase == "running",
-            detail=detail))
+            detail=detail, eye_in_place=self.ctx.eye_placed or not self.ctx.config.get(
+                "preop_in_air", False)))
 
     # ------------------------------------------------------------ scripts
 

@@ -83,6 +83,7 @@ class Supervisor:
         self.switch_requested_ns: int | None = None
         self.switch_echo: int | None = None
         self.guarded = False
+        self.eye_in_place = True  # until the procedure says the step is pre-op, in air
         self.active: dict[str, str] = {}  # reason -> level
         self.holding = False
         self.retract_until_ns = -1
@@ -126,12 +127,14 @@ class Supervisor:
         elif isinstance(msg, SwitchCommand):
             self.switch_requested = msg.channel
             self.switch_requested_ns = now_ns
+            self.switch_echo = None  # only an echo after this command counts
         elif isinstance(msg, SwitchState):
             self.switch_echo = msg.channel
         elif isinstance(msg, ProcedureStatus):
             if msg.distance_guarded and not self.guarded:
                 self.gated = 0
             self.guarded = msg.distance_guarded
+            self.eye_in_place = msg.eye_in_place
             return []
         return self._evaluate(now_ns)
 
@@ -142,7 +145,8 @@ class Supervisor:
         out: list[Finding] = []
         if self.js is not None or now_ns - (self.first_ns or now_ns) > JOINT_STATE_GRACE_NS:
             out += check_joint_state(self.js, now_ns, lim, self.frozen_since_ns)
-        out += check_iop(self.iop_pa, lim)
+        if self.eye_in_place:
+            out += check_iop(self.iop_pa, lim)
         out += check_switch(self.switch_requested, self.switch_echo, self.switch_requested_ns,
                             now_ns, lim)
         if self.guarded:

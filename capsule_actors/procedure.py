@@ -209,6 +209,7 @@ class ProcedureStatus(Message, frozen=True):
     step_states: tuple[str, ...]
     distance_guarded: bool
     detail: str = ""
+    eye_in_place: bool = True  # False during a pre-op step in air: no IOP interlock
 
 
 class StepReport(Message, frozen=True):

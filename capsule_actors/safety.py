@@ -93,6 +93,11 @@ class SafetyLimits:
     switch_echo_timeout_s: float = 0.1
     retract_distance_m: float = 2.0e-3
     retract_hold_s: float = 1.0
+    # The inner loop overshoots a set-point by tens of um: a reading this far
+    # past a limit is a transient, not a runaway (rad, rad, m, rad).
+    joint_limit_tolerance: tuple[float, float, float, float] = (2e-3, 2e-3, 100e-6, 2e-3)
+    # A retract never aims closer than this to d3's lower limit (overshoot room).
+    retract_floor_margin_m: float = 0.2e-3
 
     def __post_init__(self) -> None:
         if not 0 < self.min_distance_m < self.hold_distance_m:
@@ -154,8 +159,12 @@ def check_joint_state(state: JointState | None, now_ns: int, limits: SafetyLimit
     q = joints_of(state)
     if not np.all(np.isfinite(q)):
         out.append(Finding("fault", "joint_invalid", "non-finite encoder reading"))
-    elif not bool(limits.joint_limits.contains(q)):
-        out.append(Finding("retract", "joint_limit", "measured position outside the joint limits"))
+    else:
+        tol = np.asarray(limits.joint_limit_tolerance)
+        lo, hi = limits.joint_limits.lower - tol, limits.joint_limits.upper + tol
+        if not bool(np.all((q >= lo) & (q <= hi))):
+            out.append(Finding("retract", "joint_limit",
+                               f"measured position outside the joint limits: {q.tolist()}"))
     if frozen_since_ns is not None and _age_s(now_ns, frozen_since_ns) > limits.frozen_encoder_s:
         out.append(Finding("fault", "encoder_frozen",
                            f"commanded motion, encoders unchanged for "
@@ -251,8 +260,10 @@ def joints_of_command(cmd: JointCommand) -> np.ndarray:
 
 def retract_command(state: JointState, limits: SafetyLimits, stamp_ns: int) -> JointCommand:
     """Back out along the shaft: d3 down by ``retract_distance_m`` (not below the
-    lower limit), angles kept, so the tip moves only along the tool axis."""
-    d3 = max(state.d3_m - limits.retract_distance_m, float(limits.joint_limits.lower[2]))
+    lower limit plus ``retract_floor_margin_m``, never deeper than now), angles
+    kept, so the tip moves only along the tool axis."""
+    floor = float(limits.joint_limits.lower[2]) + limits.retract_floor_margin_m
+    d3 = min(state.d3_m, max(state.d3_m - limits.retract_distance_m, floor))
     return JointCommand(stamp_ns=stamp_ns, theta1_rad=state.theta1_rad,
                         theta2_rad=state.theta2_rad, d3_m=d3, theta4_rad=state.theta4_rad,
                         source="supervisor:retract")

@@ -32,7 +32,7 @@ import anyio
 import msgspec
 import numpy as np
 
-from capsule_actors.actors._steps import AWAITING_EYE
+from capsule_actors.actors._steps import AWAITING_EYE, OPEN_LOOP
 from capsule_actors.errors import DeviceError
 from capsule_actors.messages import (
     AScanBlock,
@@ -100,6 +100,7 @@ class Monitor:
     step_reports: list[StepReport] = field(default_factory=list)
     status: ProcedureStatus | None = None
     cleaning_distances: list[tuple[int, int, float]] = field(default_factory=list)
+    open_loop_distances: list[tuple[int, int, float]] = field(default_factory=list)
     device_errors: dict[str, int] = field(default_factory=dict)
     faulted: bool = False
     fault_reason: str = ""
@@ -122,6 +123,7 @@ class RunOptions:
     available_steps: tuple[str, ...] = STEPS
     skip_steps: tuple[str, ...] = ()
     preop_in_air: bool = True  # registration before the eye is placed (simulation)
+    compare_open_loop: bool = False  # repeat the sweep without the distance loop
 
 
 def procedure_config(scenario: Any, options: RunOptions) -> dict[str, Any]:
@@ -139,6 +141,7 @@ def procedure_config(scenario: Any, options: RunOptions) -> dict[str, Any]:
         "cornea_index": scenario.eye.cornea_index,
         "iris_thickness_m": scenario.eye.iris_thickness_m,
         "preop_in_air": options.preop_in_air,
+        "compare_open_loop": options.compare_open_loop,
         "registration_poses": 6 if options.quick else 12,
         "refractive_steps": 10 if options.quick else 20,
         "fiber_poses": 8 if options.quick else 20,
@@ -429,6 +432,7 @@ FAULT_GRACE_S = 1.0  # after a fault, let the shielded retract play out before s
 def _monitor_driver(monitor: Monitor):
     async def run(ctx: Any) -> None:
         cleaning_active = False
+        open_loop = False
         for _ in range(MAX_LOOPS):
             topic, msg = await ctx.receive_with_topic()
             if topic == "safety_event":
@@ -443,10 +447,13 @@ def _monitor_driver(monitor: Monitor):
             elif topic == "procedure_status":
                 monitor.status = msg
                 cleaning_active = msg.step == "cleaning" and msg.distance_guarded
+                open_loop = msg.detail == OPEN_LOOP
                 if msg.phase in ("done", "aborted"):
                     monitor.request_stop()
             elif topic == "distance" and cleaning_active and math.isfinite(msg.distance_m):
-                monitor.cleaning_distances.append((msg.stamp_ns, msg.seq, msg.distance_m))
+                sample = (msg.stamp_ns, msg.seq, msg.distance_m)
+                (monitor.open_loop_distances if open_loop else monitor.cleaning_distances
+                 ).append(sample)
             if monitor.on_update is not None:
                 monitor.on_update(topic, msg)
     return run

@@ -75,6 +75,7 @@ def test_joint_state_rules():
     assert _levels(check_joint_state(_js(now, fault="E-STOP"), now, L)) == \
         {("fault", "robot_fault")}
     assert _levels(check_joint_state(_js(now, d3=0.026), now, L)) == {("retract", "joint_limit")}
+    assert check_joint_state(_js(now, d3=-60e-6), now, L) == []  # overshoot within tolerance
     assert _levels(check_joint_state(_js(now, d3=math.nan), now, L)) == \
         {("fault", "joint_invalid")}
 
@@ -134,7 +135,8 @@ def test_retract_backs_out_along_the_shaft():
     cmd = retract_command(js, L, 7)
     assert (cmd.theta1_rad, cmd.theta2_rad, cmd.theta4_rad) == (js.theta1_rad, js.theta2_rad,
                                                                  js.theta4_rad)
-    assert cmd.d3_m == 0.0  # clipped at the lower limit, 1.5 mm < 2 mm retract
+    assert cmd.d3_m == pytest.approx(0.2e-3)  # floor: lower limit + 0.2 mm overshoot room
+    assert retract_command(_js(0, d3=0.1e-3), L, 7).d3_m == 0.1e-3  # never deeper
     assert retract_command(_js(0, d3=5e-3), L, 7).d3_m == pytest.approx(3e-3)
     assert cmd.source == "supervisor:retract"
 

@@ -47,6 +47,8 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--quick", action="store_true", help="fewer poses and waypoints (tests)")
     p.add_argument("--skip", action="append", default=[], metavar="STEP",
                    help="skip a procedure step, repeatable")
+    p.add_argument("--compare-open-loop", action="store_true",
+                   help="repeat the cleaning sweep without the distance loop (paper's comparison)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no live progress display")
     p.set_defaults(func=run)
@@ -111,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
     outcome = simulate_procedure(scenario, out, quick=args.quick, available=steps,
                                  skip=tuple(args.skip), duration_s=args.duration,
                                  realtime=args.realtime,
-                                 progress=not args.no_progress and sys.stderr.isatty())
+                                 progress=not args.no_progress and sys.stderr.isatty(),
+                                 compare_open_loop=args.compare_open_loop)
     outcome["missing_algorithms"] = missing
     error = outcome.pop("error")
     if args.json:
@@ -132,7 +135,8 @@ def run(args: argparse.Namespace) -> int:
 def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
                        available: tuple[str, ...], skip: tuple[str, ...] = (),
                        duration_s: float = DEFAULT_DURATION_S, realtime: bool = False,
-                       progress: bool = False) -> dict[str, Any]:
+                       progress: bool = False, compare_open_loop: bool = False
+                       ) -> dict[str, Any]:
     """Run the procedure on the simulated world; return the measured summary."""
     import anyio
 
@@ -147,7 +151,8 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
     box: dict[str, Any] = {}
     options = RunOptions(seed=scenario.seed, quick=quick, available_steps=available,
                          skip_steps=skip,
-                         preop_in_air="registration" in available and "registration" not in skip)
+                         preop_in_air="registration" in available and "registration" not in skip,
+                         compare_open_loop=compare_open_loop)
 
     async def main() -> None:
         clock = WallClock() if realtime else VirtualClock()
@@ -193,10 +198,9 @@ def _figures(monitor: Any) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _tracking(monitor: Any, world: Any, scenario: Any) -> dict[str, Any]:
+def _tracking(rows: list, world: Any, scenario: Any) -> dict[str, Any]:
     import numpy as np
 
-    rows = monitor.cleaning_distances
     if not rows:
         return {}
     measured = np.array([r[2] for r in rows])
@@ -270,7 +274,8 @@ def summarise(scenario: Any, monitor: Any, world: Any, result: Any, wall_s: floa
         "registration_residual_um": (reg["residual_rms_m"] * 1e6
                                      if reg.get("residual_rms_m") is not None else None),
         "capsule_map": _capsule_error(figures, world),
-        "tracking": _tracking(monitor, world, scenario),
+        "tracking": _tracking(monitor.cleaning_distances, world, scenario),
+        "tracking_open_loop": _tracking(monitor.open_loop_distances, world, scenario),
         "coverage": figures.get("cleaning", {}).get("coverage"),
         "simulated_s": (now_ns - world.start_ns) * 1e-9,
         "wall_s": wall_s,
@@ -316,7 +321,13 @@ def print_summary(s: dict[str, Any]) -> None:
         f"{_fmt(t.get('true_rms_error_um'), '.1f', ' um')}  (paper: "
         f"{PAPER_TRACKING_WITH_CONTROL_UM:g} um with control, "
         f"{PAPER_TRACKING_WITHOUT_CONTROL_UM:g} um without)",
-        f"coverage           {_fmt(s['coverage'], '.1%')}",
+        *([f"open-loop pass     |d - 1 mm| measured mean "
+           f"{_fmt(s['tracking_open_loop'].get('measured_mean_abs_error_um'), '.1f')} / RMS "
+           f"{_fmt(s['tracking_open_loop'].get('measured_rms_error_um'), '.1f', ' um')}; true "
+           f"mean {_fmt(s['tracking_open_loop'].get('true_mean_abs_error_um'), '.1f')} / RMS "
+           f"{_fmt(s['tracking_open_loop'].get('true_rms_error_um'), '.1f', ' um')}"]
+          if s["tracking_open_loop"] else []),
+        f"coverage           {_fmt(s['coverage'], '.1%')} (of the mapped region, planned sweep)",
         f"duration           {s['simulated_s']:.1f} s simulated, {s['wall_s']:.1f} s wall",
         f"safety events      {s['safety_events'] or 'none'}",
         f"drops              {s['drops'] or 'none'}",
