@@ -370,6 +370,11 @@ def _fit_tool(
         sign = 1.0 if d_hi > d_lo else -1.0
     axis = sign * a
     tip = end_hi if sign > 0 else end_lo
+    # The visible end of the shaft is the tip only if the volume did not cut it.
+    margin = 2.0 * float(max(vox[0], vox[1]))
+    if _distance_to_box(tip[:2], lo[:2] + margin, hi[:2] - margin) < 0:
+        return TooltipDetection(False, "the tip is at the edge of the field of view",
+                                n_points=int(keep.sum()))
     return TooltipDetection(True, "", tip, axis, radius, int(keep.sum()),
                             float(np.sqrt(np.mean(res**2))))
 

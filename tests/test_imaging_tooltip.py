@@ -105,3 +105,14 @@ def test_detection_on_the_optics_renderer() -> None:
     rms = float(np.sqrt(np.mean(np.square(tip_err))))
     assert rms < 15e-6, f"tip errors (um) {np.round(np.array(tip_err) * 1e6, 1)}"
     assert max(axis_err) < 3e-3
+
+
+def test_tip_cut_by_the_field_of_view_is_reported() -> None:
+    rng = np.random.default_rng(9)
+    axis = np.array([0.9, 0.0, 0.3])
+    axis /= np.linalg.norm(axis)
+    tip = np.array([3.0e-3, 0.0, 2.0e-3])  # beyond the +x face at 2.45 mm
+    vol = render_tool_volume(tip, axis, RADIUS_M, SHAPE, VOXEL_M, ORIGIN_M, rng)
+    det = detect_tooltip(vol, VOXEL_M, ORIGIN_M, axis_hint=axis)
+    assert not det.ok
+    assert "field of view" in det.reason
