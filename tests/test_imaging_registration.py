@@ -2,9 +2,12 @@
 
 The arm is a perturbed copy of the nominal one (30 um / 0.1 deg link errors,
 the default scenario's magnitudes); the OCT sees the true tooltips with
-detection noise. Measured (seed below): registration with nominal kinematics
-leaves ~50 um RMS (the paper's ~50 um); the joint registration + kinematics
-fit leaves ~8 um and predicts held-out poses to ~11 um.
+detection noise (5 um per axis, 1 mrad). Measured with the seeds below
+(held-out errors are against noisy held-out detections, so ~8.7 um is the
+floor): exact kinematics, 24 poses: residual 6.9 um, held-out 8.4 um;
+perturbed arm, 30 poses: registration alone residual 34.4 um, held-out
+31.1 um (the paper's ~50 um regime); joint registration + kinematics
+(identified d4, a3, a1, b4, alpha1): residual 8.1 um, held-out 8.4 um.
 """
 
 from __future__ import annotations
