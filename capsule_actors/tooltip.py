@@ -16,9 +16,9 @@ estimate; the tip is the point of that axis where the visible shaft ends.
 
 A metal tool is opaque: each A-scan that hits it sees one bright interface
 (the top of the shaft) and a shadow below. Before fitting, every A-scan of the
-tool is reduced to one sub-voxel surface point (parabolic interpolation of
-the first intensity peak), which is more precise than using every voxel above
-the threshold and does not depend on the thickness of the bright band.
+tool is reduced to one sub-voxel surface point (parabolic interpolation
+around its brightest voxel), which is more precise than using every voxel
+above the threshold and immune to speckle voxels above the shaft.
 
 Registration is done with the tool in air (no eye in the beam), so the
 apparent volume is the true one and no refraction correction is needed.
@@ -39,9 +39,6 @@ _PEAK_FRACTION = 0.25
 # A tool needs enough A-scans on it to give an axis and a radius: 5
 # parameters, and a margin for outlier rejection.
 MIN_SURFACE_POINTS = 30
-# Depth window (voxels) after the first above-threshold voxel in which the
-# interface peak is searched: covers a few axial point-spread widths.
-_PEAK_WINDOW_VOXELS = 6
 _GN_MAX_ITERATIONS = 50
 _GN_STEP_TOL = 1e-12
 _OUTLIER_SIGMAS = 3.0
@@ -102,69 +99,6 @@ def automatic_threshold(volume: NDArray) -> float:
     sigma = 1.4826 * float(np.median(np.abs(sample - med)))
     peak = float(np.max(volume))
     return max(med + _NOISE_SIGMAS * sigma, med + _PEAK_FRACTION * (peak - med))
-
-
-def surface_points_first_peak(
-    volume: NDArray,
-    mask: NDArray[np.bool_],
-    voxel_size_m: NDArray[np.float64],
-    origin_m: NDArray[np.float64],
-) -> NDArray[np.float64]:
-    """One sub-voxel point per A-scan: the first intensity peak inside ``mask``.
-
-    For each column ``(i, j)`` with a masked voxel, the peak is the brightest
-    voxel within ``_PEAK_WINDOW_VOXELS`` of the first masked one; its depth is
-    refined by a parabola through it and its two neighbours. Returns
-    ``(m, 3)`` points in metres.
-    """
-    nz = volume.shape[2]
-    has = mask.any(axis=2)
-    ii, jj = np.nonzero(has)
-    if ii.size == 0:
-        return np.zeros((0, 3))
-    k0 = np.argmax(mask[ii, jj, :], axis=1)
-    offs = np.arange(_PEAK_WINDOW_VOXELS)
-    ks = np.clip(k0[:, None] + offs[None, :], 0, nz - 1)
-    prof = volume[ii[:, None], jj[:, None], ks].astype(np.float64)
-    kpk = ks[np.arange(ks.shape[0]), np.argmax(prof, axis=1)]
-    km = np.clip(kpk - 1, 0, nz - 1)
-    kp = np.clip(kpk + 1, 0, nz - 1)
-    y0 = volume[ii, jj, km].astype(np.float64)
-    y1 = volume[ii, jj, kpk].astype(np.float64)
-    y2 = volume[ii, jj, kp].astype(np.float64)
-    den = y0 - 2.0 * y1 + y2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        delta = np.where(den < 0, 0.5 * (y0 - y2) / den, 0.0)
-    delta = np.clip(delta, -0.5, 0.5)
-    k = kpk + delta
-    idx = np.stack([ii.astype(np.float64), jj.astype(np.float64), k], axis=1)
-    return origin_m + idx * voxel_size_m
-
-
-# Steepest surface slope (from horizontal) that must stay one connected
-# component between neighbouring A-scans: a tool pitched up to 70 degrees.
-_MAX_SLOPE_RAD = np.deg2rad(70.0)
-_MAX_LINK_VOXELS = 40
-
-
-def largest_surface_component(mask: NDArray[np.bool_],
-                              voxel_size_m: NDArray[np.float64]) -> NDArray[np.bool_] | None:
-    """The largest connected bright structure in ``mask`` (None if empty).
-
-    A steep surface jumps several depth samples between neighbouring A-scans,
-    so face-connected labelling would cut it into slices. The mask is first
-    dilated along depth by the jump of a ``_MAX_SLOPE_RAD`` slope over one
-    lateral step, labelled with full 26-connectivity, and the original voxels
-    of the largest label are returned.
-    """
-    step = float(max(voxel_size_m[0], voxel_size_m[1]))
-    k = int(min(_MAX_LINK_VOXELS, np.ceil(step * np.tan(_MAX_SLOPE_RAD) / voxel_size_m[2])))
-    grown = ndimage.binary_dilation(mask, structure=np.ones((1, 1, 2 * k + 1), dtype=bool))
-    labels, n_labels = ndimage.label(grown, structure=np.ones((3, 3, 3), dtype=bool))
-    if n_labels == 0:
-        return None
-    sizes = ndimage.sum_labels(mask, labels, index=np.arange(1, n_labels + 1))
-    return mask & (labels == (1 + int(np.argmax(sizes))))
 
 
 def _perpendicular_basis(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
