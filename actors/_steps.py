@@ -298,6 +298,7 @@ def refractive_calibration(ctx: StepContext) -> Script:
     yield from ctx.switch_to(1)
     yield ("joints",)
     ctx.sensor(1.0, 0.0, SEARCH_CENTRE_M)  # optical distances from the fibre end, wide search
+    q_entry = ctx.q_now()
     for _ in range(APPROACH_MAX_MOVES):  # approach the tissue the probe aims at, bounded
         got = yield from ctx.distances()
         q = ctx.q_now()
@@ -351,9 +352,8 @@ def refractive_calibration(ctx: StepContext) -> Script:
     ctx.results["refractive_index"] = max(float(v["refractive_index"]), 1.0)
     ctx.sensor(ctx.results["refractive_index"], 0.0)
     ctx.guarded = False
-    q = ctx.q_now()
-    q[2] = d3_start
-    yield from ctx.move_to(q, 0.3)
+    # Back to where the step began: the tool out of the way of the next V-scan.
+    yield from ctx.move_to(q_entry, 0.3)
     return True, "", v
 
 
@@ -401,13 +401,22 @@ def _waypoints(ctx: StepContext, alpha_deg: float) -> Any:
 
 
 def _visit(ctx: StepContext, q_list: np.ndarray, n_distances: int, settle_s: float = SETTLE_S,
-           speed_fraction: float = 0.5) -> Generator[Any, Any, tuple[list[np.ndarray], str]]:
-    """Visit poses; at each, the median fibre distance -> (tip_oct, axis_oct, distance)."""
+           speed_fraction: float = 0.5, fiber_offset_m: float = 0.0
+           ) -> Generator[Any, Any, tuple[list[np.ndarray], str]]:
+    """Visit planned poses (1 mm from the capsule model); at each, re-centre the
+    tracker on the planned distance and take the median fibre distance ->
+    rows (tip_oct, axis_oct, distance). The distance interlocks are armed from
+    the first arrival on (the transit from elsewhere is not near tissue)."""
     rows = []
+    n = ctx.results.get("refractive_index", 1.0)
     for q in q_list:
         status = yield from ctx.move_to(q, speed_fraction)
         if status.state != "arrived":
             return rows, f"move: {status.state} {status.detail}"
+        ctx.sensor(n, 0.0, 1.0e-3 - fiber_offset_m, PLANNED_WINDOW_M)
+        if not ctx.guarded:
+            yield from ctx.wait_s(FRESH_ASCAN_S)
+            ctx.guarded = True
         yield from ctx.wait_s(settle_s)
         got = yield from ctx.distances(n_distances)
         if not got:
@@ -432,9 +441,6 @@ def fiber_offset(ctx: StepContext) -> Script:
         return False, f"only {pupillary.size} pupillary waypoints", {}
     pick = pupillary[np.linspace(0, pupillary.size - 1, min(n, pupillary.size)).astype(int)]
     yield from ctx.switch_to(1)
-    ctx.sensor(ctx.results.get("refractive_index", 1.0), 0.0, 1.0e-3, PLANNED_WINDOW_M)
-    yield from ctx.wait_s(FRESH_ASCAN_S)
-    ctx.guarded = True
     rows, err = yield from _visit(ctx, wp.q[pick], DISTANCES_PER_POSE)
     if err:
         return False, err, {}
@@ -468,12 +474,9 @@ def equatorial_scan(ctx: StepContext) -> Script:
     cap = int(ctx.config.get("scan_max_waypoints", 10_000))
     order = order[:cap]
     offset = ctx.results.get("fiber_offset_m", 0.0)
-    ctx.sensor(ctx.results.get("refractive_index", 1.0), 0.0, 1.0e-3 - offset, PLANNED_WINDOW_M)
     yield from ctx.switch_to(1)
-    yield from ctx.wait_s(FRESH_ASCAN_S)
-    ctx.guarded = True
     # Neighbouring waypoints are 3 deg apart: short hops; 0.1 s settle, 3 A-scans.
-    rows, err = yield from _visit(ctx, wp.q[order], 3, SCAN_SETTLE_S, 0.8)
+    rows, err = yield from _visit(ctx, wp.q[order], 3, SCAN_SETTLE_S, 0.8, offset)
     ctx.sensor(ctx.results.get("refractive_index", 1.0), offset)
     if err:
         return False, err, {}

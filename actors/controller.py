@@ -159,6 +159,9 @@ class Controller:
     # ------------------------------------------------------------ periodic
 
     def _on_tick(self, tick: Tick, now_ns: int) -> list[tuple[str, Message]]:
+        if self.mode == "move" and self.paused and now_ns > self.deadline_ns:
+            self.mode = "idle"  # held past the move's deadline: give up, say so
+            return [self._status("aborted", now_ns, "held by the supervisor past the deadline")]
         if self.q_meas is None or self.paused or self.mode == "idle":
             return []
         if self.q_cmd is None or self._diverged():

@@ -86,6 +86,7 @@ class Supervisor:
         self.eye_in_place = True  # until the procedure says the step is pre-op, in air
         self.active: dict[str, str] = {}  # reason -> level
         self.holding = False
+        self.hold_since_ns = 0
         self.retract_until_ns = -1
         self.faulted = False
         self.first_ns: int | None = None
@@ -176,6 +177,7 @@ class Supervisor:
                 out.append(("robot_command", retract_command(self.js, self.limits, now_ns)))
             return out
         if level == "retract":
+            self.hold_since_ns = now_ns
             if now_ns >= self.retract_until_ns and self.js is not None:
                 out.append(("robot_command", retract_command(self.js, self.limits, now_ns)))
             self.retract_until_ns = now_ns + round(self.limits.retract_hold_s * 1e9)
@@ -185,7 +187,16 @@ class Supervisor:
             if not self.holding and self.js is not None:
                 out.append(("robot_command", hold_command(self.js, now_ns)))
                 self.last_forwarded = None
+                self.hold_since_ns = now_ns
             self.holding = True
+            if now_ns - self.hold_since_ns > self.limits.hold_max_s * 1e9 and self.js is not None:
+                f = Finding("retract", "hold_timeout",
+                            f"held {self.limits.hold_max_s:g} s without clearing: "
+                            f"{', '.join(sorted(current))}")
+                out.append(self._event(f, now_ns))
+                out.append(("robot_command", retract_command(self.js, self.limits, now_ns)))
+                self.retract_until_ns = now_ns + round(self.limits.retract_hold_s * 1e9)
+                self.hold_since_ns = now_ns
             return out
         if self.holding and now_ns >= self.retract_until_ns:
             self.holding = False

@@ -93,6 +93,10 @@ class SafetyLimits:
     switch_echo_timeout_s: float = 0.1
     retract_distance_m: float = 2.0e-3
     retract_hold_s: float = 1.0
+    # A hold that does not clear within 3 s escalates to a retract: the
+    # ambiguity is not resolving by itself, and the tool should not wait close
+    # to tissue (the procedure then restarts the step).
+    hold_max_s: float = 3.0
     # The inner loop overshoots a set-point by tens of um: a reading this far
     # past a limit is a transient, not a runaway (rad, rad, m, rad).
     joint_limit_tolerance: tuple[float, float, float, float] = (2e-3, 2e-3, 100e-6, 2e-3)

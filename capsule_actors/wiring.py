@@ -71,6 +71,7 @@ ASCAN_READ_TIMEOUT_S = 0.5  # the driver's own deadline; here only a cap on a st
 VOLUME_TIMEOUT_S = 5.0  # a V-scan takes 0.1 s; 50x is a dead device
 COMMAND_TIMEOUT_S = 0.5  # a set-point write
 RETRACT_TIMEOUT_S = 2.0  # the shielded retract write + halt
+ASCAN_PAUSE_POLL_S = 0.05  # while A-scans are paused, look again every A-scan period
 
 # ------------------------------------------------------------------ capacities
 # Inbox sizes, each with the burst it absorbs.
@@ -107,6 +108,9 @@ class Monitor:
     stop: anyio.Event | None = None
     on_update: Any = None
     place_eye: Any = None  # sim only: put the eye in front of the OCT after pre-op
+    # A-scans are not fetched while the pre-op registration runs in air: there
+    # is nothing in front of the fibre, and simulating them costs ~15 ms each.
+    ascans_paused: bool = False
 
     def count_error(self, device: str) -> None:
         self.device_errors[device] = self.device_errors.get(device, 0) + 1
@@ -124,6 +128,7 @@ class RunOptions:
     skip_steps: tuple[str, ...] = ()
     preop_in_air: bool = True  # registration before the eye is placed (simulation)
     compare_open_loop: bool = False  # repeat the sweep without the distance loop
+    overrides: tuple[tuple[str, Any], ...] = ()  # procedure config keys (tests: tiny runs)
 
 
 def procedure_config(scenario: Any, options: RunOptions) -> dict[str, Any]:
@@ -150,6 +155,7 @@ def procedure_config(scenario: Any, options: RunOptions) -> dict[str, Any]:
     }
     if options.quick:
         cfg["cleaning_max_s"] = 15.0
+    cfg.update(dict(options.overrides))
     return cfg
 
 
@@ -262,8 +268,10 @@ def preop_world(world: Any, monitor: Monitor) -> None:
 
     def place() -> None:
         world.eye = eye
+        monitor.ascans_paused = False
 
     monitor.place_eye = place
+    monitor.ascans_paused = True
 
 
 MAX_LOOPS = 1 << 40  # every driver loop is bounded; this one far beyond any run
@@ -274,6 +282,9 @@ def _ascan_driver(oct_: Any, monitor: Monitor):
         await oct_.open()
         try:
             for _ in range(MAX_LOOPS):
+                if monitor.ascans_paused:
+                    await ctx.clock.sleep(ASCAN_PAUSE_POLL_S)
+                    continue
                 try:
                     with anyio.fail_after(ASCAN_READ_TIMEOUT_S * 2):
                         block = await oct_.read_ascan()

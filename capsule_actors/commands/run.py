@@ -135,8 +135,8 @@ def run(args: argparse.Namespace) -> int:
 def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
                        available: tuple[str, ...], skip: tuple[str, ...] = (),
                        duration_s: float = DEFAULT_DURATION_S, realtime: bool = False,
-                       progress: bool = False, compare_open_loop: bool = False
-                       ) -> dict[str, Any]:
+                       progress: bool = False, compare_open_loop: bool = False,
+                       overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run the procedure on the simulated world; return the measured summary."""
     import anyio
 
@@ -152,7 +152,8 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
     options = RunOptions(seed=scenario.seed, quick=quick, available_steps=available,
                          skip_steps=skip,
                          preop_in_air="registration" in available and "registration" not in skip,
-                         compare_open_loop=compare_open_loop)
+                         compare_open_loop=compare_open_loop,
+                         overrides=tuple(sorted((overrides or {}).items())))
 
     async def main() -> None:
         clock = WallClock() if realtime else VirtualClock()

@@ -1,0 +1,51 @@
+"""The whole procedure, every step and every actor, on a tiny configuration:
+it completes, the recording replays byte for byte (determinism of all eight
+actors, including tooltip detection, V-scan modelling and the cleaning loop),
+and the measured figures are sane against the simulator's hidden truth."""
+
+from __future__ import annotations
+
+import pytest
+
+from capsule_actors.commands.run import available_steps, simulate_procedure
+from capsule_actors.runtime import read_recording, verify_recording
+from capsule_actors.scenario import load_scenario
+
+TINY = {"registration_poses": 4, "refractive_steps": 6, "fiber_poses": 4, "scan_alpha_deg": 8.0,
+        "scan_max_waypoints": 6, "cleaning_max_s": 3.0}
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    steps, missing = available_steps()
+    if missing:
+        pytest.skip(f"algorithms missing: {missing}")
+    out = tmp_path_factory.mktemp("pipeline") / "tiny.mcap"
+    summary = simulate_procedure(load_scenario(None, seed=5), out, quick=True, available=steps,
+                                 overrides=TINY)
+    return summary, out
+
+
+def test_every_step_runs(tiny_run):
+    summary, _ = tiny_run
+    assert summary["error"] is None
+    assert summary["phase"] == "done", summary["abort_reason"]
+    assert set(summary["steps"].values()) == {"done"}
+    assert abs(summary["refractive_index"] - 1.0) < 0.02
+    # Registration residual: paper ~50 um; 4 poses in air here, well under 0.5 mm.
+    assert summary["registration_residual_um"] < 500
+    # V-scan capsule model within 0.2 mm RMS of the true surface.
+    assert summary["capsule_map"]["pc_modelling_rms_um"] < 200
+    t = summary["tracking"]
+    assert t["true_samples"] > 20
+    assert t["true_mean_abs_error_um"] < 100  # holding 1 mm during the sweep
+
+
+def test_recording_replays_and_covers_every_actor(tiny_run):
+    _, out = tiny_run
+    verify_recording(out)
+    rec = read_recording(out)
+    consumed = {c.topic for c in rec.channels.values() if c.topic.startswith("_rt/consumed/")}
+    assert consumed == {f"_rt/consumed/{a}" for a in (
+        "acquisition", "tracker", "smoother", "controller", "supervisor", "procedure",
+        "calibrator", "modeler")}
