@@ -40,15 +40,16 @@ half the working width.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.interpolate import RegularGridInterpolator
 from scipy.spatial import cKDTree
 
 from capsule_actors.geometry import Ellipsoid, apply_rotation, apply_transform, invert_transform
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
-from capsule_actors.trajectory import DEFAULT_RATE_HZ, JointTrajectory, time_path
+from capsule_actors.trajectory import DEFAULT_ACCEL, DEFAULT_RATE_HZ, JointTrajectory, time_path
 from capsule_actors.waypoints import (
     STATUS_OK,
     PupilAperture,
@@ -60,6 +61,7 @@ from capsule_actors.waypoints import (
 MAX_REGION_SAMPLES = 250_000  # fine-grid rays traced per region (~0.5 s of numpy)
 MAX_PATH_SAMPLES = 400_000
 _PHI_STEP_RAD = np.deg2rad(4.0)  # 90 path samples per period of the sweep
+MAX_ERODE = 4  # fine steps (1 deg at 0.25 deg) the sweep may give up at the region's edge
 
 
 SLOW_AXES = ("theta1", "theta2", "auto")
@@ -82,6 +84,16 @@ class CleaningConfig:
     region_step_rad: float = float(np.deg2rad(0.25))
     rate_hz: float = DEFAULT_RATE_HZ
     slow_axis: str = "auto"  # "theta1", "theta2" or "auto" (the shorter sweep)
+    # The PI correction moves d3 at up to its rate limit (distance_control:
+    # 2 mm/s) on top of the feed-forward; the inner loop's profile cannot go
+    # faster than the joint limit (5 mm/s), so the feed-forward keeps this
+    # much in reserve (measured: without it the arm falls behind a fast d3
+    # retraction and the stand-off collapses, docs/planning.md).
+    d3_velocity_reserve_m_s: float = 2.0e-3
+    # Least tooltip-to-capsule-model distance while cleaning (see the module
+    # docstring): the mapped region excludes aims whose tip would be closer.
+    min_clearance_m: float = 0.3e-3
+    joint_accel: tuple[float, float, float, float] = tuple(float(a) for a in DEFAULT_ACCEL)
 
     def __post_init__(self) -> None:
         if self.slow_axis not in SLOW_AXES:
@@ -95,6 +107,8 @@ class CleaningConfig:
             "surface_accel_m_s2": 0 < self.surface_accel_m_s2 <= 10.0,
             "region_step_rad": np.deg2rad(0.05) <= self.region_step_rad <= np.deg2rad(2.0),
             "rate_hz": 1.0 <= self.rate_hz <= 10_000.0,
+            "d3_velocity_reserve_m_s": 0 <= self.d3_velocity_reserve_m_s < 5e-3,
+            "min_clearance_m": 0 <= self.min_clearance_m <= 1e-3,
         }
         for name, ok in checks.items():
             value = speed if name == "surface_speed_m_s" else getattr(self, name)
@@ -208,47 +222,83 @@ def trace_region(
                         target_in_oct_m=res.target_in_oct_m, area_m2=area, region=res.region)
 
 
-def _row_envelope(region: MappedRegion, slow: int) -> tuple[NDArray[np.float64], ...]:
-    """Per row of the slow axis: its angle, lower and upper fast-axis angle of the
-    longest OK run, and the largest surface stretch |dp/d slow| (m/rad) in the row."""
+def _geodesic_grid(region: MappedRegion, slow: int) -> tuple[NDArray[np.float64], ...]:
+    """The region resampled on rows of equal surface distance along the slow axis.
+
+    Per fast-axis column, ``s`` is the arc length on the capsule model along
+    the slow axis from the grid's first row (outside the region, where the
+    model has no point, each step counts as the row's median step). Rows of
+    constant ``s`` are the sweep's passes: neighbouring rows are the same
+    surface distance apart measured along the slow axis everywhere, and at
+    most that apart measured across them.
+
+    Returns
+    -------
+    s_m : (S,) float
+        Row coordinates (m of surface), uniform.
+    fast_rad : (n2,) float
+        Fast-axis angles of the columns.
+    ok : (S, n2) bool
+        Sample inside the region (nearest fine-grid cell).
+    slow_rad : (S, n2) float
+        Slow-axis angle of each sample.
+    """
     ok = region.ok.reshape(region.shape)
     aims = region.aims_rad.reshape(*region.shape, 2)
     pts = region.target_in_oct_m.reshape(*region.shape, 3)
     if slow == 1:  # rows of constant theta2; (slow, fast) angle order
         ok, pts = ok.T, pts.transpose(1, 0, 2)
         aims = aims.transpose(1, 0, 2)[..., ::-1]
-    n1 = ok.shape[0]
-    step = aims[1, 0, 0] - aims[0, 0, 0] if n1 > 1 else 1.0
-    rows, lo, hi, stretch = [], [], [], []
-    for i in range(n1):
+    n1, n2 = ok.shape
+    if n1 < 2 or n2 < 2:
+        raise ValueError("capsule: mapped region is a single row; nothing to sweep")
+    slow_axis = aims[:, 0, 0]
+    fast_axis = aims[0, :, 1]
+    inc = np.linalg.norm(np.diff(pts, axis=0), axis=2)  # (n1 - 1, n2), NaN outside
+    if not np.any(np.isfinite(inc)):
+        raise ValueError("capsule: mapped region rows do not connect")
+    fin = np.isfinite(inc)
+    overall = float(np.median(inc[fin]))
+    row_med = np.array([float(np.median(r[f])) if np.any(f) else overall
+                        for r, f in zip(inc, fin, strict=True)])
+    inc = np.where(np.isfinite(inc), inc, row_med[:, None])
+    s_col = np.vstack([np.zeros((1, n2)), np.cumsum(inc, axis=0)])  # (n1, n2), increasing
+    okc = np.flatnonzero(ok.any(axis=0))
+    s_lo = min(float(s_col[ok[:, j], j].min()) for j in okc)
+    s_hi = max(float(s_col[ok[:, j], j].max()) for j in okc)
+    ds = overall
+    s_rows = np.arange(s_lo, s_hi + 0.5 * ds, ds)
+    slow_s = np.column_stack([np.interp(s_rows, s_col[:, j], slow_axis) for j in range(n2)])
+    step = slow_axis[1] - slow_axis[0]
+    # inside only when both fine cells around the sample are (conservative)
+    pos = (slow_s - slow_axis[0]) / step
+    i0 = np.clip(np.floor(pos).astype(np.int64), 0, n1 - 1)
+    i1 = np.clip(i0 + 1, 0, n1 - 1)
+    cols = np.arange(n2)[None, :]
+    ok_s = ok[i0, cols] & ok[i1, cols]
+    return s_rows, fast_axis, ok_s, slow_s
+
+
+def _envelope(s_rows: NDArray[np.float64], fast: NDArray[np.float64], ok: NDArray[np.bool_]
+              ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Per row with a run inside the region: its coordinate and fast-axis extent,
+    narrowed to its neighbours' (interpolating between rows must not leave it)."""
+    rows, lo, hi = [], [], []
+    for i in range(len(s_rows)):
         run = _longest_run(ok[i])
         if run is None:
             continue
-        j0, j1 = run
-        rows.append(aims[i, 0, 0])
-        lo.append(aims[i, j0, 1])
-        hi.append(aims[i, j1, 1])
-        d = []
-        for k in (i - 1, i + 1):
-            if 0 <= k < n1:
-                both = ok[i] & ok[k]
-                if np.any(both):
-                    d.append(np.max(np.linalg.norm(pts[k][both] - pts[i][both], axis=1)))
-        stretch.append(max(d) / step if d else np.nan)
-    out = [np.asarray(v, dtype=np.float64) for v in (rows, lo, hi, stretch)]
-    if out[0].size < 2:
+        rows.append(s_rows[i])
+        lo.append(fast[run[0]])
+        hi.append(fast[run[1]])
+    r, lo_a, hi_a = (np.asarray(v, dtype=np.float64) for v in (rows, lo, hi))
+    if r.size < 2:
         raise ValueError("capsule: mapped region is a single row; nothing to sweep")
-    s = out[3]
-    out[3] = np.where(np.isfinite(s), s, np.nanmax(s) if np.any(np.isfinite(s)) else np.nan)
-    if not np.all(np.isfinite(out[3])):
-        raise ValueError("capsule: mapped region rows do not connect")
-    # the envelope of a row must hold for its neighbours too (interpolation
-    # between rows must not leave the region)
-    lo_s = np.maximum.reduce([out[1], np.roll(out[1], 1), np.roll(out[1], -1)])
-    hi_s = np.minimum.reduce([out[2], np.roll(out[2], 1), np.roll(out[2], -1)])
-    lo_s[[0, -1]] = np.maximum(out[1][[0, -1]], out[1][[1, -2]])
-    hi_s[[0, -1]] = np.minimum(out[2][[0, -1]], out[2][[1, -2]])
-    return out[0], lo_s, hi_s, out[3]
+    lo_s = np.maximum.reduce([lo_a, np.roll(lo_a, 1), np.roll(lo_a, -1)])
+    hi_s = np.minimum.reduce([hi_a, np.roll(hi_a, 1), np.roll(hi_a, -1)])
+    lo_s[[0, -1]] = np.maximum(lo_a[[0, -1]], lo_a[[1, -2]])
+    hi_s[[0, -1]] = np.minimum(hi_a[[0, -1]], hi_a[[1, -2]])
+    return r, lo_s, hi_s
 
 
 def _longest_run(mask: NDArray[np.bool_]) -> tuple[int, int] | None:
@@ -261,47 +311,58 @@ def _longest_run(mask: NDArray[np.bool_]) -> tuple[int, int] | None:
     return int(starts[k]), int(ends[k])
 
 
-def sweep_aims(region: MappedRegion, spacing_m: float, slow_axis: int = 0
-               ) -> tuple[NDArray[np.float64], int]:
+def sweep_aims(region: MappedRegion, spacing_m: float, slow_axis: int = 0,
+               erode: int = 0) -> tuple[NDArray[np.float64], int]:
     """The sinusoidal sweep as nominal aims ``(theta1, theta2)``, and its number of passes.
 
     ``slow_axis`` 0: theta1 advances, theta2 oscillates; 1: the other way round.
+    Passes are rows of constant surface distance ``s`` along the slow axis
+    (:func:`_geodesic_grid`), at most ``spacing_m`` apart (whole passes from
+    edge to edge); the middle of the first and last pass lies half a
+    spacing inside the region's edge rows, so their bands reach the edge.
+    ``erode`` narrows every row's fast-axis extent by that many fine steps
+    (the caller's retry when interpolation between rows grazes the edge).
     """
     if slow_axis not in (0, 1):
         raise ValueError(f"slow_axis: expected 0 or 1, got {slow_axis!r}")
-    rows, lo, hi, stretch = _row_envelope(region, slow_axis)
+    if not (np.isfinite(spacing_m) and spacing_m > 0):
+        raise ValueError(f"spacing_m: expected > 0, got {spacing_m!r}")
+    s_rows, fast, ok_s, slow_s = _geodesic_grid(region, slow_axis)
+    rows, lo, hi = _envelope(s_rows, fast, ok_s)
+    lo, hi = lo + erode * (fast[1] - fast[0]), hi - erode * (fast[1] - fast[0])
     keep = hi > lo
     if np.sum(keep) < 2:
         raise ValueError("capsule: mapped region too narrow to sweep")
-    rows, lo, hi, stretch = rows[keep], lo[keep], hi[keep], stretch[keep]
-    dtheta1 = spacing_m / stretch  # theta1 advance per pass, per row
-    phi_list, t1_list = [-np.pi / 2], [rows[0]]
-    phi, t1 = -np.pi / 2, rows[0]
-    for _ in range(MAX_PATH_SAMPLES):
-        if t1 >= rows[-1]:
-            break
-        step = float(np.interp(t1, rows, dtheta1))
-        # d theta1 / d phi = step * 2 sin^2(phi) / pi: one step per half period
-        mid = phi + _PHI_STEP_RAD / 2
-        t1 = min(t1 + step * 2 * np.sin(mid) ** 2 / np.pi * _PHI_STEP_RAD, rows[-1])
-        phi += _PHI_STEP_RAD
-        phi_list.append(phi)
-        t1_list.append(t1)
-    else:
-        raise ValueError(f"sweep: more than {MAX_PATH_SAMPLES} samples; spacing too fine")
-    # finish the pass in progress so the sweep ends on the region's edge
-    # (sin(phi) = +-1, i.e. phi an odd multiple of pi/2)
-    phi_end = np.pi / 2 * (2 * np.ceil((phi / (np.pi / 2) - 1) / 2 - 1e-9) + 1)
-    tail = np.arange(phi + _PHI_STEP_RAD, phi_end, _PHI_STEP_RAD)
-    phi_list.extend([*tail.tolist(), phi_end] if phi_end > phi + 1e-12 else [])
-    t1_list.extend([rows[-1]] * (len(phi_list) - len(t1_list)))
-    ph = np.asarray(phi_list)
-    th1 = np.asarray(t1_list)
-    c = 0.5 * (np.interp(th1, rows, lo) + np.interp(th1, rows, hi))
-    amp = 0.5 * (np.interp(th1, rows, hi) - np.interp(th1, rows, lo))
+    rows, lo, hi = rows[keep], lo[keep], hi[keep]
+    ph, s = _serpentine(rows[0], rows[-1], spacing_m)
+    c = 0.5 * (np.interp(s, rows, lo) + np.interp(s, rows, hi))
+    amp = 0.5 * (np.interp(s, rows, hi) - np.interp(s, rows, lo))
+    fast_path = c + amp * np.sin(ph)
+    slow_path = RegularGridInterpolator((s_rows, fast), slow_s, bounds_error=False,
+                                        fill_value=None)(np.column_stack([s, fast_path]))
     passes = int(np.ceil((ph[-1] - ph[0]) / np.pi - 1e-9))
-    out = np.column_stack([th1, c + amp * np.sin(ph)])
+    out = np.column_stack([slow_path, fast_path])
     return (out if slow_axis == 0 else out[:, ::-1].copy()), passes
+
+
+def _serpentine(first: float, last: float, spacing: float
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Phase ``phi`` and row coordinate ``s`` of the sweep from ``first`` to ``last``.
+
+    ``s`` advances one ``spacing`` per half period, weighted by ``sin^2(phi)``
+    (mostly while the fast axis turns round); the sweep starts and ends on
+    the fast axis's edge (``sin(phi) = -+1``).
+    """
+    n_half = max(1, int(np.ceil((last - first) / spacing - 1e-9)))
+    step = (last - first) / n_half  # <= spacing: whole passes from edge to edge
+    n = int(np.ceil(np.pi / _PHI_STEP_RAD)) * n_half
+    if n + 1 > MAX_PATH_SAMPLES:
+        raise ValueError(f"sweep: more than {MAX_PATH_SAMPLES} samples; spacing too fine")
+    ph = -np.pi / 2 + np.linspace(0.0, n_half * np.pi, n + 1)
+    # d s / d phi = step * 2 sin^2(phi) / pi integrates to step per half period
+    u = ph + np.pi / 2
+    s = first + step / np.pi * (u + 0.5 * np.sin(2 * u))
+    return ph, np.minimum(s, last)
 
 
 def footprints(
@@ -358,6 +419,8 @@ def plan_cleaning(
         CLI reports this as bad input).
     """
     cfg = config or CleaningConfig()
+    waypoint_config = replace(waypoint_config, min_clearance_m=max(
+        waypoint_config.min_clearance_m, min(cfg.min_clearance_m, waypoint_config.standoff_m)))
     region = trace_region(capsule, pupil, oct_from_base, params, limits, waypoint_config,
                           cfg.region_step_rad, stage_m)
     axes = ("theta1", "theta2") if cfg.slow_axis == "auto" else (cfg.slow_axis,)
@@ -366,19 +429,35 @@ def plan_cleaning(
     return min(plans, key=lambda p: p.trajectory.duration_s)
 
 
+def time_sweep(q_path: ArrayLike, surface_points_m: ArrayLike, limits: JointLimits,
+               config: CleaningConfig) -> JointTrajectory:
+    """Time the sweep: surface speed, joint speeds (d3 less the PI's reserve), joint
+    accelerations and rest-to-rest ramps (:func:`capsule_actors.trajectory.time_path`)."""
+    vel = limits.velocity.copy()
+    if not config.d3_velocity_reserve_m_s < vel[2]:
+        raise ValueError(f"d3_velocity_reserve_m_s: {config.d3_velocity_reserve_m_s} leaves "
+                         f"no d3 speed of {vel[2]}")
+    vel[2] -= config.d3_velocity_reserve_m_s
+    timing = JointLimits(lower=limits.lower, upper=limits.upper, velocity=vel)
+    return time_path(q_path, timing, config.rate_hz, surface_points_m, config.speed_m_s,
+                     config.surface_accel_m_s2, np.asarray(config.joint_accel))
+
+
 def _sweep_plan(region: MappedRegion, slow: int, capsule: Ellipsoid, pupil: PupilAperture,
                 oct_from_base: ArrayLike, params: KinematicParams, limits: JointLimits,
                 waypoint_config: WaypointConfig, cfg: CleaningConfig, stage_m: ArrayLike
                 ) -> CleaningPlan:
-    aims, passes = sweep_aims(region, cfg.spacing_m, slow)
-    res = classify_aims(aims, capsule, pupil, oct_from_base, params, limits, waypoint_config,
-                        stage_m)
-    bad = res.status != STATUS_OK
-    if np.any(bad):
+    for erode in range(MAX_ERODE + 1):
+        aims, passes = sweep_aims(region, cfg.spacing_m, slow, erode)
+        res = classify_aims(aims, capsule, pupil, oct_from_base, params, limits,
+                            waypoint_config, stage_m)
+        bad = res.status != STATUS_OK
+        if not np.any(bad):
+            break
+    else:
         raise ValueError(f"sweep: {int(bad.sum())} of {len(aims)} path samples leave the "
                          "mapped region")
-    traj = time_path(res.q, limits, cfg.rate_hz, res.target_in_oct_m, cfg.speed_m_s,
-                     cfg.surface_accel_m_s2)
+    traj = time_sweep(res.q, res.target_in_oct_m, limits, cfg)
     fp = footprints(traj.q, capsule, oct_from_base, params, stage_m)
     coverage, by_region = measure_coverage(region, fp, cfg.working_width_m)
     length = float(np.sum(np.linalg.norm(np.diff(res.target_in_oct_m, axis=0), axis=1)))

@@ -121,6 +121,7 @@ def time_path(
     surface_points_m: ArrayLike | None = None,
     surface_speed_m_s: float | None = None,
     surface_accel_m_s2: float = 0.02,
+    accel: ArrayLike | None = None,
 ) -> JointTrajectory:
     """Time a dense joint path and sample it at ``rate_hz``.
 
@@ -141,6 +142,12 @@ def time_path(
     surface_accel_m_s2 : float
         Tangential acceleration (m/s^2) of the footprint for starting and
         stopping; applied to the path speed in the same units.
+    accel : (4,) float, optional
+        Per-joint acceleration limits (rad/s^2, m/s^2). Bounds the path speed
+        at every vertex where the joint direction turns (a joint reversing
+        at ``v`` over a vertex of length ``ds`` accelerates by about
+        ``|du| v^2 / ds``, ``u = dq/ds``) and the tangential acceleration
+        along each segment (``|u| a_t``). None: only the limits above.
 
     Returns
     -------
@@ -164,24 +171,50 @@ def time_path(
         ds = np.linalg.norm(np.diff(q[:, :3] * [1e-2, 1e-2, 1.0], axis=0), axis=1)
     if not (np.isfinite(surface_accel_m_s2) and surface_accel_m_s2 > 0):
         raise ValueError(f"surface_accel_m_s2: expected > 0, got {surface_accel_m_s2}")
-    dt = _accel_limited_dt(ds, dt_min, surface_accel_m_s2)
+    v_vertex = np.full(len(ds) + 1, np.inf)
+    accel_seg = np.full(len(ds), float(surface_accel_m_s2))
+    if accel is not None:
+        a = np.asarray(accel, dtype=np.float64)
+        if a.shape != (4,) or not np.all(np.isfinite(a) & (a > 0)):
+            raise ValueError(f"accel: expected four positive limits, got {a}")
+        v_vertex, accel_seg = _joint_accel_caps(np.diff(q, axis=0), ds, a, accel_seg)
+    dt = _accel_limited_dt(ds, dt_min, accel_seg, v_vertex)
     t = np.concatenate([[0.0], np.cumsum(dt)])
     return _resample(t, q, rate_hz)
 
 
+def _joint_accel_caps(dq: NDArray[np.float64], ds: NDArray[np.float64], a: NDArray[np.float64],
+                      accel_seg: NDArray[np.float64]
+                      ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Vertex speed caps and per-segment tangential accelerations from joint accelerations."""
+    safe_ds = np.where(ds > 0, ds, 1.0)
+    u = np.where(ds[:, None] > 0, dq / safe_ds[:, None], 0.0)  # dq/ds per segment
+    du = np.abs(np.diff(u, axis=0))  # (m - 1, 4) at the inner vertices
+    lever = 0.5 * (ds[:-1] + ds[1:])
+    with np.errstate(divide="ignore"):
+        caps = np.sqrt(np.min(np.where(du > 0, a * lever[:, None] / np.where(du > 0, du, 1.0),
+                                       np.inf), axis=1))
+        tangential = np.min(np.where(np.abs(u) > 0, a / np.where(np.abs(u) > 0, np.abs(u), 1.0),
+                                     np.inf), axis=1)
+    v_vertex = np.concatenate([[np.inf], caps, [np.inf]])
+    return v_vertex, np.minimum(accel_seg, tangential)
+
+
 def _accel_limited_dt(
-    ds: NDArray[np.float64], dt_min: NDArray[np.float64], accel: float
+    ds: NDArray[np.float64], dt_min: NDArray[np.float64], accel: NDArray[np.float64],
+    v_vertex: NDArray[np.float64],
 ) -> NDArray[np.float64]:
-    """Segment durations: speed ``ds/dt`` capped by ``ds/dt_min`` and by rest-to-rest ramps."""
+    """Segment durations: speed ``ds/dt`` capped by ``ds/dt_min``, by the vertex caps
+    ``v_vertex`` and by ramps at ``accel`` per segment (from rest, to rest)."""
     vmax = np.where(dt_min > 0, ds / np.where(dt_min > 0, dt_min, 1.0), np.inf)
     m = len(ds)
     v = np.empty(m + 1)  # speed at each vertex
     v[0] = 0.0
     for k in range(m):  # forward: v_{k+1}^2 <= v_k^2 + 2 a ds_k
-        v[k + 1] = min(np.sqrt(v[k] ** 2 + 2 * accel * ds[k]), vmax[k])
+        v[k + 1] = min(np.sqrt(v[k] ** 2 + 2 * accel[k] * ds[k]), vmax[k], v_vertex[k + 1])
     v[m] = 0.0
     for k in range(m - 1, -1, -1):  # backward
-        v[k] = min(v[k], np.sqrt(v[k + 1] ** 2 + 2 * accel * ds[k]), vmax[k])
+        v[k] = min(v[k], np.sqrt(v[k + 1] ** 2 + 2 * accel[k] * ds[k]), vmax[k])
     v_seg = 0.5 * (v[:-1] + v[1:])
     dt = np.where(v_seg > 0, ds / np.where(v_seg > 0, v_seg, 1.0), 0.0)
     # a segment with no surface motion still needs its joint time

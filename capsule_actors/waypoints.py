@@ -56,6 +56,7 @@ STATUS_IRIS = 3  # shaft or beam crosses the iris plane outside the pupil cleara
 STATUS_GRAZING = 4  # beam meets the capsule more obliquely than allowed
 STATUS_IK = 5  # no inverse-kinematics solution
 STATUS_LIMITS = 6  # solution outside the joint limits
+STATUS_CLEARANCE = 7  # tooltip closer to the capsule wall than the clearance (grazing beam)
 STATUS_NAMES: dict[int, str] = {
     STATUS_OK: "ok",
     STATUS_MISS: "ray misses the capsule model",
@@ -64,9 +65,11 @@ STATUS_NAMES: dict[int, str] = {
     STATUS_GRAZING: "beam too oblique to the capsule",
     STATUS_IK: "no inverse-kinematics solution",
     STATUS_LIMITS: "outside the joint limits",
+    STATUS_CLEARANCE: "tooltip too close to the capsule wall",
 }
 OUTSIDE_STATUSES = (STATUS_MISS, STATUS_ABOVE_IRIS)
-UNREACHABLE_STATUSES = (STATUS_IRIS, STATUS_GRAZING, STATUS_IK, STATUS_LIMITS)
+UNREACHABLE_STATUSES = (STATUS_IRIS, STATUS_GRAZING, STATUS_CLEARANCE, STATUS_IK,
+                        STATUS_LIMITS)
 
 REGION_PUPILLARY = 0  # target visible through the pupil
 REGION_EQUATORIAL = 1  # target hidden behind the iris
@@ -119,7 +122,12 @@ class WaypointConfig:
     tooltip to the capsule along the tool axis (paper: 1 mm);
     ``shaft_radius_m`` the clearance the shaft needs from the pupil edge
     (a 23 G shaft is 0.64 mm across); ``max_incidence_rad`` the largest angle
-    between the beam and the capsule normal at the target.
+    between the beam and the capsule normal at the target;
+    ``min_clearance_m`` the least Euclidean distance from the tooltip to the
+    capsule model (0: not checked). The stand-off is measured along the
+    axis, so at an oblique incidence the wall elsewhere can be much closer
+    than it: at 75 deg the tip of a 1 mm stand-off comes within ~0.1 mm of
+    the model (measured, docs/planning.md).
     """
 
     alpha_rad: float
@@ -127,6 +135,7 @@ class WaypointConfig:
     theta4_rad: float = 0.0
     shaft_radius_m: float = 0.32e-3
     max_incidence_rad: float = float(np.deg2rad(75.0))
+    min_clearance_m: float = 0.0
 
     def __post_init__(self) -> None:
         if not np.isfinite(self.alpha_rad) or not (
@@ -142,6 +151,10 @@ class WaypointConfig:
             raise ValueError(f"shaft_radius_m: expected >= 0, got {self.shaft_radius_m}")
         if not (0 < self.max_incidence_rad <= np.pi / 2):
             raise ValueError(f"max_incidence_rad: expected (0, pi/2], got {self.max_incidence_rad}")
+        if not (np.isfinite(self.min_clearance_m) and 0 <= self.min_clearance_m
+                <= self.standoff_m):
+            raise ValueError(f"min_clearance_m: expected 0..standoff_m, got "
+                             f"{self.min_clearance_m}")
         if not np.isfinite(self.theta4_rad):
             raise ValueError("theta4_rad: expected finite")
 
@@ -363,6 +376,10 @@ def classify_aims(
     status, hit_t, cos_inc = _classify_rays(capsule, pupil, rcm_oct, dirs, config)
     cand = np.flatnonzero(status == STATUS_OK)
     tips_oct = rcm_oct + dirs[cand] * (hit_t[cand] - config.standoff_m)[:, None]
+    if config.min_clearance_m > 0 and cand.size:
+        close = np.abs(capsule.signed_distance(tips_oct)) < config.min_clearance_m
+        status[cand[close]] = STATUS_CLEARANCE
+        cand, tips_oct = cand[~close], tips_oct[~close]
     q_c, err = batch_inverse_kinematics(apply_transform(b_from_o, tips_oct), params,
                                         config.theta4_rad, stage)
     ik_bad = ~(err <= _IK_TOLERANCE_M)
