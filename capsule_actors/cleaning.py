@@ -8,27 +8,45 @@ joint solution inside the limits -- the same test as the scanning waypoints
 (:func:`capsule_actors.waypoints.classify_aims`), traced on a fine grid. It
 holds both the pupillary region and the equatorial region the scan mapped.
 
-The sweep is a sinusoid in joint space: ``theta2`` (fast axis) follows
-``c(theta1) + A(theta1) sin(phi)`` where ``[c - A, c + A]`` is the mapped
-region's extent in that row, so the envelope is the region's boundary, and
-``theta1`` (slow axis) advances by one pass spacing per half period. The
-advance is weighted by ``sin^2(phi)``, i.e. it happens mostly while
-``theta2`` turns round, so the passes cross the middle of the region nearly
-parallel (a plain linear advance would leave the passes twice as far apart
-at one edge as at the other for the same spacing in the middle).
+Since a 1 mm stand-off along the axis leaves the tooltip much closer to the
+wall elsewhere when the beam is oblique (at the waypoints' 75 deg the tip
+of the simulated sweeps came within 0.1 mm of the capsule model, and the
+closed loop drove it into the pig's residual-lens layer), the cleaning
+region also requires the tooltip to keep ``min_clearance_m`` (0.3 mm) from
+the capsule model (``WaypointConfig.min_clearance_m``). The plan reports
+the area and coverage of the region without that clearance too.
 
-Assumptions (stated, not measured on a device):
+The sweep is a sinusoid: the fast axis (``theta2`` or ``theta1``, the
+shorter sweep is kept) follows ``c(s) + A(s) sin(phi)`` where
+``[c - A, c + A]`` is the region's extent on row ``s``, and ``s`` -- the
+surface distance along the slow axis, measured per column on the capsule
+model (:func:`_geodesic_grid`) -- advances one pass spacing per half period.
+Rows of constant ``s`` are exactly one spacing apart along the slow axis
+everywhere on the capsule, so no pass is wasted on the rows where equal
+joint increments would bunch up (the previous rule took the row's largest
+surface stretch and spent ~30 % more path). The advance is weighted by
+``sin^2(phi)``: it happens mostly while the fast axis turns round, so the
+passes cross the middle of the region parallel and the turnarounds are
+U-turns at full speed, slowed only by the joint accelerations.
+
+Parameters (stated, with their reasons):
 
 * working width ``working_width_m``: the band of capsule one pass cleans,
   taken as the tool's diameter (the scenario's ``robot.tool_diameter_mm``,
-  0.64 mm for a 23 G tube);
+  0.64 mm for a 23 G tube). It is an assumption: the paper does not give
+  the footprint of its polishing flow; a tool held at 1 mm cleans by the
+  irrigation/aspiration stream, whose width at the tissue is about the
+  tube's bore, not more. Every duration scales as 1 / width.
 * pass spacing = working width - 2 x ``footprint_error_m`` (50 um, the
-  paper's robot-OCT registration error), converted to a ``theta1`` step with
-  the largest surface stretch ``|dp/dtheta1|`` of the row, so no two passes
-  are farther apart than that anywhere in the row;
-* surface speed = working width x outer-loop rate / 3: the 10 Hz distance
-  loop (paper Sec. VI-C) gets three corrections per working width travelled
-  (2.1 mm/s for 0.64 mm); the joint speed limits bound it as well.
+  paper's robot-OCT registration error). Measured on the simulated eyes:
+  25 um (0.59 mm spacing) still gives >= 95 % but with ~0.2 % to spare on
+  the phantom, so the 50 um margin is kept.
+* surface speed ``surface_speed_m_s``: :data:`DEFAULT_SURFACE_SPEED_M_S`,
+  the fastest speed at which the closed distance loop kept the stand-off
+  safe on both built-in scenarios (:mod:`capsule_actors.cleaning_speed`,
+  curve in docs/planning.md); the joint speeds (``d3`` minus the PI's
+  reserve) and accelerations (:data:`capsule_actors.trajectory.DEFAULT_ACCEL`)
+  bound it as well.
 
 Coverage is measured, not assumed: the mapped region is sampled on the fine
 aim grid, each sample weighted by the capsule area it stands for
@@ -65,15 +83,20 @@ MAX_ERODE = 4  # fine steps (1 deg at 0.25 deg) the sweep may give up at the reg
 
 
 SLOW_AXES = ("theta1", "theta2", "auto")
-LOOP_UPDATES_PER_WIDTH = 3.0  # outer distance-loop corrections per working width travelled
+# Measured with the closed loop (cleaning_speed.speed_curve, whole sweeps,
+# docs/planning.md): safe up to 3.0 mm/s on the phantom, 1.5 mm/s on the pig
+# eye (its residual lens in the equatorial band, seen at 55-65 deg incidence,
+# changes the axial distance 5x faster per mm than the pupillary capsule).
+DEFAULT_SURFACE_SPEED_M_S = 1.5e-3
 
 
 @dataclass(frozen=True)
 class CleaningConfig:
     """Parameters of the sweep; see the module docstring for the reasoning.
 
-    ``surface_speed_m_s`` None means ``working_width_m * loop_rate_hz /
-    LOOP_UPDATES_PER_WIDTH``.
+    ``surface_speed_m_s`` None means :data:`DEFAULT_SURFACE_SPEED_M_S`.
+    ``loop_rate_hz`` is kept for configuration compatibility; the speed no
+    longer follows a rule of thumb on it.
     """
 
     working_width_m: float = 0.64e-3
@@ -119,7 +142,7 @@ class CleaningConfig:
     def speed_m_s(self) -> float:
         if self.surface_speed_m_s is not None:
             return float(self.surface_speed_m_s)
-        return self.working_width_m * self.loop_rate_hz / LOOP_UPDATES_PER_WIDTH
+        return DEFAULT_SURFACE_SPEED_M_S
 
     @property
     def spacing_m(self) -> float:
@@ -164,6 +187,11 @@ class CleaningPlan:
 
     ``coverage`` is the area fraction of the mapped region covered;
     ``coverage_by_region`` the same per ``REGION_*`` code.
+    ``path_target_in_oct_m`` (m, 3) the capsule-model point of each path
+    sample (the surface the speed limit applies to).
+    ``unrestricted_area_m2`` / ``unrestricted_coverage``: the region and its
+    covered fraction without the cleaning clearance (the scanning waypoints'
+    test alone), for comparison; NaN when the clearance did not restrict it.
     """
 
     trajectory: JointTrajectory
@@ -175,6 +203,9 @@ class CleaningPlan:
     passes: int
     path_length_m: float
     slow_axis: str = "theta1"
+    path_target_in_oct_m: NDArray[np.float64] | None = None
+    unrestricted_area_m2: float = float("nan")
+    unrestricted_coverage: float = float("nan")
 
 
 def trace_region(
@@ -419,14 +450,20 @@ def plan_cleaning(
         CLI reports this as bad input).
     """
     cfg = config or CleaningConfig()
-    waypoint_config = replace(waypoint_config, min_clearance_m=max(
+    clean_wcfg = replace(waypoint_config, min_clearance_m=max(
         waypoint_config.min_clearance_m, min(cfg.min_clearance_m, waypoint_config.standoff_m)))
-    region = trace_region(capsule, pupil, oct_from_base, params, limits, waypoint_config,
+    region = trace_region(capsule, pupil, oct_from_base, params, limits, clean_wcfg,
                           cfg.region_step_rad, stage_m)
     axes = ("theta1", "theta2") if cfg.slow_axis == "auto" else (cfg.slow_axis,)
     plans = [_sweep_plan(region, SLOW_AXES.index(a), capsule, pupil, oct_from_base, params,
-                         limits, waypoint_config, cfg, stage_m) for a in axes]
-    return min(plans, key=lambda p: p.trajectory.duration_s)
+                         limits, clean_wcfg, cfg, stage_m) for a in axes]
+    best = min(plans, key=lambda p: p.trajectory.duration_s)
+    if clean_wcfg.min_clearance_m <= waypoint_config.min_clearance_m:
+        return best
+    full = trace_region(capsule, pupil, oct_from_base, params, limits, waypoint_config,
+                        cfg.region_step_rad, stage_m)
+    cov, _ = measure_coverage(full, best.footprint_in_oct_m, cfg.working_width_m)
+    return replace(best, unrestricted_area_m2=full.total_area_m2, unrestricted_coverage=cov)
 
 
 def time_sweep(q_path: ArrayLike, surface_points_m: ArrayLike, limits: JointLimits,
@@ -463,4 +500,5 @@ def _sweep_plan(region: MappedRegion, slow: int, capsule: Ellipsoid, pupil: Pupi
     length = float(np.sum(np.linalg.norm(np.diff(res.target_in_oct_m, axis=0), axis=1)))
     return CleaningPlan(trajectory=traj, path_q=res.q, footprint_in_oct_m=fp, coverage=coverage,
                         coverage_by_region=by_region, mapped_area_m2=region.total_area_m2,
-                        passes=passes, path_length_m=length, slow_axis=SLOW_AXES[slow])
+                        passes=passes, path_length_m=length, slow_axis=SLOW_AXES[slow],
+                        path_target_in_oct_m=res.target_in_oct_m)

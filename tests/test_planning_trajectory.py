@@ -70,3 +70,28 @@ def test_bad_paths_are_rejected() -> None:
         time_path(bad, JointLimits())
     with pytest.raises(ValueError, match="rate_hz"):
         time_path(_arc(), JointLimits(), 0.0)
+
+
+def test_joint_accelerations_bound_the_speed_at_a_corner() -> None:
+    # theta2 reverses at a corner: without joint accelerations it flips its
+    # velocity in one sample; with them the path slows down to turn.
+    n = 200
+    s = np.linspace(0.0, 1.0, n)
+    tri = np.where(s < 0.5, s, 1.0 - s) * 0.2
+    q = np.column_stack([-0.8 + 0.05 * s, tri, 0.008 + 0 * s, 0 * s])
+    surface = np.column_stack([np.cumsum(np.r_[0, np.linalg.norm(np.diff(q[:, :2], axis=0),
+                                                                 axis=1)]) * 8e-3,
+                               np.zeros(n), np.zeros(n)])
+    lim = JointLimits()
+    a = np.array([np.deg2rad(120.0), np.deg2rad(120.0), 0.02, np.deg2rad(360.0)])
+    fast = time_path(q, lim, 100.0, surface, 4e-3)
+    slow = time_path(q, lim, 100.0, surface, 4e-3, accel=a)
+    assert slow.duration_s > fast.duration_s
+    acc = np.abs(np.diff(slow.qdot[:-1], axis=0)) * slow.rate_hz
+    # the polyline is timed within the limit; its segment velocities sampled
+    # at 100 Hz differ by up to a few samples' worth at the corner (3x margin)
+    # -- against ~50x without the joint limits
+    assert np.all(acc[:, 1] <= 3.0 * a[1])
+    assert np.max(np.abs(np.diff(fast.qdot[:-1, 1]))) * fast.rate_hz > 20.0 * a[1]
+    with pytest.raises(ValueError, match="accel"):
+        time_path(q, lim, 100.0, surface, 4e-3, accel=[1.0, 1.0, 0.0, 1.0])

@@ -44,6 +44,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--no-map", action="store_true",
                         help="skip the simulated mapping (and the cleaning that needs it)")
     parser.add_argument("--no-clean", action="store_true", help="skip the cleaning sweep")
+    parser.add_argument("--clean-speed", type=float, metavar="MM_S",
+                        help="cleaning surface speed in mm/s (default: the measured safe "
+                             "speed, cleaning.DEFAULT_SURFACE_SPEED_M_S)")
+    parser.add_argument("--speed-curve", metavar="LIST",
+                        help="comma-separated surface speeds in mm/s: simulate the closed "
+                             "distance loop over the whole sweep at each (slow: ~10-50 s of "
+                             "CPU per speed), report the stand-off error curve and clean at "
+                             "the fastest safe one")
     parser.add_argument("--bound", action="store_true",
                         help="also compute the Held-Karp lower bound (slow: ~10-30 s per alpha "
                              "at 2 deg) so the tour's gap to the optimum is proven")
@@ -181,17 +189,72 @@ def _alpha_record(scene: Any, world: Any, res: dict[str, Any], do_map: bool,
     return rec, model
 
 
-def _clean_record(scene: Any, model: Any, alpha_deg: float) -> dict[str, Any]:
+def parse_speeds(text: str) -> list[float]:
+    """Surface speeds in m/s from a comma-separated mm/s list; raises BadInput."""
+    from capsule_actors.errors import BadInput
+
+    parts = [p.strip() for p in text.split(",")]
+    if not 1 <= len(parts) <= MAX_SWEEP:
+        raise BadInput(f"--speed-curve: expected 1..{MAX_SWEEP} speeds, got {text!r}")
+    out = []
+    for p in parts:
+        try:
+            v = float(p)
+        except ValueError:
+            raise BadInput(f"--speed-curve: {p!r} is not a number") from None
+        if not (math.isfinite(v) and 0.1 <= v <= 50.0):
+            raise BadInput(f"--speed-curve: {p} mm/s is out of range (0.1..50)")
+        out.append(v * 1e-3)
+    return out
+
+
+def _speed_curve_record(scenario: Any, world: Any, scene: Any, plan: Any,
+                        speeds_m_s: list[float]) -> dict[str, Any]:
+    from capsule_actors import cleaning_speed as cs
+
+    plant = cs.LoopPlant.from_scenario(scenario, world)
+    curve = cs.speed_curve(plan.path_q, plan.path_target_in_oct_m, speeds_m_s, plant,
+                           scene.limits, int(scenario.seed))
+    c = curve.criterion
+    return {
+        "criterion": {"max_mean_abs_error_um": c.max_mean_abs_error_m * 1e6,
+                      "min_distance_mm": c.min_distance_m * 1e3,
+                      "min_found_fraction": c.min_found_fraction},
+        "safe_speed_mm_s": None if curve.safe_speed_m_s is None
+        else curve.safe_speed_m_s * 1e3,
+        "runs": [{"speed_mm_s": r.speed_m_s * 1e3, "duration_s": r.duration_s,
+                  "mean_abs_error_um": r.mean_abs_error_m * 1e6,
+                  "rms_error_um": r.rms_error_m * 1e6,
+                  "max_abs_error_um": r.max_abs_error_m * 1e6,
+                  "min_distance_mm": r.min_distance_m * 1e3,
+                  "open_loop_mean_abs_error_um": r.open_loop_mean_abs_error_m * 1e6,
+                  "found_fraction": r.found_fraction,
+                  "within_velocity_limits": r.within_velocity_limits,
+                  "safe": r.safe(c)} for r in curve.runs],
+    }
+
+
+def _clean_record(scene: Any, model: Any, alpha_deg: float, speed_m_s: float | None = None,
+                  curve: tuple[Any, Any, list[float]] | None = None) -> dict[str, Any]:
     from capsule_actors.cleaning import CleaningConfig, plan_cleaning
     from capsule_actors.waypoints import WaypointConfig
 
-    cfg = CleaningConfig(working_width_m=scene.tool_diameter_m)
+    cfg = CleaningConfig(working_width_m=scene.tool_diameter_m, surface_speed_m_s=speed_m_s)
+    wcfg = WaypointConfig(math.radians(alpha_deg))
     t0 = time.perf_counter()
     plan = plan_cleaning(model, scene.pupil, scene.oct_from_base, scene.params, scene.limits,
-                         WaypointConfig(math.radians(alpha_deg)), cfg, scene.stage_m)
+                         wcfg, cfg, scene.stage_m)
     t1 = time.perf_counter()
+    curve_rec = None
+    if curve is not None:
+        curve_rec = _speed_curve_record(curve[0], curve[1], scene, plan, curve[2])
+        if curve_rec["safe_speed_mm_s"] is not None:
+            cfg = CleaningConfig(working_width_m=scene.tool_diameter_m,
+                                 surface_speed_m_s=curve_rec["safe_speed_mm_s"] * 1e-3)
+            plan = plan_cleaning(model, scene.pupil, scene.oct_from_base, scene.params,
+                                 scene.limits, wcfg, cfg, scene.stage_m)
     traj = plan.trajectory
-    return {
+    rec = {
         "model_from_alpha_deg": alpha_deg,
         "coverage": plan.coverage,
         "coverage_pupillary": plan.coverage_by_region.get(0),
@@ -208,7 +271,18 @@ def _clean_record(scene: Any, model: Any, alpha_deg: float) -> dict[str, Any]:
         "within_joint_limits": traj.within_position_limits(scene.limits),
         "within_velocity_limits": traj.within_velocity_limits(scene.limits),
         "planning_time_s": t1 - t0,
+        "min_clearance_mm": cfg.min_clearance_m * 1e3,
+        "unrestricted_area_mm2": _finite_or_none(plan.unrestricted_area_m2 * 1e6),
+        "unrestricted_coverage": _finite_or_none(plan.unrestricted_coverage),
+        "slow_axis": plan.slow_axis,
     }
+    if curve_rec is not None:
+        rec["speed_curve"] = curve_rec
+    return rec
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
 
 
 WEIGHTS_DOC = {
@@ -227,6 +301,12 @@ def run(args: argparse.Namespace) -> int:
     alphas = parse_alphas(args.alpha, args.alpha_sweep)
     if not (math.isfinite(args.time_limit) and 0.01 <= args.time_limit <= 600):
         raise BadInput(f"--time-limit: expected 0.01..600 s, got {args.time_limit}")
+    speed = None
+    if args.clean_speed is not None:
+        if not (math.isfinite(args.clean_speed) and 0.1 <= args.clean_speed <= 50.0):
+            raise BadInput(f"--clean-speed: expected 0.1..50 mm/s, got {args.clean_speed}")
+        speed = args.clean_speed * 1e-3
+    speeds = parse_speeds(args.speed_curve) if args.speed_curve else None
     scenario = load_scenario(args.scenario, seed=args.seed)
     try:
         scene, world = scene_from_scenario(scenario)
@@ -249,7 +329,9 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_map and not args.no_clean:
         a_clean = DEFAULT_ALPHA_DEG if DEFAULT_ALPHA_DEG in models else alphas[0]
         try:
-            out["cleaning"] = _clean_record(scene, models[a_clean], a_clean)
+            out["cleaning"] = _clean_record(
+                scene, models[a_clean], a_clean, speed,
+                None if speeds is None else (scenario, world, speeds))
         except ValueError as exc:
             raise BadInput(f"cleaning: {exc}") from None
     _print_human(out, sys.stderr if args.json == "-" else sys.stdout)
@@ -295,3 +377,21 @@ def _print_human(out: dict[str, Any], err: Any) -> None:
               f"{100 * (c['coverage_equatorial'] or 0):.1f} %), duration {c['duration_s']:.1f} s,"
               f" {c['passes']} passes, width {c['working_width_mm']:.2f} mm at "
               f"{c['surface_speed_mm_s']:.2f} mm/s", file=err)
+        if c.get("unrestricted_area_mm2") is not None:
+            print(f"{'':9}(tooltip clearance {c['min_clearance_mm']:.2f} mm; without it the "
+                  f"region is {c['unrestricted_area_mm2']:.1f} mm^2, covered "
+                  f"{100 * c['unrestricted_coverage']:.1f} %)", file=err)
+        sc = c.get("speed_curve")
+        if sc:
+            print(f"{'':9}closed-loop stand-off vs speed (safe: mean |d - 1 mm| <= "
+                  f"{sc['criterion']['max_mean_abs_error_um']:.0f} um, d >= "
+                  f"{sc['criterion']['min_distance_mm']:.2f} mm):", file=err)
+            for r in sc["runs"]:
+                print(f"{'':11}{r['speed_mm_s']:5.2f} mm/s {r['duration_s']:6.1f} s  mean "
+                      f"{r['mean_abs_error_um']:6.1f} um  max {r['max_abs_error_um']:6.1f} um  "
+                      f"min {r['min_distance_mm']:.3f} mm  open loop "
+                      f"{r['open_loop_mean_abs_error_um']:5.1f} um  "
+                      f"{'safe' if r['safe'] else 'UNSAFE'}", file=err)
+            safe = sc["safe_speed_mm_s"]
+            print(f"{'':9}fastest safe speed: "
+                  f"{'none' if safe is None else f'{safe:.2f} mm/s'}", file=err)
