@@ -343,24 +343,10 @@ def calibrate_kinematics(
         prior residual ``noise * delta / prior_sigma`` per identified
         parameter) of the registration and the identified parameters.
     """
-    qa = np.asarray(q, dtype=np.float64)
-    if qa.ndim != 2 or qa.shape[1] != 4 or not np.all(np.isfinite(qa)):
-        raise ValueError(f"q: expected finite (N, 4), got {qa.shape}")
+    qa, po, zo, stage, cand = _calibration_inputs(q, tips_oct_m, axes_oct, stage_m, candidates,
+                                                  length_sigma_m, angle_sigma_rad,
+                                                  noise_sigma_m)
     n = qa.shape[0]
-    po = _as_points("tips_oct_m", tips_oct_m, n)
-    zo = _unit_rows("axes_oct", _as_points("axes_oct", axes_oct, n))
-    stage = np.asarray(stage_m, dtype=np.float64)
-    if stage.shape != (3,):
-        raise ValueError(f"stage_m: expected (3,), got {stage.shape}")
-    for name, val in (("length_sigma_m", length_sigma_m), ("angle_sigma_rad", angle_sigma_rad),
-                      ("noise_sigma_m", noise_sigma_m)):
-        if not (np.isfinite(val) and val > 0):
-            raise ValueError(f"{name}: expected > 0, got {val}")
-    names = KINEMATIC_PARAMETER_NAMES if candidates is None else tuple(candidates)
-    unknown = [c for c in names if c not in KINEMATIC_PARAMETER_NAMES]
-    if unknown:
-        raise ValueError(f"candidates: unknown parameter names {unknown}")
-    cand = [KINEMATIC_PARAMETER_NAMES.index(c) for c in names]
     if not registration.ok or registration.inliers.shape != (n,):
         return KinematicCalibration(False, "registration is not ok or does not match q", params,
                                     registration.oct_from_base, (), {}, {}, float("nan"),
@@ -386,6 +372,33 @@ def calibrate_kinematics(
     return KinematicCalibration(ok, "" if ok else "Levenberg-Marquardt did not converge", cal,
                                 t, ident, excluded, sens, float(np.sqrt(np.mean(dist**2))),
                                 float(np.sqrt(np.mean(ang**2))), int(keep.sum()))
+
+
+def _calibration_inputs(
+    q: ArrayLike, tips_oct_m: ArrayLike, axes_oct: ArrayLike, stage_m: ArrayLike,
+    candidates: tuple[str, ...] | None, length_sigma_m: float, angle_sigma_rad: float,
+    noise_sigma_m: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+           list[int]]:
+    """Validate :func:`calibrate_kinematics` arguments; candidate names -> indices."""
+    qa = np.asarray(q, dtype=np.float64)
+    if qa.ndim != 2 or qa.shape[1] != 4 or not np.all(np.isfinite(qa)):
+        raise ValueError(f"q: expected finite (N, 4), got {qa.shape}")
+    n = qa.shape[0]
+    po = _as_points("tips_oct_m", tips_oct_m, n)
+    zo = _unit_rows("axes_oct", _as_points("axes_oct", axes_oct, n))
+    stage = np.asarray(stage_m, dtype=np.float64)
+    if stage.shape != (3,):
+        raise ValueError(f"stage_m: expected (3,), got {stage.shape}")
+    for name, val in (("length_sigma_m", length_sigma_m), ("angle_sigma_rad", angle_sigma_rad),
+                      ("noise_sigma_m", noise_sigma_m)):
+        if not (np.isfinite(val) and val > 0):
+            raise ValueError(f"{name}: expected > 0, got {val}")
+    names = KINEMATIC_PARAMETER_NAMES if candidates is None else tuple(candidates)
+    unknown = [c for c in names if c not in KINEMATIC_PARAMETER_NAMES]
+    if unknown:
+        raise ValueError(f"candidates: unknown parameter names {unknown}")
+    return qa, po, zo, stage, [KINEMATIC_PARAMETER_NAMES.index(c) for c in names]
 
 
 def _numeric_jacobians(
