@@ -329,11 +329,11 @@ def run_speed(
     limits: JointLimits,
     seed: int,
     config: CleaningConfig | None = None,
-    window_s: tuple[float, float] | None = None,
+    window: tuple[float, float] | None = None,
     lead_in_s: float = 2.0,
     planner_params: KinematicParams | None = None,
 ) -> StandoffRun:
-    """Time the path at ``speed_m_s`` and run the closed loop over it (or over ``window_s``).
+    """Time the path at ``speed_m_s`` and run the closed loop over it (or over ``window``).
 
     ``q_path`` (m, 4) and ``surface_points_m`` (m, 3) are the dense sweep and
     its capsule-model footprints (:class:`capsule_actors.cleaning.CleaningPlan`
@@ -347,12 +347,14 @@ def run_speed(
     traj = time_sweep(q_path, surface_points_m, limits, cfg)
     q = traj.q
     lead = 0.0
-    if window_s is not None:
-        t0, t1 = window_s
-        k0 = max(0, round(t0 * traj.rate_hz))
-        k1 = min(q.shape[0], round(t1 * traj.rate_hz) + 1)
+    if window is not None:
+        f0, f1 = window
+        if not (0 <= f0 < f1 <= 1):
+            raise ValueError(f"window: expected 0 <= f0 < f1 <= 1, got {window}")
+        k0 = round(f0 * (q.shape[0] - 1))
+        k1 = round(f1 * (q.shape[0] - 1)) + 1
         if k1 - k0 < 2:
-            raise ValueError(f"window_s: {window_s} leaves no sweep of {traj.duration_s:.1f} s")
+            raise ValueError(f"window: {window} leaves no sweep of {traj.duration_s:.1f} s")
         traj = JointTrajectory(traj.rate_hz, q[k0:k1], traj.qdot[k0:k1])
         lead = lead_in_s
     rng = np.random.default_rng(seed)
@@ -392,7 +394,7 @@ def speed_curve(
     limits: JointLimits,
     seed: int,
     criterion: SafetyCriterion | None = None,
-    window_s: tuple[float, float] | None = None,
+    window: tuple[float, float] | None = None,
     config: CleaningConfig | None = None,
 ) -> SpeedCurve:
     """Closed-loop stand-off at each speed (same seed for all) and the fastest safe one."""
@@ -401,18 +403,8 @@ def speed_curve(
         raise ValueError(f"speeds_m_s: expected 1..20 finite speeds, got {speeds!r}")
     crit = criterion or SafetyCriterion()
     runs = tuple(run_speed(q_path, surface_points_m, float(v), plant, limits, seed, config,
-                           window_s=_scaled_window(window_s, float(v), float(speeds.min())))
-                 for v in np.sort(speeds))
+                           window=window) for v in np.sort(speeds))
     return SpeedCurve(runs=runs, criterion=crit, safe_speed_m_s=max_safe_surface_speed(runs, crit))
-
-
-def _scaled_window(window_s: tuple[float, float] | None, v: float, v_ref: float
-                   ) -> tuple[float, float] | None:
-    """The same stretch of path at every speed: a window given at the slowest speed."""
-    if window_s is None:
-        return None
-    k = v_ref / v
-    return (window_s[0] * k, window_s[1] * k)
 
 
 def max_safe_surface_speed(runs: tuple[StandoffRun, ...] | list[StandoffRun],
