@@ -54,8 +54,9 @@ assert BLIND_STEP_M <= BLIND_RANGE_M - APPROACH_MARGIN_M
 # half-width) it covers 0..8.8 mm, the probe's working range (80 % of 9.6 mm).
 SEARCH_CENTRE_M = 3.8e-3
 # Where the plan puts the tissue (1 mm stand-off), the model is good to a few
-# hundred um: search +-0.8 mm around it, not from the fibre face.
-PLANNED_WINDOW_M = 0.8e-3
+# hundred um: search +-0.5 mm around it, clear of the fibre face (a window
+# reaching 0.2 mm locked onto the near-field signal: a false 200 um retract).
+PLANNED_WINDOW_M = 0.5e-3
 REGISTRATION_SETTLE_S = 0.5  # the tool must be still for the whole 0.1 s V-scan
 FRESH_ASCAN_S = 0.2  # after a switch echo: the first whole intraocular A-scans are in
 SCAN_SETTLE_S = 0.1  # the tracker follows a 3-deg hop within one A-scan
@@ -374,8 +375,8 @@ def pc_modelling(ctx: StepContext) -> Script:
     v = json.loads(res.values_json)
     ctx.results["capsule"] = v
     ctx.results["pc_cloud"] = f8_array(res.data, 3)
-    return True, "", {k: v[k] for k in ("center_m", "radii_m", "residual_rms_m", "n_points",
-                                        "pupil_radius_m")}
+    return True, "", {k: v[k] for k in ("center_m", "radii_m", "rotation", "residual_rms_m",
+                                        "n_points", "pupil_radius_m", "pupil_source")}
 
 
 def _scene(ctx: StepContext) -> tuple[Any, Any]:

@@ -109,6 +109,7 @@ class Modeler:
         iris_pts = iris.points_m[iris.valid] if iris is not None else empty
         pupil = estimate_pupil(iris_pts, pc_pts) if iris_pts.shape[0] and pc_pts.shape[0] \
             else None
+        pupil_source = "iris margin"
         if pupil is None or not pupil.ok:
             return False, f"pupil: {pupil.reason if pupil else 'no iris points'}", {}, empty
         fit = fit_capsule_ellipsoid(pc_pts, pupil.center_m, pupil.axis, CapsulePrior())
@@ -117,7 +118,8 @@ class Modeler:
         self.fit = fit
         values = _ellipsoid_values(fit)
         values.update({"pupil_center_m": pupil.center_m.tolist(),
-                       "pupil_axis": pupil.axis.tolist(), "pupil_radius_m": pupil.radius_m,
+                       "pupil_axis": pupil.axis.tolist(),
+                       "pupil_radius_m": float(pupil.radius_m), "pupil_source": pupil_source,
                        "n_iris_points": int(iris_pts.shape[0])})
         return True, "", values, pc_pts
 

@@ -111,6 +111,10 @@ class Monitor:
     # A-scans are not fetched while the pre-op registration runs in air: there
     # is nothing in front of the fibre, and simulating them costs ~15 ms each.
     ascans_paused: bool = False
+    # Sim only, for evaluation: returns the world's latest A-scan truth; the
+    # monitor snapshots it at every safety event (never seen by an actor).
+    truth_probe: Any = None
+    event_truths: list[Any] = field(default_factory=list)
 
     def count_error(self, device: str) -> None:
         self.device_errors[device] = self.device_errors.get(device, 0) + 1
@@ -448,6 +452,8 @@ def _monitor_driver(monitor: Monitor):
             topic, msg = await ctx.receive_with_topic()
             if topic == "safety_event":
                 monitor.safety_events.append(msg)
+                monitor.event_truths.append(monitor.truth_probe() if monitor.truth_probe
+                                            else None)
                 if msg.level == "fault" and not monitor.faulted:
                     monitor.faulted = True
                     monitor.fault_reason = f"{msg.reason}: {msg.detail}"

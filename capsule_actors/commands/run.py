@@ -161,6 +161,7 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
         world = SimWorld.from_scenario(scenario, clock.now_ns)
         if "registration" in available and "registration" not in skip:
             preop_world(world, monitor)
+        monitor.truth_probe = lambda: world.ascan_truth[-1] if world.ascan_truth else None
         graph = build_graph(scenario, world, options, monitor)
         box["world"] = world
         wall0 = time.monotonic()
@@ -219,6 +220,19 @@ def _tracking(rows: list, world: Any, scenario: Any) -> dict[str, Any]:
                     "true_mean_abs_error_um": float(terr.mean() * 1e6),
                     "true_rms_error_um": float(np.sqrt(np.mean(terr**2)) * 1e6),
                     "true_min_distance_um": float(true_tip.min() * 1e6)})
+    return out
+
+
+def _distance_events(monitor: Any, world: Any) -> list[dict[str, Any]]:
+    """Each distance interlock event with the simulator's true fibre-to-tissue
+    distance of the last A-scan before it (hidden truth, for evaluation)."""
+    out = []
+    for e, truth in zip(monitor.safety_events, monitor.event_truths, strict=True):
+        if e.reason not in ("distance_min", "distance_low"):
+            continue
+        true_um = truth.true_distance_m * 1e6 if truth is not None else None
+        out.append({"t_s": (e.stamp_ns - world.start_ns) * 1e-9, "level": e.level,
+                    "reason": e.reason, "detail": e.detail, "true_fibre_distance_um": true_um})
     return out
 
 
@@ -281,6 +295,7 @@ def summarise(scenario: Any, monitor: Any, world: Any, result: Any, wall_s: floa
         "simulated_s": (now_ns - world.start_ns) * 1e-9,
         "wall_s": wall_s,
         "safety_events": dict(sorted(events.items())),
+        "distance_events": _distance_events(monitor, world),
         "drops": drops,
         "device_errors": dict(sorted(monitor.device_errors.items())),
         "restarts": {k: v for k, v in result.restarts.items() if v} if result else {},
@@ -331,6 +346,9 @@ def print_summary(s: dict[str, Any]) -> None:
         f"coverage           {_fmt(s['coverage'], '.1%')} (of the mapped region, planned sweep)",
         f"duration           {s['simulated_s']:.1f} s simulated, {s['wall_s']:.1f} s wall",
         f"safety events      {s['safety_events'] or 'none'}",
+        *[f"  {d['level']} {d['reason']} at {d['t_s']:.1f} s: {d['detail']} (true fibre "
+          f"distance {_fmt(d['true_fibre_distance_um'], '.0f', ' um')})"
+          for d in s["distance_events"]],
         f"drops              {s['drops'] or 'none'}",
         f"recording          {s['recording']}",
     ]
