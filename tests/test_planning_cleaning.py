@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from test_planning_scene import make_scene
 
 from capsule_actors.cleaning import (
@@ -29,7 +32,7 @@ def plan():
 
 def test_sweep_covers_the_mapped_region(plan) -> None:
     _, p = plan
-    # 0.64 mm band, passes 0.54 mm apart at the widest: the measured coverage
+    # 0.64 mm band, passes 0.54 mm apart on the surface: the measured coverage
     # is high in both regions (the remainder is the scallops at the edges).
     assert p.coverage >= 0.95
     assert min(p.coverage_by_region.values()) >= 0.9
@@ -103,3 +106,31 @@ def test_unreachable_capsule_is_a_clear_error() -> None:
 def test_bad_cleaning_config_is_rejected(kw) -> None:
     with pytest.raises(ValueError):
         CleaningConfig(**kw)
+
+
+def test_passes_sit_one_spacing_apart_on_the_surface(plan) -> None:
+    # rows of equal surface distance: the path is close to area / spacing
+    # (the old equal-joint-increment rule spent ~30 % more), and the passes'
+    # middles are no farther apart than the spacing
+    s, p = plan
+    cfg = CleaningConfig()
+    assert p.path_length_m <= 1.2 * p.mapped_area_m2 / cfg.spacing_m
+    fp = p.footprint_in_oct_m
+    region = trace_region(s.capsule, s.pupil, s.oct_from_base, s.params, s.limits,
+                          replace(WCFG, min_clearance_m=cfg.min_clearance_m), np.deg2rad(0.5),
+                          s.stage_m)
+    gaps, _ = cKDTree(fp).query(region.target_in_oct_m[region.ok])
+    # area-weighted: 95 % of the mapped capsule lies within half a spacing of the path
+    w = region.area_m2[region.ok]
+    assert w[gaps <= cfg.spacing_m / 2 + 20e-6].sum() >= 0.9 * w.sum()
+
+
+def test_cleaning_region_keeps_the_tooltip_clear_of_the_wall(plan) -> None:
+    s, p = plan
+    tips = apply_transform(s.oct_from_base,
+                           forward_kinematics(p.trajectory.q, s.params, s.stage_m)[:, :3, 3])
+    assert np.min(np.abs(s.capsule.signed_distance(tips))) >= CleaningConfig().min_clearance_m \
+        - 20e-6  # set-points interpolate the path linearly between samples
+    # the region without the clearance is larger and reported
+    assert p.unrestricted_area_m2 > p.mapped_area_m2
+    assert 0 < p.unrestricted_coverage < p.coverage

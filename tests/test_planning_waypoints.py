@@ -138,3 +138,20 @@ def test_capsule_out_of_reach_gives_an_empty_plan() -> None:
                             WaypointConfig(np.deg2rad(3.0)), s.stage_m)
     assert wp.count == 0
     assert wp.q.shape == (0, 4)
+
+
+def test_clearance_excludes_tips_close_to_the_wall_and_reports_them() -> None:
+    from capsule_actors.waypoints import STATUS_CLEARANCE
+
+    _, loose = _wp(2.0)
+    s, tight = _wp(2.0, min_clearance_m=0.3e-3)
+    # at the oblique equatorial aims a 1 mm axial stand-off leaves the tip
+    # much closer to the wall than 1 mm
+    assert np.min(np.abs(s.capsule.signed_distance(loose.tip_in_oct_m))) < 0.3e-3
+    assert np.min(np.abs(s.capsule.signed_distance(tight.tip_in_oct_m))) >= 0.3e-3
+    n_close = int(np.sum(tight.status == STATUS_CLEARANCE))
+    assert n_close > 0
+    assert tight.count + n_close == loose.count
+    assert STATUS_CLEARANCE in UNREACHABLE_STATUSES
+    with pytest.raises(ValueError, match="min_clearance_m"):
+        WaypointConfig(np.deg2rad(3.0), min_clearance_m=2e-3)
