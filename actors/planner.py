@@ -25,9 +25,11 @@ Determinism
     works to a wall-clock budget with its own seeds: it is not reproducible
     and breaks replay verification.
 Timing budget
-    A scan plan: 0.1 s at 3 deg, 0.8 s at 2 deg (local solver); a cleaning plan: ~1-2 s
-    of CPU (fine region trace and coverage). The virtual clock does not
-    advance meanwhile.
+    A scan plan: 0.1 s at 3 deg, 0.8 s at 2 deg (local solver); a cleaning plan: ~2-4 s
+    of CPU (fine region traces with and without the tooltip clearance, two
+    sweep orientations, coverage). The virtual clock does not advance
+    meanwhile. The cleaning answer's ``duration_s`` is the sweep's planned
+    duration (the procedure's step deadline must exceed it).
 Failure
     A request that cannot be planned (no reachable waypoint, degenerate
     model, bad numbers) is answered with ``ok=False`` and a one-line

@@ -2,7 +2,9 @@
 
 Inputs
     ``distance`` (Distance) from the tracker; ``joint_state`` (JointState),
-    latest-value, for the d3 input (insertion shortens the distance 1:1).
+    latest-value, for the d3 input (insertion shortens the distance 1:1);
+    ``sensor_config`` (SensorConfig): a new calibration or a re-centred
+    tracker window resets the filter.
 Outputs
     ``distance_estimate`` (DistanceEstimate): one per Distance once the filter
     is initialised; ``innovation_gated`` True when that measurement was rejected
@@ -22,6 +24,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 from capsule_actors.messages import Distance, DistanceEstimate, JointState, Message
+from capsule_actors.procedure import SensorConfig
 from capsule_actors.smoother import SmootherConfig, SmootherState, smoother_step
 
 # Lever from the RCM to the tissue the beam meets (tip at up to 25 mm of d3 in
@@ -31,7 +34,7 @@ SWEEP_LEVER_M = 15e-3
 
 
 class Smoother:
-    accepts = (Distance, JointState)
+    accepts = (Distance, JointState, SensorConfig)
 
     def __init__(self, measurement_sigma_m: float | None = None,
                  accel_sigma_m_s2: float | None = None, gate_sigma: float | None = None) -> None:
@@ -48,6 +51,11 @@ class Smoother:
         if isinstance(msg, JointState):
             self.d3_m = msg.d3_m
             self.angles = (msg.theta1_rad, msg.theta2_rad)
+            return ()
+        if isinstance(msg, SensorConfig):
+            # A new calibration changes the distance's scale and a re-centred
+            # tracker follows a new echo: the old estimate must not gate it.
+            self.state = SmootherState.empty()
             return ()
         assert isinstance(msg, Distance)
         if self.state.initialised and msg.stamp_ns < self.state.stamp_ns:

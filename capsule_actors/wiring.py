@@ -200,7 +200,8 @@ def build_graph(scenario: Any, drivers: Any, options: RunOptions, monitor: Monit
             inputs={"ascan": "drop_oldest", "sensor_config": "block"},
             outputs={"distance": Distance}, supervision=restart(3, 0.05, 0.5))
     g.actor("smoother", f"{m}.smoother:Smoother", capacity=SMOOTHER_CAPACITY,
-            inputs={"distance": "block", "joint_state": "drop_oldest"},
+            inputs={"distance": "block", "joint_state": "drop_oldest",
+                    "sensor_config": "block"},
             outputs={"distance_estimate": DistanceEstimate},
             supervision=restart(3, 0.05, 0.5))
     g.actor("controller", f"{m}.controller:Controller", capacity=CONTROLLER_CAPACITY,

@@ -125,6 +125,11 @@ def run(args: argparse.Namespace) -> int:
         raise error
     if outcome["faulted"]:
         raise UnsafeRun(f"supervisor fault: {outcome['fault_reason']} (recording {out})")
+    if outcome["phase"] in ("running", "paused", "idle"):
+        at = next((k for k, v in outcome["steps"].items() if v == "running"), "?")
+        print(f"capsule-actors run: procedure did not finish within --duration "
+              f"{args.duration:g} s (step {at}, recording {out})", file=sys.stderr)
+        return 1
     if outcome["phase"] != "done":
         print(f"capsule-actors run: procedure {outcome['phase']}: {outcome['abort_reason']}",
               file=sys.stderr)
