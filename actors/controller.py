@@ -25,6 +25,7 @@ Failure
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 
 import numpy as np
@@ -82,6 +83,7 @@ class Controller:
         self.correction_target_m = 0.0
         self.settled = 0
         self.deadline_ns = 0
+        self.last_cmd_ns: int | None = None
 
     # ------------------------------------------------------------ dispatch
 
@@ -178,6 +180,7 @@ class Controller:
 
     def _command(self, q: np.ndarray, now_ns: int, source: str) -> tuple[str, Message]:
         self.q_cmd = q
+        self.last_cmd_ns = now_ns
         return ("motion_command", JointCommand(stamp_ns=now_ns, theta1_rad=float(q[0]),
                                                theta2_rad=float(q[1]), d3_m=float(q[2]),
                                                theta4_rad=float(q[3]), source=source))
@@ -188,8 +191,12 @@ class Controller:
         target = np.array([req.theta1_rad, req.theta2_rad, req.d3_m, req.theta4_rad])
         out = []
         if not np.array_equal(self.q_cmd, target):
+            # Step by the time since the last set-point: on the wall clock ticks
+            # jitter, and the supervisor checks speed against the stamps.
+            elapsed_s = math.inf if self.last_cmd_ns is None else (now_ns - self.last_cmd_ns) * 1e-9
+            dt_s = elapsed_s if elapsed_s <= 2 * TICK_PERIOD_S else TICK_PERIOD_S
             nxt = step_towards(self.q_cmd, target, self.limits.velocity * req.speed_fraction,
-                               TICK_PERIOD_S)
+                               max(dt_s, 1e-6))
             out.append(self._command(nxt, now_ns, "controller:move"))
         if np.all(np.abs(self.q_meas - target) <= ARRIVAL_TOLERANCE):
             self.settled += 1
