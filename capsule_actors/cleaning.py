@@ -42,11 +42,13 @@ Parameters (stated, with their reasons):
   25 um (0.59 mm spacing) still gives >= 95 % but with ~0.2 % to spare on
   the phantom, so the 50 um margin is kept.
 * surface speed ``surface_speed_m_s``: :data:`DEFAULT_SURFACE_SPEED_M_S`,
-  the fastest speed at which the closed distance loop kept the stand-off
-  safe on both built-in scenarios (:mod:`capsule_actors.cleaning_speed`,
-  curve in docs/planning.md); the joint speeds (``d3`` minus the PI's
-  reserve) and accelerations (:data:`capsule_actors.trajectory.DEFAULT_ACCEL`)
-  bound it as well.
+  capped per segment where the axial sensitivity ``sec(incidence)``
+  changes faster than ``sensitivity_rate_per_s`` along the path
+  (:func:`segment_speeds`): both the fastest values at which the closed
+  distance loop kept the stand-off safe on the built-in scenarios
+  (:mod:`capsule_actors.cleaning_speed`, curves in docs/planning.md); the
+  joint speeds (``d3`` minus the PI's reserve) and accelerations
+  (:data:`capsule_actors.trajectory.DEFAULT_ACCEL`) bound it as well.
 
 Coverage is measured, not assumed: the mapped region is sampled on the fine
 aim grid, each sample weighted by the capsule area it stands for
@@ -83,11 +85,17 @@ MAX_ERODE = 4  # fine steps (1 deg at 0.25 deg) the sweep may give up at the reg
 
 
 SLOW_AXES = ("theta1", "theta2", "auto")
-# Measured with the closed loop (cleaning_speed.speed_curve, whole sweeps,
-# docs/planning.md): safe up to 3.0 mm/s on the phantom, 1.5 mm/s on the pig
-# eye (its residual lens in the equatorial band, seen at 55-65 deg incidence,
-# changes the axial distance 5x faster per mm than the pupillary capsule).
-DEFAULT_SURFACE_SPEED_M_S = 1.5e-3
+# Measured with the closed loop (cleaning_speed, whole sweeps, seed of the
+# scenario; docs/planning.md). At one uniform speed the sweep is safe up to
+# 3.5 mm/s on the phantom but only 1.5 mm/s on the pig eye, whose residual
+# lens in the equatorial band, seen at 55-65 deg incidence, changes the axial
+# distance ~5x faster per mm than the pupillary capsule does. With the
+# sensitivity cap below, 3.5 mm/s is safe on both (4.0 on the phantom too).
+DEFAULT_SURFACE_SPEED_M_S = 3.5e-3
+# Largest safe rate of change of the axial sensitivity sec(incidence):
+# measured on the pig at 3.5 mm/s, 0.5 /s safe (d >= 0.81 mm), 0.75 /s not
+# (0.799 mm).
+DEFAULT_SENSITIVITY_RATE_PER_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -116,6 +124,13 @@ class CleaningConfig:
     # Least tooltip-to-capsule-model distance while cleaning (see the module
     # docstring): the mapped region excludes aims whose tip would be closer.
     min_clearance_m: float = 0.3e-3
+    # Slow down where the axial stand-off is sensitive and that sensitivity
+    # changes: a normal model error delta appears along the beam as
+    # delta * sec(incidence), so sweeping across incidences makes the error
+    # the loop must follow change at v * |d sec / ds| * delta. The speed is
+    # capped so that |d sec(incidence) / dt| <= this rate (1/s); None: the
+    # surface speed everywhere.
+    sensitivity_rate_per_s: float | None = DEFAULT_SENSITIVITY_RATE_PER_S
     joint_accel: tuple[float, float, float, float] = tuple(float(a) for a in DEFAULT_ACCEL)
 
     def __post_init__(self) -> None:
@@ -132,9 +147,12 @@ class CleaningConfig:
             "rate_hz": 1.0 <= self.rate_hz <= 10_000.0,
             "d3_velocity_reserve_m_s": 0 <= self.d3_velocity_reserve_m_s < 5e-3,
             "min_clearance_m": 0 <= self.min_clearance_m <= 1e-3,
+            "sensitivity_rate_per_s": self.sensitivity_rate_per_s is None
+            or 0 < self.sensitivity_rate_per_s <= 100,
         }
         for name, ok in checks.items():
             value = speed if name == "surface_speed_m_s" else getattr(self, name)
+            value = 1.0 if value is None else value
             if not (np.isfinite(value) and ok):
                 raise ValueError(f"{name}: {value!r} is out of range")
 
@@ -204,6 +222,7 @@ class CleaningPlan:
     path_length_m: float
     slow_axis: str = "theta1"
     path_target_in_oct_m: NDArray[np.float64] | None = None
+    path_incidence_cos: NDArray[np.float64] | None = None
     unrestricted_area_m2: float = float("nan")
     unrestricted_coverage: float = float("nan")
 
@@ -466,9 +485,39 @@ def plan_cleaning(
     return replace(best, unrestricted_area_m2=full.total_area_m2, unrestricted_coverage=cov)
 
 
+SENSITIVITY_LENGTH_M = 0.5e-3  # d sec / ds over +-0.5 mm of path: the loop's ~1 s at ~1 mm/s
+
+
+def segment_speeds(surface_points_m: ArrayLike, incidence_cos: ArrayLike,
+                   config: CleaningConfig) -> NDArray[np.float64]:
+    """Surface speed per path segment: ``config.speed_m_s``, capped where the axial
+    sensitivity ``sec(incidence)`` changes faster than ``sensitivity_rate_per_s``."""
+    p = np.asarray(surface_points_m, dtype=np.float64)
+    c = np.asarray(incidence_cos, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or c.shape != (p.shape[0],):
+        raise ValueError(f"surface_points_m, incidence_cos: expected (m, 3), (m,); got "
+                         f"{p.shape}, {c.shape}")
+    if not (np.all(np.isfinite(c)) and np.all((c > 0) & (c <= 1 + 1e-9))):
+        raise ValueError("incidence_cos: expected finite values in (0, 1]")
+    v = np.full(p.shape[0] - 1, config.speed_m_s)
+    if config.sensitivity_rate_per_s is None:
+        return v
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    mid = 0.5 * (s[:-1] + s[1:])
+    h = SENSITIVITY_LENGTH_M
+    sec = 1.0 / c
+    slope = np.abs(np.interp(mid + h, s, sec) - np.interp(mid - h, s, sec)) / (2 * h)
+    with np.errstate(divide="ignore"):
+        cap = np.where(slope > 0, config.sensitivity_rate_per_s / np.where(slope > 0, slope, 1),
+                       np.inf)
+    return np.minimum(v, cap)
+
+
 def time_sweep(q_path: ArrayLike, surface_points_m: ArrayLike, limits: JointLimits,
-               config: CleaningConfig) -> JointTrajectory:
-    """Time the sweep: surface speed, joint speeds (d3 less the PI's reserve), joint
+               config: CleaningConfig, incidence_cos: ArrayLike | None = None
+               ) -> JointTrajectory:
+    """Time the sweep: surface speed (per segment, :func:`segment_speeds`, when the
+    incidence is given), joint speeds (d3 less the PI's reserve), joint
     accelerations and rest-to-rest ramps (:func:`capsule_actors.trajectory.time_path`)."""
     vel = limits.velocity.copy()
     if not config.d3_velocity_reserve_m_s < vel[2]:
@@ -476,7 +525,10 @@ def time_sweep(q_path: ArrayLike, surface_points_m: ArrayLike, limits: JointLimi
                          f"no d3 speed of {vel[2]}")
     vel[2] -= config.d3_velocity_reserve_m_s
     timing = JointLimits(lower=limits.lower, upper=limits.upper, velocity=vel)
-    return time_path(q_path, timing, config.rate_hz, surface_points_m, config.speed_m_s,
+    speed: float | NDArray[np.float64] = config.speed_m_s
+    if incidence_cos is not None:
+        speed = segment_speeds(surface_points_m, incidence_cos, config)
+    return time_path(q_path, timing, config.rate_hz, surface_points_m, speed,
                      config.surface_accel_m_s2, np.asarray(config.joint_accel))
 
 
@@ -494,11 +546,12 @@ def _sweep_plan(region: MappedRegion, slow: int, capsule: Ellipsoid, pupil: Pupi
     else:
         raise ValueError(f"sweep: {int(bad.sum())} of {len(aims)} path samples leave the "
                          "mapped region")
-    traj = time_sweep(res.q, res.target_in_oct_m, limits, cfg)
+    traj = time_sweep(res.q, res.target_in_oct_m, limits, cfg, res.incidence_cos)
     fp = footprints(traj.q, capsule, oct_from_base, params, stage_m)
     coverage, by_region = measure_coverage(region, fp, cfg.working_width_m)
     length = float(np.sum(np.linalg.norm(np.diff(res.target_in_oct_m, axis=0), axis=1)))
     return CleaningPlan(trajectory=traj, path_q=res.q, footprint_in_oct_m=fp, coverage=coverage,
                         coverage_by_region=by_region, mapped_area_m2=region.total_area_m2,
                         passes=passes, path_length_m=length, slow_axis=SLOW_AXES[slow],
-                        path_target_in_oct_m=res.target_in_oct_m)
+                        path_target_in_oct_m=res.target_in_oct_m,
+                        path_incidence_cos=res.incidence_cos)

@@ -332,6 +332,7 @@ def run_speed(
     window: tuple[float, float] | None = None,
     lead_in_s: float = 2.0,
     planner_params: KinematicParams | None = None,
+    incidence_cos: ArrayLike | None = None,
 ) -> StandoffRun:
     """Time the path at ``speed_m_s`` and run the closed loop over it (or over ``window``).
 
@@ -344,7 +345,7 @@ def run_speed(
     if not (math.isfinite(speed_m_s) and 0 < speed_m_s <= 0.05):
         raise ValueError(f"speed_m_s: expected 0 < v <= 0.05 m/s, got {speed_m_s}")
     cfg = replace(config or CleaningConfig(), surface_speed_m_s=float(speed_m_s))
-    traj = time_sweep(q_path, surface_points_m, limits, cfg)
+    traj = time_sweep(q_path, surface_points_m, limits, cfg, incidence_cos)
     q = traj.q
     lead = 0.0
     if window is not None:
@@ -396,6 +397,7 @@ def speed_curve(
     criterion: SafetyCriterion | None = None,
     window: tuple[float, float] | None = None,
     config: CleaningConfig | None = None,
+    incidence_cos: ArrayLike | None = None,
 ) -> SpeedCurve:
     """Closed-loop stand-off at each speed (same seed for all) and the fastest safe one."""
     speeds = np.asarray(speeds_m_s, dtype=np.float64)
@@ -403,7 +405,8 @@ def speed_curve(
         raise ValueError(f"speeds_m_s: expected 1..20 finite speeds, got {speeds!r}")
     crit = criterion or SafetyCriterion()
     runs = tuple(run_speed(q_path, surface_points_m, float(v), plant, limits, seed, config,
-                           window=window) for v in np.sort(speeds))
+                           window=window, incidence_cos=incidence_cos)
+                 for v in np.sort(speeds))
     return SpeedCurve(runs=runs, criterion=crit, safe_speed_m_s=max_safe_surface_speed(runs, crit))
 
 

@@ -119,7 +119,7 @@ def time_path(
     limits: JointLimits,
     rate_hz: float = DEFAULT_RATE_HZ,
     surface_points_m: ArrayLike | None = None,
-    surface_speed_m_s: float | None = None,
+    surface_speed_m_s: float | ArrayLike | None = None,
     surface_accel_m_s2: float = 0.02,
     accel: ArrayLike | None = None,
 ) -> JointTrajectory:
@@ -137,8 +137,9 @@ def time_path(
     surface_points_m : (m, 3) float, optional
         Where the tool works on the capsule at each sample; with
         ``surface_speed_m_s`` it bounds the tool's speed over the tissue.
-    surface_speed_m_s : float, optional
-        Largest speed of the footprint over the capsule (m/s).
+    surface_speed_m_s : float or (m - 1,) float, optional
+        Largest speed of the footprint over the capsule (m/s), for the whole
+        path or per segment.
     surface_accel_m_s2 : float
         Tangential acceleration (m/s^2) of the footprint for starting and
         stopping; applied to the path speed in the same units.
@@ -162,11 +163,14 @@ def time_path(
         p = np.asarray(surface_points_m, dtype=np.float64)
         if p.shape != (q.shape[0], 3) or not np.all(np.isfinite(p)):
             raise ValueError(f"surface_points_m: expected finite ({q.shape[0]}, 3)")
-        if surface_speed_m_s is None or not (np.isfinite(surface_speed_m_s)
-                                             and surface_speed_m_s > 0):
-            raise ValueError(f"surface_speed_m_s: expected > 0, got {surface_speed_m_s}")
+        v_s = None if surface_speed_m_s is None else np.asarray(surface_speed_m_s,
+                                                                 dtype=np.float64)
+        if v_s is None or v_s.shape not in ((), (q.shape[0] - 1,)) \
+                or not np.all(np.isfinite(v_s) & (v_s > 0)):
+            raise ValueError(f"surface_speed_m_s: expected > 0 (scalar or one per segment), "
+                             f"got {surface_speed_m_s}")
         ds = np.linalg.norm(np.diff(p, axis=0), axis=1)
-        dt_min = np.maximum(dt_min, ds / surface_speed_m_s)
+        dt_min = np.maximum(dt_min, ds / v_s)
     else:
         ds = np.linalg.norm(np.diff(q[:, :3] * [1e-2, 1e-2, 1.0], axis=0), axis=1)
     if not (np.isfinite(surface_accel_m_s2) and surface_accel_m_s2 > 0):

@@ -14,6 +14,7 @@ from capsule_actors.cleaning import (
     footprints,
     measure_coverage,
     plan_cleaning,
+    segment_speeds,
     trace_region,
 )
 from capsule_actors.geometry import Ellipsoid, apply_transform
@@ -59,9 +60,19 @@ def test_sweep_stays_within_limits_and_inside_the_region(plan) -> None:
 
 def test_duration_is_path_length_over_speed_plus_ramps(plan) -> None:
     _, p = plan
-    v = CleaningConfig().speed_m_s
-    assert p.trajectory.duration_s >= p.path_length_m / v
-    assert p.trajectory.duration_s <= p.path_length_m / v * 1.1 + 1.0
+    cfg = CleaningConfig()
+    v = segment_speeds(p.path_target_in_oct_m, p.path_incidence_cos, cfg)
+    assert np.all(v <= cfg.speed_m_s)
+    assert np.min(v) < cfg.speed_m_s  # the sensitivity cap slows part of the sweep
+    ds = np.linalg.norm(np.diff(p.path_target_in_oct_m, axis=0), axis=1)
+    nominal = float(np.sum(ds / v))
+    assert p.trajectory.duration_s >= p.path_length_m / cfg.speed_m_s
+    assert p.trajectory.duration_s >= nominal * 0.999
+    assert p.trajectory.duration_s <= nominal * 1.1 + 1.0
+    # without the cap the same path runs at the surface speed throughout
+    flat = segment_speeds(p.path_target_in_oct_m, p.path_incidence_cos,
+                          CleaningConfig(sensitivity_rate_per_s=None))
+    assert np.all(flat == cfg.speed_m_s)
 
 
 def test_coverage_measure_counts_area_not_samples() -> None:

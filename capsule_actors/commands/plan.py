@@ -208,13 +208,14 @@ def parse_speeds(text: str) -> list[float]:
     return out
 
 
-def _speed_curve_record(scenario: Any, world: Any, scene: Any, plan: Any,
+def _speed_curve_record(scenario: Any, world: Any, scene: Any, plan: Any, cfg: Any,
                         speeds_m_s: list[float]) -> dict[str, Any]:
     from capsule_actors import cleaning_speed as cs
 
     plant = cs.LoopPlant.from_scenario(scenario, world)
     curve = cs.speed_curve(plan.path_q, plan.path_target_in_oct_m, speeds_m_s, plant,
-                           scene.limits, int(scenario.seed))
+                           scene.limits, int(scenario.seed), config=cfg,
+                           incidence_cos=plan.path_incidence_cos)
     c = curve.criterion
     return {
         "criterion": {"max_mean_abs_error_um": c.max_mean_abs_error_m * 1e6,
@@ -247,7 +248,7 @@ def _clean_record(scene: Any, model: Any, alpha_deg: float, speed_m_s: float | N
     t1 = time.perf_counter()
     curve_rec = None
     if curve is not None:
-        curve_rec = _speed_curve_record(curve[0], curve[1], scene, plan, curve[2])
+        curve_rec = _speed_curve_record(curve[0], curve[1], scene, plan, cfg, curve[2])
         if curve_rec["safe_speed_mm_s"] is not None:
             cfg = CleaningConfig(working_width_m=scene.tool_diameter_m,
                                  surface_speed_m_s=curve_rec["safe_speed_mm_s"] * 1e-3)
@@ -266,6 +267,7 @@ def _clean_record(scene: Any, model: Any, alpha_deg: float, speed_m_s: float | N
         "working_width_mm": cfg.working_width_m * 1e3,
         "pass_spacing_mm": cfg.spacing_m * 1e3,
         "surface_speed_mm_s": cfg.speed_m_s * 1e3,
+        "sensitivity_rate_per_s": cfg.sensitivity_rate_per_s,
         "setpoint_rate_hz": traj.rate_hz,
         "setpoints": int(traj.q.shape[0]),
         "within_joint_limits": traj.within_position_limits(scene.limits),
@@ -375,8 +377,11 @@ def _print_human(out: dict[str, Any], err: Any) -> None:
               f"{100 * c['coverage']:.1f} % of {c['mapped_area_mm2']:.1f} mm^2 "
               f"(pupillary {100 * (c['coverage_pupillary'] or 0):.1f} %, equatorial "
               f"{100 * (c['coverage_equatorial'] or 0):.1f} %), duration {c['duration_s']:.1f} s,"
-              f" {c['passes']} passes, width {c['working_width_mm']:.2f} mm at "
-              f"{c['surface_speed_mm_s']:.2f} mm/s", file=err)
+              f" {c['passes']} passes, width {c['working_width_mm']:.2f} mm at up to "
+              f"{c['surface_speed_mm_s']:.2f} mm/s"
+              + (f" (slower where sec(incidence) changes faster than "
+                 f"{c['sensitivity_rate_per_s']:g}/s)" if c.get("sensitivity_rate_per_s")
+                 else ""), file=err)
         if c.get("unrestricted_area_mm2") is not None:
             print(f"{'':9}(tooltip clearance {c['min_clearance_mm']:.2f} mm; without it the "
                   f"region is {c['unrestricted_area_mm2']:.1f} mm^2, covered "
