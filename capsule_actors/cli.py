@@ -14,6 +14,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from capsule_actors import __version__
 from capsule_actors.errors import CapsuleError
@@ -34,8 +35,18 @@ COMMAND_MODULES: tuple[str, ...] = (
 )
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """An argument error is one line on stderr and exit 2 (the usage is in ``--help``).
+
+    Sub-parsers inherit the class (``add_subparsers`` uses ``type(parent)``).
+    """
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog="capsule-actors",
         description="Robot-assisted lens-capsule cleaning: simulate, run, record, replay.",
     )

@@ -147,7 +147,10 @@ def to_wire(value: float, per_si: float, name: str) -> int:
     """SI value to a wire integer: ``round(value * per_si)`` (e.g. rad -> µrad: 1e6)."""
     if not math.isfinite(value):
         raise ValueError(f"{name}={value!r} is not finite")
-    count = round(value * per_si)
+    scaled = value * per_si  # may overflow to inf (e.g. 1e308 deg in rad): checked before round
+    if not abs(scaled) <= WIRE_INT_MAX + 0.5:
+        raise ValueError(f"{name}={value!r} exceeds the wire range ±{WIRE_INT_MAX / per_si:g}")
+    count = round(scaled)
     if abs(count) > WIRE_INT_MAX:
         raise ValueError(f"{name}={value!r} exceeds the wire range ±{WIRE_INT_MAX / per_si:g}")
     return count

@@ -42,7 +42,7 @@ from typing import Protocol
 import numpy as np
 
 from capsule_actors import protocols as p
-from capsule_actors.errors import FrameError
+from capsule_actors.errors import BadInput, FrameError
 
 EMULATOR_READ_BYTES = 4_096
 EMULATOR_CALL_TIMEOUT_S = 5.0  # a control call (unplug, inject) the thread must finish in
@@ -386,6 +386,7 @@ class PtyEmulator:
         self.server = server
         self.stats = EmulatorStats()
         self._link_path = link_path
+        self._linked = False  # the symlink at link_path is ours to remove
         self._rng = rng or np.random.default_rng(0)
         self._clock_s = clock_s
         self._master: int | None = None
@@ -465,6 +466,7 @@ class PtyEmulator:
 
     def _plug(self) -> None:
         assert self._master is None, "already plugged"
+        self._check_link_path()
         master, slave = os.openpty()
         tty.setraw(slave)
         os.set_blocking(master, False)
@@ -474,11 +476,25 @@ class PtyEmulator:
         self._pending.clear()
         if self._link_path:
             with contextlib.suppress(FileNotFoundError):
-                os.unlink(self._link_path)
-            os.symlink(self._slave_name, self._link_path)
+                os.unlink(self._link_path)  # a symlink (checked above): ours or a stale one
+            try:
+                os.symlink(self._slave_name, self._link_path)
+            except OSError as exc:
+                self._unplug_now()
+                raise BadInput(f"--link {self._link_path}: cannot create the symlink: "
+                               f"{exc.strerror or exc}") from exc
+            self._linked = True
+
+    def _check_link_path(self) -> None:
+        """Refuse a link path holding anything but a symlink: never replace a user's file."""
+        if self._link_path and os.path.lexists(self._link_path) \
+                and not os.path.islink(self._link_path):
+            raise BadInput(f"--link {self._link_path}: exists and is not a symlink; "
+                           "not replacing it")
 
     def _unplug_now(self) -> None:
-        if self._link_path:
+        if self._link_path and self._linked:
+            self._linked = False
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(self._link_path)
         for fd in (self._master, self._slave):

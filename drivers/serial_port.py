@@ -131,8 +131,9 @@ class SerialLink:
     async def _open_once(self) -> None:
         try:
             self._serial = await anyio.to_thread.run_sync(self._open_blocking)
-        except (serial.SerialException, OSError) as exc:
-            # pyserial's message already names the port: "could not open port P: ..."
+        except (serial.SerialException, OSError, ValueError, OverflowError) as exc:
+            # pyserial's message already names the port: "could not open port P: ...";
+            # ValueError / OverflowError: a line rate the port or termios refuses.
             detail = str(exc.args[-1]) if exc.args else repr(exc)
             self.stats.last_error = detail
             raise DeviceDisconnected(f"{self.name}: {detail}") from exc

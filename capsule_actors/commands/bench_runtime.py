@@ -8,6 +8,9 @@ import json
 # Targets from issue #2 (benchmark figures, not tests).
 TARGET_RATIO = 0.5
 TARGET_P99_US = 1000.0
+# Bounds on the run size: 10**6 messages is ~1 min per chain run on the project machine.
+MAX_MESSAGES = 1_000_000
+MAX_REPEATS = 50
 
 
 def add_target(subparsers: argparse._SubParsersAction) -> None:
@@ -25,8 +28,10 @@ def run(args: argparse.Namespace) -> int:
     from capsule_actors.errors import BadInput
     from capsule_actors.runtime.bench import run_runtime_bench
 
-    if args.messages < 1 or args.repeats < 1:
-        raise BadInput("--messages and --repeats must be >= 1")
+    if not 1 <= args.messages <= MAX_MESSAGES:
+        raise BadInput(f"--messages must be in 1..{MAX_MESSAGES}, got {args.messages}")
+    if not 1 <= args.repeats <= MAX_REPEATS:
+        raise BadInput(f"--repeats must be in 1..{MAX_REPEATS}, got {args.repeats}")
     bench = run_runtime_bench(messages=args.messages, repeats=args.repeats)
     if args.json:
         print(json.dumps(bench.as_dict(), indent=2))

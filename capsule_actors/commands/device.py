@@ -28,6 +28,7 @@ if TYPE_CHECKING:
 
 DEVICES = ("robot", "switch", "iop")
 EMULATE_POLL_S = 0.5  # how often the foreground emulator checks for SIGTERM
+MAX_BAUD = 10_000_000  # no UART on the bench goes past 4 Mbaud; termios overflows near 2**31
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -90,7 +91,10 @@ def _emulate(args: argparse.Namespace) -> int:
     import threading
 
     from capsule_actors.drivers.emulators import make_emulator
+    from capsule_actors.errors import BadInput
 
+    if args.seed < 0:
+        raise BadInput(f"--seed {args.seed} must be >= 0")
     stop = threading.Event()
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     emulator = make_emulator(args.kind, seed=args.seed, link_path=args.link)
@@ -109,8 +113,8 @@ def _emulate(args: argparse.Namespace) -> int:
 def _driver_options(args: argparse.Namespace) -> dict[str, float | int]:
     options: dict[str, float | int] = {}
     if args.baud is not None:
-        if args.baud <= 0:
-            raise ValueError(f"--baud {args.baud} must be a positive line rate")
+        if not 0 < args.baud <= MAX_BAUD:
+            raise ValueError(f"--baud {args.baud} must be a line rate in 1..{MAX_BAUD}")
         options["baud"] = args.baud
     if args.timeout is not None:
         if not (math.isfinite(args.timeout) and args.timeout > 0):

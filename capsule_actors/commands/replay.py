@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -24,8 +25,8 @@ def run(args: argparse.Namespace) -> int:
     from capsule_actors.runtime.reading import read_recording
     from capsule_actors.runtime.replay import replay_recording
 
-    if args.speed is not None and not args.speed > 0:
-        raise BadInput(f"--speed must be > 0, got {args.speed}")
+    if args.speed is not None and not (math.isfinite(args.speed) and args.speed > 0):
+        raise BadInput(f"--speed must be a finite number > 0, got {args.speed}")
     report = replay_recording(read_recording(args.file), speed=args.speed)
     consumed = sum(report.consumed.values())
     compared = sum(report.outputs_compared.values())

@@ -44,6 +44,9 @@ from capsule_actors.runtime.records import (
 RUN_METADATA = "capsule_actors.run"
 RUN_END_METADATA = "capsule_actors.run_end"
 MAX_OUTPUTS_PER_MESSAGE = 1024  # a handler returning more is a bug, not a burst
+# A year of clock time: far beyond any procedure, far inside int64 nanoseconds (292 years).
+MAX_RUN_DURATION_S = 365 * 86_400.0
+assert MAX_RUN_DURATION_S * 1e9 < 2**63
 
 
 @dataclass
@@ -456,8 +459,9 @@ async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Pat
     """
     if clock is None:
         clock = VirtualClock() if _on_virtual_loop() else WallClock()
-    if duration_s is not None and duration_s <= 0:
-        raise GraphError(f"duration_s must be > 0, got {duration_s}")
+    if duration_s is not None and not 0 < duration_s <= MAX_RUN_DURATION_S:  # NaN fails too
+        raise GraphError(f"duration_s must be in (0, {MAX_RUN_DURATION_S:g}] s, "
+                         f"got {duration_s}")
     kernel = _Kernel(graph, clock, None)
     kernel.build()  # a bad graph fails here, before any file is created
     recorder = None

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -76,10 +77,17 @@ class Recording:
 
 
 def _open(path: str | Path) -> Any:
+    """Open a regular file for reading; a FIFO or device would block or never end."""
     try:
-        return open(path, "rb")
+        # O_NONBLOCK so opening a FIFO does not wait for a writer; cleared below.
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
     except OSError as exc:
         raise RecordingError(f"{path}: cannot open: {exc.strerror or exc}") from exc
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise RecordingError(f"{path}: not a regular file")
+    os.set_blocking(fd, True)
+    return os.fdopen(fd, "rb")
 
 
 def _records(stream: Any) -> Iterator[Any]:
@@ -187,6 +195,8 @@ def _write_recovered(rec: Recording, dst: Path, stopped: str) -> None:
         os.link(tmp, dst)  # fails rather than replace an existing file
     except FileExistsError as exc:
         raise RecordingError(f"{exc.filename}: already exists; not overwriting") from exc
+    except OSError as exc:  # no such directory, no permission, disk full, ...
+        raise RecordingError(f"{dst}: cannot write: {exc.strerror or exc}") from exc
     finally:
         if tmp.exists():
             tmp.unlink()
