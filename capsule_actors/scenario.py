@@ -30,6 +30,8 @@ accessors carry ``true`` in their name.
 from __future__ import annotations
 
 import math
+import os
+import stat
 import tomllib
 import zlib
 from dataclasses import dataclass, fields, replace
@@ -53,6 +55,8 @@ MEDIUM_INDEX: dict[str, float] = {
 }
 CUSTOM_MEDIUM = "custom"  # name used when the file gives medium_index instead of medium
 MAX_VOLUME_VOXELS = 128 * 1024 * 1024  # 128 MiB of uint8 per V-scan is the rendering cap
+# The built-in scenarios are ~5 KiB; a file 200x that is not a scenario (or is a mistake).
+MAX_SCENARIO_FILE_BYTES = 1024 * 1024
 
 # File unit -> SI factor. Lengths divide by an exact integer so that
 # mm -> m -> mm round-trips print cleanly.
@@ -604,6 +608,31 @@ def scenario_from_dict(d: dict[str, Any]) -> Scenario:
     return scenario
 
 
+def _read_toml(p: Path) -> dict[str, Any]:
+    """A scenario file's TOML table: a regular file, bounded, UTF-8, valid TOML."""
+    try:
+        # O_NONBLOCK so a FIFO named by mistake does not wait for a writer.
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK)
+    except FileNotFoundError:
+        raise ScenarioError(f"{p}: no such scenario file") from None
+    except OSError as exc:
+        raise ScenarioError(f"{p}: cannot read ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise ScenarioError(f"{p}: not a regular file")
+    os.set_blocking(fd, True)
+    with os.fdopen(fd, "rb") as stream:
+        raw = stream.read(MAX_SCENARIO_FILE_BYTES + 1)
+    if len(raw) > MAX_SCENARIO_FILE_BYTES:
+        raise ScenarioError(f"{p}: larger than {MAX_SCENARIO_FILE_BYTES} bytes; not a scenario")
+    try:
+        return tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{p}: cannot read ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{p}: not valid TOML ({exc})") from None
+
+
 def load_scenario(path: str | Path | None = None, seed: int | None = None,
                   faults: tuple[FaultSpec, ...] = ()) -> Scenario:
     """Read and validate a scenario file (``None``: the built-in phantom).
@@ -621,14 +650,7 @@ def load_scenario(path: str | Path | None = None, seed: int | None = None,
     else:
         p = Path(path)
         where = str(p)
-        try:
-            data = tomllib.loads(p.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ScenarioError(f"{p}: no such scenario file") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ScenarioError(f"{p}: cannot read ({exc})") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ScenarioError(f"{p}: not valid TOML ({exc})") from None
+        data = _read_toml(p)
     try:
         scenario = scenario_from_dict(data)
     except ScenarioError as exc:
