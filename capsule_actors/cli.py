@@ -14,6 +14,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from types import ModuleType
 from typing import NoReturn
 
 from capsule_actors import __version__
@@ -45,6 +46,19 @@ class _OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
+def import_optional(name: str) -> ModuleType | None:
+    """Import module ``name``; ``None`` if that module itself does not exist yet.
+
+    A missing dependency *inside* it still raises (that is a bug, not a partial tree).
+    """
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        if exc.name == name:
+            return None
+        raise
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _OneLineParser(
         prog="capsule-actors",
@@ -53,13 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"capsule-actors {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(f"capsule_actors.commands.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"capsule_actors.commands.{name}":
-                continue
-            raise
-        module.add_parser(subparsers)
+        module = import_optional(f"capsule_actors.commands.{name}")
+        if module is not None:
+            module.add_parser(subparsers)
     return parser
 
 

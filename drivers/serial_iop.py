@@ -47,12 +47,7 @@ class SerialIOP:
 
     async def open(self) -> None:
         """Open the port and check the controller identifies itself."""
-        await self._link.open()
-        try:
-            _, fields = await self._request("ID?", (), "ID")
-        except BaseException:
-            await self._link.close()
-            raise
+        _, fields = await self._link.open_checked(lambda: self._request("ID?", (), "ID"))
         self.identity = " ".join(fields)
 
     async def close(self) -> None:

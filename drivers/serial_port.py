@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Protocol, TypeVar
 
@@ -145,6 +145,16 @@ class SerialLink:
         """Open the port (exclusively); ``DeviceDisconnected`` if that fails."""
         assert self._serial is None, "already open"
         await self._open_once()
+
+    async def open_checked(self, handshake: Callable[[], Awaitable[T]]) -> T:
+        """:meth:`open`, then ``handshake()`` (the device identifies itself); the port is
+        closed again if the handshake fails or is cancelled, and its error propagates."""
+        await self.open()
+        try:
+            return await handshake()
+        except BaseException:
+            await self.close()
+            raise
 
     async def close(self) -> None:
         """Close the port; safe to call twice and when the port is lost."""

@@ -61,12 +61,7 @@ class SerialRobot:
 
     async def open(self) -> None:
         """Open the port and check the controller identifies itself."""
-        await self._link.open()
-        try:
-            reply = await self._request("ID?")
-        except BaseException:
-            await self._link.close()
-            raise
+        reply = await self._link.open_checked(lambda: self._request("ID?"))
         self.identity = " ".join(reply.fields)
 
     async def close(self) -> None:

@@ -52,12 +52,7 @@ class SerialSwitch:
 
     async def open(self) -> None:
         """Open the port and check the switch answers a query."""
-        await self._link.open()
-        try:
-            await self.query_channel()
-        except BaseException:
-            await self._link.close()
-            raise
+        await self._link.open_checked(self.query_channel)
 
     async def close(self) -> None:
         await self._link.close()

@@ -9,7 +9,8 @@ target by adding its module and its name to :data:`TARGETS`.
 from __future__ import annotations
 
 import argparse
-import importlib
+
+from capsule_actors.cli import import_optional
 
 TARGETS: tuple[str, ...] = ("runtime", "plan")
 
@@ -18,13 +19,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("bench", help="run a benchmark target and print its figures")
     targets = parser.add_subparsers(dest="target", metavar="TARGET")
     for name in TARGETS:
-        try:
-            module = importlib.import_module(f"capsule_actors.commands.bench_{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"capsule_actors.commands.bench_{name}":
-                continue
-            raise
-        module.add_target(targets)
+        module = import_optional(f"capsule_actors.commands.bench_{name}")
+        if module is not None:
+            module.add_target(targets)
     parser.set_defaults(func=_no_target, bench_parser=parser)
 
 
