@@ -223,6 +223,10 @@ class _Kernel:
         self.driver_inboxes: dict[str, _Inbox] = {}
         self.drop_channel = 0
         self.supervision_channel = 0
+        # MCAP sequence of the next record on each shared _rt channel (one counter per
+        # channel, like a topic's: a reader sees gaps; per-edge counts would repeat).
+        self.drop_records = 0
+        self.supervision_records = 0
         self.start_ns = clock.now_ns()
 
     # ------------------------------------------------------------- building
@@ -305,7 +309,8 @@ class _Kernel:
             drop = Drop(stamp_ns=now_ns, topic=topic.name, topic_seq=lost_seq,
                         subscriber=edge.subscriber, policy=edge.policy,
                         dropped_total=edge.dropped)
-            self.recorder.write(self.drop_channel, now_ns, edge.dropped - 1, encode(drop))
+            self.recorder.write(self.drop_channel, now_ns, self.drop_records, encode(drop))
+            self.drop_records += 1
         if edge.policy == "fault":
             raise ChannelOverflow(
                 f"topic {topic.name!r} -> {edge.subscriber!r}: inbox full "
@@ -363,7 +368,9 @@ class _Kernel:
             return
         event = SupervisionEvent(stamp_ns=now_ns, actor=actor, action=action, consumed_seq=cseq,
                                  attempt=attempt, backoff_s=backoff_s, error=error)
-        self.recorder.write(self.supervision_channel, now_ns, 0, encode(event))
+        self.recorder.write(self.supervision_channel, now_ns, self.supervision_records,
+                            encode(event))
+        self.supervision_records += 1
 
     async def run_timer(self, topic: _Topic, period_ns: int, phase_ns: int) -> None:
         k = 0
