@@ -4,8 +4,8 @@ Anatomy follows the paper's phantom (Sec. II-C): an acrylic cornea (two
 spherical surfaces), an opaque polypropylene iris, and a white polypropylene
 capsular bag machined as an ellipsoid of 8 mm equatorial diameter and 5.5 mm
 thickness, open anteriorly (capsulorhexis). The pig eye (Sec. VI) uses the same
-geometry with tissue indices and a thin, transparent capsule carrying a
-residual-lens layer.
+layout with tissue indices, a lens-shaped bag (``capsule_shape = "lens"``) and
+a thin, transparent capsule carrying a residual-lens layer.
 
 Eye frame
 ---------
@@ -22,14 +22,22 @@ Surfaces (eye frame)
 * iris: an opaque annular slab, front face at ``z = cornea_thickness_m +
   anterior_chamber_depth_m``, ``iris_thickness_m`` thick, from the pupil to
   the limbus;
-* capsule: ellipsoid ``(D/2, D/2, T/2)`` centred at ``z =
-  capsule_equator_depth_m``; modelled where ``z >= equator`` (posterior
-  capsule) and, in front of the equator, outside the capsulorhexis
-  (the anterior opening the probe enters through);
+* capsule (``capsule_shape``): ``"ellipsoid"``, the ellipsoid ``(D/2, D/2,
+  T/2)`` centred at ``z = capsule_equator_depth_m``; or ``"lens"``, a
+  :class:`~capsule_actors.capsule_shape.LensCapsule` (posterior and anterior
+  conics joined by a rounded equator of largest radius D/2 in the plane
+  ``z = capsule_equator_depth_m``, poles ``T * (1 - anterior_fraction)``
+  behind and ``T * anterior_fraction`` in front of it). Modelled where
+  ``z >= equator`` (posterior capsule) and, in front of the equator, outside
+  the capsulorhexis (the anterior opening the probe enters through);
 * residual lens: a layer of ``residual_lens_thickness_m`` on the inner side of
-  the capsule (inner surface = the capsule ellipsoid shrunk by the thickness).
+  the capsule (inner surface = the capsule surface shrunk by the thickness).
 
-All hits are found analytically (quadrics and planes), vectorised over rays.
+The truth is :attr:`EyeModel.capsule_surface` (either type: same methods);
+:attr:`EyeModel.capsule` is the nominal ellipsoid (exact for the ellipsoid
+shape; for the lens the spheroid through its equator and posterior pole).
+Hits are analytic for quadrics and planes, bracketed root finding for the
+lens, vectorised over rays.
 :meth:`EyeModel.trace` follows rays surface to surface with vector Snell
 refraction (paper Eq. 2) and accumulates optical path ``sum n_i L_i`` (Eq. 1):
 the one tracer both the A-scan and V-scan forward models use.
@@ -44,6 +52,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from capsule_actors.capsule_shape import LensCapsule
 from capsule_actors.geometry import Ellipsoid, apply_rotation, apply_transform, transform_from_euler
 from capsule_actors.optics import fresnel_reflectance, plane_intersect, refract, sphere_intersect
 
@@ -65,6 +74,8 @@ LENS_INDEX = 1.40
 _T_MIN_M = 1e-9
 MAX_TRACE_EVENTS = 12
 EYE_KINDS = ("phantom", "pig")
+CAPSULE_SHAPES = ("ellipsoid", "lens")
+CapsuleSurface = Ellipsoid | LensCapsule
 
 
 @dataclass(frozen=True)
@@ -99,6 +110,14 @@ class EyeParameters:
     # (Sec. IV-B, V-B): :meth:`EyeModel.without`.
     cornea_present: bool = True
     iris_present: bool = True
+    # Capsule shape (see the module docstring). The lens parameters are used
+    # only when capsule_shape == "lens"; defaults: human-like proportions
+    # (docs/scenario.md gives the sources).
+    capsule_shape: str = "ellipsoid"
+    capsule_anterior_fraction: float = 0.41
+    capsule_posterior_radius_m: float = 4.5e-3
+    capsule_anterior_radius_m: float = 7.0e-3
+    capsule_equator_rounding_m: float = 0.8e-3
 
     def __post_init__(self) -> None:
         if self.kind not in EYE_KINDS:
@@ -134,6 +153,45 @@ class EyeParameters:
             raise ValueError(f"capsulorhexis_diameter_m: expected in [0, D), got {c}")
         if self.capsule_equator_depth_m <= self.iris_back_depth_m:
             raise ValueError("capsule_equator_depth_m: the equator must lie behind the iris")
+        if self.capsule_shape not in CAPSULE_SHAPES:
+            raise ValueError(f"capsule_shape: expected one of {CAPSULE_SHAPES}, "
+                             f"got {self.capsule_shape!r}")
+        f = self.capsule_anterior_fraction
+        if not (np.isfinite(f) and 0.1 <= f <= 0.9):
+            raise ValueError(f"capsule_anterior_fraction: expected in [0.1, 0.9], got {f}")
+        for name in ("capsule_posterior_radius_m", "capsule_anterior_radius_m",
+                     "capsule_equator_rounding_m"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and 0.0 < v < 0.1):
+                raise ValueError(f"{name}: expected a finite length in (0, 0.1) m, got {v}")
+        if self.capsule_shape == "lens":
+            if t >= self.capsule_equator_rounding_m:
+                raise ValueError("residual_lens_thickness_m: must be thinner than "
+                                 "capsule_equator_rounding_m for the lens shape")
+            self.lens_capsule_local()  # raises ValueError naming the face
+
+    @property
+    def capsule_posterior_thickness_m(self) -> float:
+        """Equatorial plane to the posterior pole."""
+        if self.capsule_shape == "ellipsoid":
+            return 0.5 * self.capsule_thickness_m
+        return (1.0 - self.capsule_anterior_fraction) * self.capsule_thickness_m
+
+    @property
+    def capsule_anterior_thickness_m(self) -> float:
+        """Anterior pole to the equatorial plane."""
+        return self.capsule_thickness_m - self.capsule_posterior_thickness_m
+
+    def lens_capsule_local(self) -> LensCapsule:
+        """The lens-shaped capsule in the eye frame (equator centre on the axis)."""
+        try:
+            return LensCapsule(
+                np.array([0.0, 0.0, self.capsule_equator_depth_m]), np.eye(3),
+                0.5 * self.capsule_equatorial_diameter_m, self.capsule_posterior_thickness_m,
+                self.capsule_anterior_thickness_m, self.capsule_posterior_radius_m,
+                self.capsule_anterior_radius_m, self.capsule_equator_rounding_m)
+        except ValueError as exc:
+            raise ValueError(f"capsule_{exc}") from None
 
     @property
     def iris_front_depth_m(self) -> float:
@@ -253,7 +311,11 @@ class EyeModel:
 
     Attributes set at construction: ``parameters`` (anatomy, eye frame),
     ``oct_from_eye`` (4x4), ``tissue`` (optics). Derived, OCT frame:
-    ``capsule`` (:class:`Ellipsoid`), ``cornea_outer_center_m``,
+    ``capsule_surface`` (the true capsule: :class:`Ellipsoid` or
+    :class:`~capsule_actors.capsule_shape.LensCapsule`; use it for every
+    truth evaluation), ``capsule`` (the nominal :class:`Ellipsoid`: the
+    truth itself for the ellipsoid shape, for the lens the spheroid with the
+    same equator and posterior pole), ``cornea_outer_center_m``,
     ``cornea_inner_center_m``, ``iris_center_m`` (front face on the axis),
     ``axis`` (unit eye axis, into the eye).
     """
@@ -262,7 +324,10 @@ class EyeModel:
     oct_from_eye: NDArray[np.float64]
     tissue: TissueOptics
     capsule: Ellipsoid = field(init=False)
-    residual_lens_surface: Ellipsoid | None = field(init=False)
+    capsule_surface: CapsuleSurface = field(init=False)
+    residual_lens_surface: CapsuleSurface | None = field(init=False)
+    _capsule_eye: CapsuleSurface = field(init=False, repr=False)
+    _residual_eye: CapsuleSurface | None = field(init=False, repr=False)
     cornea_outer_center_m: NDArray[np.float64] = field(init=False)
     cornea_inner_center_m: NDArray[np.float64] = field(init=False)
     iris_center_m: NDArray[np.float64] = field(init=False)
@@ -279,12 +344,30 @@ class EyeModel:
         object.__setattr__(self, "oct_from_eye", t)
         centre = apply_transform(t, [0.0, 0.0, p.capsule_equator_depth_m])
         half_d = 0.5 * p.capsule_equatorial_diameter_m
-        radii = np.array([half_d, half_d, 0.5 * p.capsule_thickness_m])
+        radii = np.array([half_d, half_d, p.capsule_posterior_thickness_m])
         object.__setattr__(self, "capsule", Ellipsoid(centre, radii, rot))
-        rl = None
+        centre_eye = np.array([0.0, 0.0, p.capsule_equator_depth_m])
+        cap_eye: CapsuleSurface
+        if p.capsule_shape == "ellipsoid":
+            cap_eye = Ellipsoid(centre_eye, radii)
+            cap = self.capsule
+        else:
+            cap_eye = p.lens_capsule_local()
+            cap = cap_eye.placed(centre, rot)
+        object.__setattr__(self, "capsule_surface", cap)
+        object.__setattr__(self, "_capsule_eye", cap_eye)
+        rl, rl_eye = None, None
         if p.residual_lens_thickness_m > 0:
-            rl = Ellipsoid(centre, radii - p.residual_lens_thickness_m, rot)
+            t_rl = p.residual_lens_thickness_m
+            if isinstance(cap, Ellipsoid):
+                rl = Ellipsoid(centre, radii - t_rl, rot)
+                rl_eye = Ellipsoid(centre_eye, radii - t_rl)
+            else:
+                assert isinstance(cap_eye, LensCapsule)
+                rl_eye = cap_eye.shrunk(t_rl)
+                rl = rl_eye.placed(centre, rot)
         object.__setattr__(self, "residual_lens_surface", rl)
+        object.__setattr__(self, "_residual_eye", rl_eye)
         object.__setattr__(self, "cornea_outer_center_m",
                            apply_transform(t, [0.0, 0.0, p.cornea_outer_radius_m]))
         object.__setattr__(self, "cornea_inner_center_m", apply_transform(
@@ -336,6 +419,11 @@ class EyeModel:
             medium_index=float(e.medium_index),
             residual_lens_thickness_m=float(e.residual_lens_thickness_m),
             residual_lens_index=float(e.residual_lens_index),
+            capsule_shape=str(getattr(e, "capsule_shape", "ellipsoid")),
+            capsule_anterior_fraction=float(getattr(e, "capsule_anterior_fraction", 0.41)),
+            capsule_posterior_radius_m=float(getattr(e, "capsule_posterior_radius_m", 4.5e-3)),
+            capsule_anterior_radius_m=float(getattr(e, "capsule_anterior_radius_m", 7.0e-3)),
+            capsule_equator_rounding_m=float(getattr(e, "capsule_equator_rounding_m", 0.8e-3)),
         )
         return cls.from_parameters(params, e.eye_position_m, e.eye_rotation_rad)
 
@@ -437,6 +525,8 @@ class EyeModel:
         if not (np.isfinite(spacing_m) and 1e-6 <= spacing_m <= 1e-3):
             raise ValueError(f"spacing_m: expected in [1e-6, 1e-3] m, got {spacing_m}")
         p = self.parameters
+        if isinstance(self._capsule_eye, LensCapsule):
+            return self._lens_capsule_points(self._capsule_eye, spacing_m)
         a = 0.5 * p.capsule_equatorial_diameter_m
         c = 0.5 * p.capsule_thickness_m
         # Polar angle from the posterior pole; the band ends at the iris back face.
@@ -454,6 +544,25 @@ class EyeModel:
         local = np.stack([a * np.sin(theta) * np.cos(phi), a * np.sin(theta) * np.sin(phi),
                           c * np.cos(theta)], axis=1)
         eye_pts = local + np.array([0.0, 0.0, p.capsule_equator_depth_m])
+        eye_pts = eye_pts[self.capsule_mask_eye(eye_pts)]
+        return apply_transform(self.oct_from_eye, eye_pts)
+
+    def _lens_capsule_points(self, lens: LensCapsule, spacing_m: float) -> NDArray[np.float64]:
+        """:meth:`posterior_capsule_points` for the lens shape: rings along the meridian."""
+        p = self.parameters
+        rho, z = lens.meridian()  # posterior pole -> anterior pole, z falls monotonically
+        arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(rho), np.diff(z)))])
+        z_end = p.iris_back_depth_m - p.capsule_equator_depth_m  # local z of the iris back
+        arc_end = float(np.interp(-z_end, -z, arc)) if z_end > z[-1] else float(arc[-1])
+        s = np.arange(0.0, arc_end, spacing_m)
+        ring_rho, ring_z = np.interp(s, arc, rho), np.interp(s, arc, z)
+        n_phi = np.maximum(1, np.round(2 * np.pi * ring_rho / spacing_m)).astype(np.int64)
+        r = np.repeat(ring_rho, n_phi)
+        ring_start = np.cumsum(n_phi) - n_phi
+        k = np.arange(r.size) - np.repeat(ring_start, n_phi)
+        phi = 2 * np.pi * k / np.repeat(n_phi, n_phi)
+        eye_pts = np.stack([r * np.cos(phi), r * np.sin(phi),
+                            np.repeat(ring_z, n_phi) + p.capsule_equator_depth_m], axis=1)
         eye_pts = eye_pts[self.capsule_mask_eye(eye_pts)]
         return apply_transform(self.oct_from_eye, eye_pts)
 
@@ -476,7 +585,7 @@ class EyeModel:
         out[air | (front & (rho > p.limbus_radius_m) & ~cornea)] = AIR_INDEX
         out[cornea] = p.cornea_index if p.cornea_present else p.medium_index
         if self.residual_lens_surface is not None:
-            inside_bag = self.capsule.implicit(pts) < 0
+            inside_bag = self.capsule_surface.implicit(pts) < 0
             in_layer = inside_bag & (self.residual_lens_surface.implicit(pts) > 0)
             out[in_layer & self.capsule_mask_eye(e)] = p.residual_lens_index
         return out
@@ -524,10 +633,10 @@ class EyeModel:
                 best = np.where(ok, t, best)
         return np.where(np.isinf(best), np.nan, best)
 
-    def _ellipsoid_hit(self, o: NDArray, d: NDArray, radii: NDArray, t_min: float) -> NDArray:
-        """Distance to the modelled part of an eye-frame ellipsoid, NaN if missed."""
-        centre = np.array([0.0, 0.0, self.parameters.capsule_equator_depth_m])
-        t0, t1 = Ellipsoid(centre, radii).ray_intersect(o, d)
+    def _capsule_hit(self, o: NDArray, d: NDArray, surface: CapsuleSurface,
+                     t_min: float) -> NDArray:
+        """Distance to the modelled part of an eye-frame capsule surface, NaN if missed."""
+        t0, t1 = surface.ray_intersect(o, d)
         best = np.full(o.shape[0], np.nan)
         for t in (t1, t0):
             pt = o + np.nan_to_num(t)[:, None] * d
@@ -539,8 +648,8 @@ class EyeModel:
         """Eye-frame rays: distances ``(5, N)`` to surface codes 1..5 (NaN: missed)."""
         p = self.parameters
         nan = np.full(o.shape[0], np.nan)
-        rl = (self._ellipsoid_hit(o, d, self.residual_lens_surface.radii_m, t_min)
-              if self.residual_lens_surface is not None else nan)
+        rl = (self._capsule_hit(o, d, self._residual_eye, t_min)
+              if self._residual_eye is not None else nan)
         return np.stack([
             self._sphere_cap_hit(o, d, 0.0, p.cornea_outer_radius_m, t_min)
             if p.cornea_present else nan,
@@ -548,7 +657,7 @@ class EyeModel:
             if p.cornea_present else nan,
             self._iris_hit(o, d, t_min) if p.iris_present else nan,
             rl,
-            self._ellipsoid_hit(o, d, self.capsule.radii_m, t_min),
+            self._capsule_hit(o, d, self._capsule_eye, t_min),
         ])
 
     def _normals_eye(self, code: NDArray, pt: NDArray) -> NDArray:
@@ -572,12 +681,16 @@ class EyeModel:
             wall[back] = [0.0, 0.0, 1.0]
             out[m] = wall
         centre = np.array([0.0, 0.0, p.capsule_equator_depth_m])
-        for c, ell in ((SURFACE_RESIDUAL_LENS, self.residual_lens_surface),
-                       (SURFACE_CAPSULE, self.capsule)):
+        for c, surf in ((SURFACE_RESIDUAL_LENS, self._residual_eye),
+                        (SURFACE_CAPSULE, self._capsule_eye)):
             m = code == c
-            if ell is not None and np.any(m):
-                g = (pt[m] - centre) / ell.radii_m**2
+            if surf is None or not np.any(m):
+                continue
+            if isinstance(surf, Ellipsoid):
+                g = (pt[m] - centre) / surf.radii_m**2
                 out[m] = g / np.linalg.norm(g, axis=1, keepdims=True)
+            else:
+                out[m] = surf.normal(pt[m])
         return out
 
     def surface_hits(

@@ -17,9 +17,10 @@ is started at the distance the model predicts and run over
 ``ascans_per_waypoint`` A-scans; the capsule point is then estimated with
 the paper's Eq. (tissueEst): ``p = tip + z (d_tip + d)`` from the planner's
 forward kinematics and registration. Its localisation error is the
-Euclidean distance to the true capsule surface -- the exact closest point
-on the true ellipsoid, i.e. the paper's nearest ground-truth point in the
-limit of a dense V-scan.
+Euclidean distance to the true capsule surface
+(:attr:`~capsule_actors.eye.EyeModel.capsule_surface`: the ellipsoid, or the
+lens shape of the pig scenario) -- the exact closest point, i.e. the paper's
+nearest ground-truth point in the limit of a dense V-scan.
 
 What is simulated and what is assumed (see docs/planning.md):
 
@@ -221,7 +222,7 @@ def simulate_mapping(
             points[i] = est_face[i] + est_axis[i] * last.distance_m
     err = np.full(len(qa), np.nan)
     if np.any(found):
-        err[found] = np.abs(world.eye.capsule.signed_distance(points[found]))
+        err[found] = np.abs(world.eye.capsule_surface.signed_distance(points[found]))
     return MappingResult(points_in_oct_m=points, found=found, error_m=err, region=reg)
 
 
@@ -233,7 +234,9 @@ class ModellingError:
     model (the paper's "based on intraocular A-scan measurements", 596 um on
     the pig without them). ``*_truth_rms_m``: RMS distance of the true
     capsule (dense points of the posterior and equatorial capsule up to the
-    iris) to the model, from the hidden truth.
+    iris) to the model, from the hidden truth; ``*_equatorial_truth_rms_m``
+    the same over the truth points outside the pupil radius (hidden from the
+    transpupillary OCT).
     """
 
     refit: CapsuleFit
@@ -242,6 +245,8 @@ class ModellingError:
     without_truth_rms_m: float
     with_truth_rms_m: float
     n_points: int
+    without_equatorial_truth_rms_m: float = float("nan")
+    with_equatorial_truth_rms_m: float = float("nan")
 
 
 def refit_with_mapping(
@@ -261,9 +266,15 @@ def refit_with_mapping(
     refit = update_capsule_fit(scene.capsule_fit, pts, intraocular_weight)
     if not refit.ok or refit.ellipsoid is None:
         raise ValueError(f"capsule model: refit with intraocular points failed ({refit.reason})")
-    truth = world.eye.posterior_capsule_points(VSCAN_SPACING_M)
+    eye = world.eye
+    truth = eye.posterior_capsule_points(VSCAN_SPACING_M)  # on eye.capsule_surface
+    rel = truth - eye.pupil_center_m
+    radial = np.linalg.norm(rel - np.outer(rel @ eye.axis, eye.axis), axis=1)
+    equatorial = truth[radial >= eye.pupil_radius_m]
 
     def rms(e: Ellipsoid, p: NDArray[np.float64]) -> float:
+        if len(p) == 0:
+            return float("nan")
         return float(np.sqrt(np.mean(e.signed_distance(p) ** 2)))
 
     return ModellingError(
@@ -273,6 +284,8 @@ def refit_with_mapping(
         without_truth_rms_m=rms(scene.capsule, truth),
         with_truth_rms_m=rms(refit.ellipsoid, truth),
         n_points=len(pts),
+        without_equatorial_truth_rms_m=rms(scene.capsule, equatorial),
+        with_equatorial_truth_rms_m=rms(refit.ellipsoid, equatorial),
     )
 
 

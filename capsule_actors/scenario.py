@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from capsule_actors.capsule_shape import solve_face
 from capsule_actors.errors import ScenarioError
 from capsule_actors.faults import MAX_FAULTS, FaultSpec, make_fault
 from capsule_actors.geometry import transform_from_euler
@@ -49,6 +50,7 @@ from capsule_actors.kinematics import KinematicParams
 
 PA_PER_MMHG = 133.322387415  # conventional millimetre of mercury (same as protocols.py)
 EYE_KINDS: tuple[str, ...] = ("phantom", "pig")
+CAPSULE_SHAPES: tuple[str, ...] = ("ellipsoid", "lens")  # same as eye.CAPSULE_SHAPES
 # Paper Table II, nominal refractive indices (vitreous: 1.3345-1.336, midpoint 1.335).
 MEDIUM_INDEX: dict[str, float] = {
     "air": 1.000, "gel": 1.384, "water": 1.333, "bss": 1.3345, "lens": 1.40, "vitreous": 1.335,
@@ -95,8 +97,15 @@ class EyeConfig:
     """The eye (or phantom) in its own frame: origin at the cornea front apex,
     ``+z`` into the eye, parallel to the OCT frame at zero rotation.
 
-    The capsule is an ellipsoid with semi-axes ``(D/2, D/2, T/2)`` centred on
-    the eye axis at ``z = capsule_equator_depth_m``; the cornea is bounded by
+    The capsule (``capsule_shape = "ellipsoid"``) is an ellipsoid with
+    semi-axes ``(D/2, D/2, T/2)`` centred on the eye axis at ``z =
+    capsule_equator_depth_m``; with ``"lens"`` it is two conics of revolution
+    (apex radii ``capsule_posterior_radius_m`` / ``capsule_anterior_radius_m``,
+    poles ``T (1 - f)`` behind / ``T f`` in front of the equatorial plane,
+    ``f = capsule_anterior_fraction``) joined by a rounded equator of radius
+    ``capsule_equator_rounding_m`` whose largest diameter is D, in the plane
+    ``z = capsule_equator_depth_m`` (:mod:`capsule_actors.capsule_shape`);
+    the cornea is bounded by
     two spheres (front apex at 0, back apex at ``cornea_thickness_m``) out to
     the limbus; the iris is an opaque annulus (pupil to limbus) whose front
     face lies ``anterior_chamber_depth_m`` behind the cornea's back apex.
@@ -121,6 +130,18 @@ class EyeConfig:
     residual_lens_index: float
     eye_position_m: tuple[float, float, float]
     eye_rotation_rad: tuple[float, float, float]
+    capsule_shape: str
+    capsule_anterior_fraction: float
+    capsule_posterior_radius_m: float
+    capsule_anterior_radius_m: float
+    capsule_equator_rounding_m: float
+
+    @property
+    def capsule_anterior_thickness_m(self) -> float:
+        """Anterior pole to the equatorial plane (T/2 for the ellipsoid)."""
+        if self.capsule_shape == "ellipsoid":
+            return self.capsule_thickness_m / 2.0
+        return self.capsule_anterior_fraction * self.capsule_thickness_m
 
     @property
     def iris_front_depth_m(self) -> float:
@@ -133,8 +154,10 @@ class EyeConfig:
 
     @property
     def capsule_radii_m(self) -> tuple[float, float, float]:
+        """Semi-axes of the (nominal) capsule ellipsoid: D/2, D/2 and the posterior
+        pole height (T/2 for the ellipsoid; ``T (1 - f)`` for the lens shape)."""
         r = self.capsule_equatorial_diameter_m / 2.0
-        return (r, r, self.capsule_thickness_m / 2.0)
+        return (r, r, self.capsule_thickness_m - self.capsule_anterior_thickness_m)
 
     def true_oct_from_eye(self) -> NDArray[np.float64]:
         """Hidden truth: the eye frame in the OCT frame (4x4)."""
@@ -273,6 +296,12 @@ _SECTIONS: dict[str, tuple[type, tuple[_Key, ...]]] = {
         _K("residual_lens_index", "residual_lens_index", "float", "", 1.0, 2.0),
         _K("eye_position_mm", "eye_position_m", "vec3", "mm", -200.0, 200.0),
         _K("eye_rotation_deg", "eye_rotation_rad", "vec3", "deg", -180.0, 180.0),
+        _K("capsule_shape", "capsule_shape", "str", choices=CAPSULE_SHAPES),
+        _K("capsule_anterior_fraction", "capsule_anterior_fraction", "float", "", 0.2, 0.8),
+        _K("capsule_posterior_radius_mm", "capsule_posterior_radius_m", "float", "mm", 1.0, 30.0),
+        _K("capsule_anterior_radius_mm", "capsule_anterior_radius_m", "float", "mm", 1.0, 30.0),
+        _K("capsule_equator_rounding_mm", "capsule_equator_rounding_m", "float", "mm", 0.05,
+           5.0),
     )),
     "noise": (NoiseConfig, (
         _K("ascan_precision_um", "ascan_precision_m", "float", "um", 0.0, 1000.0),
@@ -547,7 +576,7 @@ def _check_eye(eye: EyeConfig) -> None:
         um, quarter_mm = eye.residual_lens_thickness_m * 1e6, eye.capsule_thickness_m * mm / 4
         raise ScenarioError(f"eye.residual_lens_thickness_um: {um:g} must be below a quarter "
                             f"of eye.capsule_thickness_mm ({quarter_mm:g} mm)")
-    anterior_pole_m = eye.capsule_equator_depth_m - eye.capsule_thickness_m / 2.0
+    anterior_pole_m = eye.capsule_equator_depth_m - eye.capsule_anterior_thickness_m
     if anterior_pole_m <= eye.cornea_thickness_m:
         raise ScenarioError(f"eye.capsule_equator_depth_mm: the capsule's anterior pole "
                             f"({anterior_pole_m * mm:.3g} mm) must lie behind the cornea "
@@ -555,6 +584,32 @@ def _check_eye(eye: EyeConfig) -> None:
     if eye.iris_back_depth_m >= eye.capsule_equator_depth_m:
         raise ScenarioError("eye.capsule_equator_depth_mm: the equator must lie behind the "
                             f"iris back face ({eye.iris_back_depth_m * mm:.3g} mm)")
+    if eye.capsule_shape == "lens":
+        _check_lens(eye)
+
+
+def _check_lens(eye: EyeConfig) -> None:
+    """The lens shape exists: each face's conic can reach the rounded equator."""
+    mm = 1e3
+    r = eye.capsule_equator_rounding_m
+    if eye.residual_lens_thickness_m >= r:
+        um = eye.residual_lens_thickness_m * 1e6
+        raise ScenarioError(f"eye.residual_lens_thickness_um: {um:g} must be below "
+                            f"eye.capsule_equator_rounding_mm ({r * mm:g} mm)")
+    a = eye.capsule_equatorial_diameter_m / 2.0
+    t_a = eye.capsule_anterior_thickness_m
+    t_p = eye.capsule_thickness_m - t_a
+    if r >= 0.9 * min(a, t_a, t_p):
+        raise ScenarioError(f"eye.capsule_equator_rounding_mm: {r * mm:g} must be below 0.9 x "
+                            f"the smallest of D/2 and the pole heights "
+                            f"({min(a, t_a, t_p) * mm:.3g} mm)")
+    for face, radius, height in (("posterior", eye.capsule_posterior_radius_m, t_p),
+                                 ("anterior", eye.capsule_anterior_radius_m, t_a)):
+        try:
+            solve_face(radius, height, a, r)
+        except ValueError as exc:
+            raise ScenarioError(f"eye.capsule_{face}_radius_mm: {radius * mm:g} does not give a "
+                                f"{face} face reaching the equator ({exc})") from None
 
 
 def _check_devices(s: Scenario) -> None:

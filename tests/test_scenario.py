@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from capsule_actors.errors import ScenarioError
+from capsule_actors.eye import EyeModel
 from capsule_actors.faults import parse_inject
 from capsule_actors.geometry import Ellipsoid, apply_transform, invert_transform
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
@@ -198,9 +199,13 @@ def _workspace(s):
         t = (z - tip[..., 2]) / axis[..., 2]
         p = tip + t[..., None] * axis
         ok &= np.hypot(p[..., 0], p[..., 1]) < clear_m
-    capsule = Ellipsoid(np.array([0.0, 0.0, e.capsule_equator_depth_m]),
-                        np.array(e.capsule_radii_m))
-    t_near, t_far = capsule.ray_intersect(tip, axis)
+    if e.capsule_shape == "lens":  # the true bag, eye frame (docs/scenario.md)
+        capsule = EyeModel.from_scenario(s).parameters.lens_capsule_local()
+    else:
+        capsule = Ellipsoid(np.array([0.0, 0.0, e.capsule_equator_depth_m]),
+                            np.array(e.capsule_radii_m))
+    t_near, t_far = capsule.ray_intersect(tip.reshape(-1, 3), axis.reshape(-1, 3))
+    t_near, t_far = t_near.reshape(g1.shape), t_far.reshape(g1.shape)
     entry = tip + t_near[..., None] * axis
     ok &= np.isfinite(t_far) & (np.hypot(entry[..., 0], entry[..., 1])
                                 < e.capsulorhexis_diameter_m / 2.0)
@@ -271,8 +276,16 @@ def test_iris_hides_the_equator_and_clears_the_capsule() -> None:
         r_eq = e.capsule_equatorial_diameter_m / 2.0
         assert e.pupil_diameter_m / 2.0 < r_eq < e.limbus_diameter_m / 2.0
         # The capsule's radius at the iris back face stays inside the pupil.
-        dz = (e.capsule_equator_depth_m - e.iris_back_depth_m) / (e.capsule_thickness_m / 2)
-        r_at_iris = r_eq * math.sqrt(max(0.0, 1.0 - dz * dz))
+        if e.capsule_shape == "lens":
+            lens = EyeModel.from_scenario(s).parameters.lens_capsule_local()
+            rho, z = lens.meridian()
+            front = z < 0  # anterior face, pole first when reversed
+            depth = e.capsule_equator_depth_m - e.iris_back_depth_m
+            order = np.argsort(-z[front])  # depth in front of the equator, ascending
+            r_at_iris = float(np.interp(depth, -z[front][order], rho[front][order]))
+        else:
+            dz = (e.capsule_equator_depth_m - e.iris_back_depth_m) / (e.capsule_thickness_m / 2)
+            r_at_iris = r_eq * math.sqrt(max(0.0, 1.0 - dz * dz))
         assert r_at_iris < e.pupil_diameter_m / 2.0
 
 

@@ -191,7 +191,7 @@ def test_ascans_arrive_at_20_hz_and_see_the_capsule_where_the_truth_is() -> None
     origin, axis = world.true_fiber_ray()
     np.testing.assert_allclose(origin, h[:3, 3] + s.noise.fiber_offset_m * h[:3, 2], atol=1e-12)
     hit = origin + truth[-1].true_distance_m * axis
-    capsule = world.eye.capsule
+    capsule = world.eye.capsule_surface  # the true bag (an ellipsoid here)
     assert abs(float(capsule.implicit(hit))) < 1e-6
     # The strongest edge of the averaged A-scan sits at the true optical distance.
     x = np.mean([f32_array(b.samples) for b in blocks], axis=0)

@@ -1,0 +1,61 @@
+"""Equatorial mapping on a lens-shaped capsule (pig scenario): the refit matters.
+
+On an exact ellipsoid the pupillary cap already extrapolates to the equator;
+on the pig's lens-shaped bag (docs/scenario.md "Capsule shape") the
+pupillary-only fit is ~200 um off the posterior equatorial capsule, and
+intraocular points there pull the updated fit towards it.
+
+The intraocular points here are drawn on the true posterior equatorial
+capsule with 40 um noise (the localisation accuracy the paper reports,
+53 um RMS), so the test isolates the model update from the simulated
+tracker and kinematic errors (those are measured by `capsule-actors plan`,
+docs/planning.md).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from capsule_actors.capsule_shape import LensCapsule
+from capsule_actors.mapping import MappingResult, refit_with_mapping, scene_from_scenario
+from capsule_actors.scenario import load_scenario
+from capsule_actors.waypoints import REGION_EQUATORIAL
+
+N_POINTS = 80  # about the equatorial waypoints found at alpha = 5 deg
+PIG = Path(__file__).resolve().parents[1] / "capsule_actors" / "data" / "pig.toml"
+
+
+def _equatorial_points(world, rng: np.random.Generator) -> np.ndarray:
+    eye = world.eye
+    truth = eye.posterior_capsule_points(100e-6)
+    rel = truth - eye.pupil_center_m
+    radial = np.linalg.norm(rel - np.outer(rel @ eye.axis, eye.axis), axis=1)
+    behind = eye.capsule_surface.to_local(truth)[:, 2] >= 0.0
+    cand = truth[(radial >= eye.pupil_radius_m) & behind]
+    pts = cand[rng.choice(len(cand), N_POINTS, replace=False)]
+    return pts + rng.normal(0.0, 40e-6, pts.shape)
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_refit_with_equatorial_points_reduces_the_equatorial_modelling_error(seed: int) -> None:
+    s = load_scenario(PIG, seed=seed)
+    scene, world = scene_from_scenario(s)
+    assert isinstance(world.eye.capsule_surface, LensCapsule)
+    pts = _equatorial_points(world, np.random.default_rng(seed))
+    m = MappingResult(points_in_oct_m=pts, found=np.ones(N_POINTS, dtype=bool),
+                      error_m=np.abs(world.eye.capsule_surface.signed_distance(pts)),
+                      region=np.full(N_POINTS, REGION_EQUATORIAL))
+    plain = refit_with_mapping(scene, world, m)
+    # Without intraocular points the model misses the hidden equator by ~270 um
+    # RMS (seeds 0-3: 270.9-272.6 um; the phantom's exact ellipsoid: 3.7 um).
+    assert 200e-6 < plain.without_equatorial_truth_rms_m < 350e-6
+    # Weight 1 (a V-scan point's): 80 points against ~6000 move the model a
+    # little; measured with/without 0.960-0.970 over seeds 0-3.
+    assert plain.with_equatorial_truth_rms_m < 0.985 * plain.without_equatorial_truth_rms_m
+    # Weighted 10x (closer to the paper's use of them): 0.66-0.74 measured.
+    heavy = refit_with_mapping(scene, world, m, intraocular_weight=10.0)
+    assert heavy.with_equatorial_truth_rms_m < 0.85 * heavy.without_equatorial_truth_rms_m
+    assert heavy.with_truth_rms_m < heavy.without_truth_rms_m
