@@ -463,14 +463,16 @@ def fiber_offset(ctx: StepContext) -> Script:
 def equatorial_scan(ctx: StepContext) -> Script:
     """Step 4: TSP-ordered waypoints at alpha = 3 deg, tracker running (Sec. IV-D)."""
     from capsule_actors.fiber_calibration import tissue_points
-    from capsule_actors.tour import joint_costs, solve_fast_tsp
+    from capsule_actors.tour import joint_costs, solve_local
 
     alpha = float(ctx.config.get("scan_alpha_deg", 3.0))
     wp = _waypoints(ctx, alpha)
     if wp.count < 3:
         return False, f"only {wp.count} scanning waypoints at {alpha:g} deg", {}
     yield ("joints",)
-    tour = solve_fast_tsp(joint_costs(ctx.q_now(), wp.q), time_limit_s=0.5)
+    # solve_local, not fast_tsp: fast_tsp works to a wall-clock budget with its
+    # own seeds, so a run and its replay (or two runs) could order differently.
+    tour = solve_local(joint_costs(ctx.q_now(), wp.q), wp.q)
     order = np.asarray(tour.order)
     cap = int(ctx.config.get("scan_max_waypoints", 10_000))
     order = order[:cap]
