@@ -9,6 +9,7 @@ fails during validation, before any simulation runs.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -25,6 +26,7 @@ from capsule_actors.protocols import to_wire
 from capsule_actors.runtime.demo import build_demo_graph
 from capsule_actors.runtime.graph import GraphError
 from capsule_actors.runtime.kernel import MAX_RUN_DURATION_S, simulate
+from capsule_actors.runtime.reading import read_recording, write_recording
 
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = ROOT / "recordings" / "demo.mcap"
@@ -264,3 +266,53 @@ def test_run_duration_out_of_range_is_a_graph_error(duration_s: float, tmp_path:
     with pytest.raises(GraphError, match="duration_s"):
         simulate(build_demo_graph(), duration_s=duration_s, record=out)
     assert not out.exists()
+
+
+def _tampered(tmp_path: Path, actor: str, factory: str | None, config: object) -> Path:
+    """The golden recording with one actor's recorded factory/config replaced."""
+    rec = read_recording(GOLDEN)
+    meta = rec.metadata["capsule_actors.run"]
+    graph = json.loads(meta["graph"])
+    if factory is not None:
+        graph["actors"][actor]["factory"] = factory
+    graph["actors"][actor]["config"] = config
+    meta["graph"] = json.dumps(graph)
+    path = tmp_path / "tampered.mcap"
+    with open(path, "xb") as out:
+        write_recording(rec, out)
+    return path
+
+
+@pytest.mark.parametrize(("factory", "config"), [
+    ("os:system", {"command": "touch {marker}"}),
+    ("subprocess:Popen", {"args": "touch {marker}", "shell": True}),
+    ("subprocess:call", {"args": "touch {marker}", "shell": True}),
+    ("pathlib:Path.touch", {"self": "{marker}"}),
+    ("antigravity:geohash", {}),  # not imported: a recording never makes us import a module
+])
+def test_replay_refuses_untrusted_factories(factory: str, config: dict[str, object],
+                                            tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    # A recording is data: before the fix `replay` called os.system(command=...) from it.
+    marker = tmp_path / "ran"
+    config = {k: v.format(marker=marker) if isinstance(v, str) else v for k, v in config.items()}
+    path = _tampered(tmp_path, "accumulator", factory, config)
+    code, err = _cli(["replay", "--verify", str(path)], capsys)
+    _assert_one_line(code, err, 2)
+    assert "not trusted" in err
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("config", [{"bogus": 1}, [1, 2], "x"])
+def test_replay_config_that_does_not_fit_the_factory(config: object, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    path = _tampered(tmp_path, "accumulator", None, config)
+    code, err = _cli(["replay", "--verify", str(path)], capsys)
+    _assert_one_line(code, err, 2)
+    assert "config" in err
+
+
+def test_replay_still_trusts_the_projects_factories(tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    path = _tampered(tmp_path, "accumulator", None, {})
+    assert _cli(["replay", "--verify", str(path)], capsys)[0] == 0

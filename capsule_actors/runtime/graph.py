@@ -12,13 +12,17 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
+import sys
+import sysconfig
+import types
 from collections.abc import Awaitable, Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 from capsule_actors.errors import ScenarioError
 from capsule_actors.messages import Message
-from capsule_actors.runtime.codec import schema_name
+from capsule_actors.runtime.codec import TRUSTED_MODULE_PREFIX, schema_name
 from capsule_actors.runtime.records import RUNTIME_TOPIC_PREFIX, Tick
 
 if TYPE_CHECKING:
@@ -283,6 +287,44 @@ def resolve_factory(ref: str) -> Callable[..., Actor]:
     if not callable(obj):
         raise GraphError(f"factory {ref!r} does not name a callable")
     return obj
+
+
+def resolve_recorded_factory(ref: str) -> Callable[..., Actor]:
+    """:func:`resolve_factory` for a name read from a file (a recording): trusted code only.
+
+    A recording is data: its graph may name any ``module:qualname``, and calling
+    ``os:system`` or ``subprocess:Popen`` with the recorded config would run a
+    command. Trusted: modules under ``capsule_actors``, and modules the program
+    has already imported from outside the standard library and installed
+    packages (the caller's own actors, e.g. a test module). The resolved object
+    must be a Python function or a class with ``handle`` and ``accepts``.
+
+    Raises
+    ------
+    GraphError
+        The factory is not trusted or does not resolve (a bad file: exit 2).
+    """
+    module_name = ref.partition(":")[0]
+    if not _trusted_factory_module(module_name):
+        raise GraphError(f"factory {ref!r}: module {module_name!r} is not trusted "
+                         f"(only {TRUSTED_MODULE_PREFIX}.* or already imported actor modules)")
+    obj = resolve_factory(ref)
+    is_actor_class = isinstance(obj, type) and hasattr(obj, "handle") and hasattr(obj, "accepts")
+    if not (is_actor_class or isinstance(obj, types.FunctionType)):
+        raise GraphError(f"factory {ref!r} is neither a Python function nor an actor class")
+    return obj
+
+
+def _trusted_factory_module(module_name: str) -> bool:
+    if module_name == TRUSTED_MODULE_PREFIX or module_name.startswith(TRUSTED_MODULE_PREFIX + "."):
+        return True
+    module = sys.modules.get(module_name)
+    path = getattr(module, "__file__", None)
+    if module is None or not path:
+        return False  # never import a new module on a file's say-so; builtins have no file
+    library_dirs = {sysconfig.get_path(k) for k in ("stdlib", "platstdlib", "purelib", "platlib")}
+    resolved = os.path.realpath(path)
+    return not any(d and resolved.startswith(os.path.realpath(d) + os.sep) for d in library_dirs)
 
 
 def _check_capacity(name: str, capacity: int | None) -> None:

@@ -12,6 +12,7 @@ time is reported. A file salvaged by ``recover`` is compared up to its end.
 from __future__ import annotations
 
 import heapq
+import inspect
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -21,7 +22,7 @@ from typing import Any
 from capsule_actors.errors import DecodeError, RecordingError, VerificationFailed
 from capsule_actors.messages import Message
 from capsule_actors.runtime.codec import decode, encode, type_from_schema_name
-from capsule_actors.runtime.graph import resolve_factory
+from capsule_actors.runtime.graph import resolve_recorded_factory
 from capsule_actors.runtime.kernel import _Topic, collect_outputs
 from capsule_actors.runtime.reading import (
     RECOVERED_METADATA,
@@ -75,8 +76,8 @@ class _ActorReplay:
         self.recovered = recovered
         self.out_topics = {t: _Topic(t, m, name) for t, m in out_types.items()}
         self.name = name
-        self.factory = resolve_factory(str(spec.get("factory", "")))
-        self.config = dict(spec.get("config") or {})
+        self.factory = resolve_recorded_factory(str(spec.get("factory", "")))
+        self.config = _recorded_config(name, spec.get("config"), self.factory)
         self.instance = self.factory(**self.config)
         self.outputs = outputs
         self.next_output = 0
@@ -136,6 +137,26 @@ class _ActorReplay:
 
     def _diverge(self, topic: str, seq: int, log_time_ns: int, cseq: int, detail: str) -> None:
         self.divergence = Divergence(self.name, topic, seq, log_time_ns, cseq, detail)
+
+
+def _recorded_config(name: str, config: Any, factory: Callable[..., Any]) -> dict[str, Any]:
+    """The recorded config of actor ``name``, checked against its factory's signature.
+
+    A config the factory cannot take means the recording does not fit this
+    code (like a schema version change): a bad file, not a bug.
+    """
+    if config is None:
+        config = {}
+    if not isinstance(config, dict):
+        raise RecordingError(f"actor {name!r}: recorded config is not an object")
+    try:
+        inspect.signature(factory).bind(**config)
+    except TypeError as exc:
+        raise RecordingError(f"actor {name!r}: recorded config does not fit its factory: "
+                             f"{exc}") from exc
+    except ValueError:
+        pass  # no introspectable signature: the call itself will tell
+    return dict(config)
 
 
 def verify_recording(path: str | Path, *, speed: float | None = None,
