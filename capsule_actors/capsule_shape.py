@@ -411,9 +411,19 @@ class LensCapsule:
         need not be unit, distances are in units of ``|direction|``, either
         may be negative (behind the origin).
         """
-        o = np.atleast_2d(self.to_local(origins_m))
-        d_raw = np.atleast_2d(np.asarray(directions, dtype=np.float64) @ self.rotation)
-        o, d_raw = np.broadcast_arrays(o, d_raw)
+        o_in = np.asarray(origins_m, dtype=np.float64)
+        d_in = np.asarray(directions, dtype=np.float64)
+        if o_in.shape[-1:] != (3,) or d_in.shape[-1:] != (3,):
+            raise ValueError(f"origins_m, directions: expected (..., 3), got {o_in.shape}, "
+                             f"{d_in.shape}")
+        lead = np.broadcast_shapes(o_in.shape, d_in.shape)[:-1]
+        o = self.to_local(np.broadcast_to(o_in, lead + (3,)).reshape(-1, 3))
+        d_raw = np.broadcast_to(d_in, lead + (3,)).reshape(-1, 3) @ self.rotation
+        t_near, t_far = self._intersect_flat(o, d_raw)
+        return t_near.reshape(lead), t_far.reshape(lead)
+
+    def _intersect_flat(self, o: NDArray, d_raw: NDArray) -> tuple[NDArray, NDArray]:
+        """:meth:`ray_intersect` on local ``(N, 3)`` origins and directions."""
         scale = np.linalg.norm(d_raw, axis=-1)
         d = d_raw / np.where(scale > 0, scale, 1.0)[:, None]
         lo, hi = self._bracket(o, d)

@@ -173,3 +173,9 @@ def test_shrunk_translated_and_deterministic() -> None:
     again = _lens().ray_intersect(o, d)
     assert again[0].tobytes() == tn0.tobytes()
     assert again[1].tobytes() == tf0.tobytes()
+    # Any leading shape, like Ellipsoid.ray_intersect: a grid of rays.
+    grid_o = np.broadcast_to(o[:, None, :], (2, 3, 3))
+    tn_g, tf_g = lens.ray_intersect(grid_o, d[:, None, :])
+    assert tn_g.shape == (2, 3)
+    np.testing.assert_array_equal(tn_g[:, 0], tn0)
+    np.testing.assert_array_equal(tf_g[:, 2], tf0)
