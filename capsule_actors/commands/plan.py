@@ -19,7 +19,6 @@ import json
 import math
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 DEFAULT_ALPHA_DEG = 3.0  # the paper's choice
@@ -296,6 +295,7 @@ WEIGHTS_DOC = {
 
 
 def run(args: argparse.Namespace) -> int:
+    from capsule_actors.commands._output import check_new_file, write_new_text
     from capsule_actors.errors import BadInput, ScenarioError
     from capsule_actors.mapping import scene_from_scenario
     from capsule_actors.scenario import load_scenario
@@ -310,6 +310,8 @@ def run(args: argparse.Namespace) -> int:
         speed = args.clean_speed * 1e-3
     speeds = parse_speeds(args.speed_curve) if args.speed_curve else None
     scenario = load_scenario(args.scenario, seed=args.seed)
+    if args.json and args.json != "-":
+        check_new_file(args.json, "--json")
     try:
         scene, world = scene_from_scenario(scenario)
     except ValueError as exc:
@@ -342,10 +344,7 @@ def run(args: argparse.Namespace) -> int:
         if args.json == "-":
             sys.stdout.write(text + "\n")
         else:
-            try:
-                Path(args.json).write_text(text + "\n", encoding="utf-8")
-            except OSError as exc:
-                raise BadInput(f"--json: cannot write {args.json} ({exc.strerror})") from None
+            write_new_text(args.json, text + "\n", "--json")
     return 0
 
 

@@ -134,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from capsule_actors import experiments
+    from capsule_actors.commands._output import check_new_file, check_output_dir, write_new_text
     from capsule_actors.errors import BadInput
     from capsule_actors.scenario import load_scenario
 
@@ -143,6 +144,10 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= jobs <= 64:
         raise BadInput(f"--jobs: expected 1..64, got {jobs}")
     scenario = load_scenario(args.scenario)  # validates the file before any work
+    if args.json:
+        check_new_file(args.json, "--json")
+    if args.report:
+        check_output_dir(args.report, "--report", ("report.md",))
     config = experiments.ExperimentConfig.quick() if args.quick else experiments.ExperimentConfig()
     console = Console()
     seeds = [scenario.seed + k for k in range(args.seeds)]
@@ -170,11 +175,13 @@ def run(args: argparse.Namespace) -> int:
     summary["quick"] = bool(args.quick)
     _print_tables(summary, console)
     if args.json:
-        Path(args.json).write_text(json.dumps(_json_ready(summary), indent=2) + "\n",
-                                   encoding="utf-8")
+        write_new_text(args.json, json.dumps(_json_ready(summary), indent=2) + "\n", "--json")
         console.print(f"wrote {args.json}")
     if args.report:
-        path = write_report(Path(args.report), summary, runs)
+        try:
+            path = write_report(Path(args.report), summary, runs)
+        except OSError as exc:
+            raise BadInput(f"--report: cannot write {args.report} ({exc.strerror})") from None
         console.print(f"wrote {path}")
     return 0
 
