@@ -286,7 +286,11 @@ def _solve(p: NDArray[np.float64], w: NDArray[np.float64], start: Ellipsoid, *,
             return np.concatenate([sw * _data_residuals(xx, pk),
                                    _prior_residuals(xx, prior, pupil_center_m, pupil_axis)])
 
-        sol = least_squares(fun, x, method="lm", xtol=1e-12, ftol=1e-12, max_nfev=4000)
+        # Tolerances 1e-10: the MAP cost has a flat valley along the radii a
+        # cap cannot see; at 1e-12 LM could use up max_nfev there without a
+        # relative cost change it can resolve (measured: phantom seed 1, cost
+        # 180.41750 at 4000 evaluations vs 180.41750 converged at 1e-10).
+        sol = least_squares(fun, x, method="lm", xtol=1e-10, ftol=1e-10, max_nfev=4000)
         x, ok = sol.x, bool(sol.success)
         d = _data_residuals(x, p)
         rms = float(np.sqrt(np.mean(d[keep] ** 2)))

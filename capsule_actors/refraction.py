@@ -46,6 +46,8 @@ _OUTLIER_SIGMAS = 3.0
 _MAX_REFITS = 5
 # Refractive indices below 1 or absurdly high are programmer errors.
 _INDEX_RANGE = (1.0, 3.0)
+# Lens material (residual lens): paper Table II.
+LENS_INDEX = 1.40
 
 
 @dataclass(frozen=True)
@@ -252,7 +254,8 @@ class CorrectedPoints:
 
 
 def correct_vscan_points(points_apparent_m: ArrayLike, cornea: CorneaModel,
-                         medium_index: float) -> CorrectedPoints:
+                         medium_index: float, lens_front_z_m: ArrayLike | None = None,
+                         lens_index: float = LENS_INDEX) -> CorrectedPoints:
     """Correct apparent V-scan points segment by segment (Step 2, Tan et al.).
 
     For each point ``(x, y, z_app)``: the beam enters the fitted outer surface
@@ -271,9 +274,26 @@ def correct_vscan_points(points_apparent_m: ArrayLike, cornea: CorneaModel,
         From :func:`fit_cornea`.
     medium_index : float
         Refractive index of the chamber's medium (in-situ calibration).
+    lens_front_z_m : array_like, shape (N,), optional
+        Apparent z (m) where lens material (residual lens, index
+        ``lens_index``) in front of each point begins on its A-scan; NaN
+        where there is none (:attr:`LayerPoints.lead_z_m`). The OPL from
+        there to the point is walked at ``lens_index`` along the same
+        direction: the refraction at the lens face is neglected (the face is
+        nearly parallel to the capsule behind it; for a 150 um layer at
+        20 deg incidence the path changes by well under a micrometre).
+    lens_index : float
+        Refractive index of lens material (paper Table II: 1.40).
     """
     p = _as_points("points_apparent_m", points_apparent_m)
     n_m = _check_index("medium_index", medium_index)
+    n_l = _check_index("lens_index", lens_index)
+    lens_opl = np.zeros(p.shape[0])
+    if lens_front_z_m is not None:
+        lf = np.asarray(lens_front_z_m, dtype=np.float64)
+        if lf.shape != (p.shape[0],):
+            raise ValueError(f"lens_front_z_m: expected shape ({p.shape[0]},), got {lf.shape}")
+        lens_opl = np.where(np.isfinite(lf), np.clip(p[:, 2] - lf, 0.0, None), 0.0)
     if not cornea.ok:
         raise ValueError(f"cornea: the cornea fit failed ({cornea.reason})")
     n_c = cornea.cornea_index
@@ -286,7 +306,8 @@ def correct_vscan_points(points_apparent_m: ArrayLike, cornea: CorneaModel,
     d2 = refract(d1, inner.normal(p2), n_c, n_m)
     opl_cornea = n_c * s1
     opl = p[:, 2] - p1[:, 2]
-    out = p2 + ((opl - opl_cornea) / n_m)[:, None] * d2
+    walk = (opl - opl_cornea - lens_opl) / n_m + lens_opl / n_l
+    out = p2 + walk[:, None] * d2
     in_cornea = opl < opl_cornea
     out = np.where(in_cornea[:, None], p1 + (opl / n_c)[:, None] * d1, out)
     above = opl <= 0
@@ -386,9 +407,11 @@ def _hessian_trace(points_m: NDArray[np.float64]) -> float:
 def _classify_pieces(pieces: list[NDArray[np.float64]]
                      ) -> tuple[NDArray[np.float64] | None, NDArray[np.float64] | None]:
     """(posterior capsule, iris) among corrected chamber pieces, or None."""
+    from capsule_actors.segmentation import is_posterior_bowl
+
     big = [p for p in pieces if p.shape[0] >= 10]
     traces = [_hessian_trace(p) for p in big]
-    bowls = [p for p, t in zip(big, traces, strict=True) if t < _BOWL_TRACE_PER_M]
+    bowls = [p for p in big if is_posterior_bowl(p, _BOWL_TRACE_PER_M)]
     capsule = max(bowls, key=lambda p: float(np.median(p[:, 2]))) if bowls else None
     flats = [p for p, t in zip(big, traces, strict=True)
              if abs(t) < _FLAT_TRACE_PER_M and p is not capsule]
@@ -398,7 +421,7 @@ def _classify_pieces(pieces: list[NDArray[np.float64]]
 
 def spatially_calibrate_vscan(
     volume_voxels: ArrayLike, voxel_size_m: ArrayLike, origin_m: ArrayLike,
-    cornea_index: float, medium_index: float,
+    cornea_index: float, medium_index: float, lens_index: float = LENS_INDEX,
 ) -> SpatialCalibration:
     """Step 2 end to end: segment the V-scan, fit the cornea, correct the capsule.
 
@@ -417,6 +440,9 @@ def spatially_calibrate_vscan(
         Known cornea index (paper: 1.38 human, 1.45 acrylic).
     medium_index : float
         Chamber medium index from the in-situ refractive calibration.
+    lens_index : float
+        Index of lens material found in front of the posterior capsule
+        (a pig eye's residual lens; paper Table II: 1.40).
     """
     from capsule_actors.segmentation import segment_vscan
 
@@ -432,7 +458,8 @@ def spatially_calibrate_vscan(
                                   empty)
     corrected, apparent = [], []
     for piece in seg.chamber_pieces:
-        c = correct_vscan_points(piece.points_m, cornea, medium_index)
+        c = correct_vscan_points(piece.points_m, cornea, medium_index, piece.lead_z_m,
+                                 lens_index)
         corrected.append(c.points_m[c.valid])
         apparent.append(piece.points_m[c.valid])
     capsule, iris = _classify_pieces(corrected)

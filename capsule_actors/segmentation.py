@@ -63,6 +63,10 @@ class LayerPoints:
 
     points_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
     columns: NDArray[np.int64] = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    # (N,) apparent z (m) where lens material in front of the point begins on
+    # the same A-scan (residual lens over a posterior capsule); NaN where the
+    # point is itself the front of what the beam meets; None: not looked for.
+    lead_z_m: NDArray[np.float64] | None = None
 
     @property
     def n_points(self) -> int:
@@ -120,7 +124,8 @@ def _parabolic(ym: NDArray, y0: NDArray, yp: NDArray) -> NDArray[np.float64]:
 def _refine(prof: NDArray[np.float32], rows: NDArray[np.int64], start: NDArray[np.int64],
             mode: str) -> NDArray[np.float64]:
     """Sub-voxel depth (voxels) of structures starting at ``start`` on ``rows``
-    of ``prof``: the 'peak' after the start or the rising 'edge' around it."""
+    of ``prof``: the 'peak' after the start, the rising 'edge' around it or
+    (``start`` = the structure's end) the falling edge 'fall' around it."""
     nz = prof.shape[1]
     if mode == "peak":
         offs = np.arange(-1, _PEAK_WINDOW_VOXELS + 2)
@@ -128,9 +133,9 @@ def _refine(prof: NDArray[np.float32], rows: NDArray[np.int64], start: NDArray[n
         offs = np.arange(-_EDGE_WINDOW_VOXELS - 2, _EDGE_WINDOW_VOXELS + 3)
     ks = np.clip(start[:, None] + offs[None, :], 0, nz - 1)
     win = prof[rows[:, None], ks].astype(np.float64)
-    if mode == "edge":
+    if mode != "peak":
         sig = np.zeros_like(win)
-        sig[:, 1:-1] = 0.5 * (win[:, 2:] - win[:, :-2])
+        sig[:, 1:-1] = 0.5 * (win[:, 2:] - win[:, :-2]) * (1.0 if mode == "edge" else -1.0)
     else:
         sig = win
     # Search the interior of the window (its first and last samples are neighbours only).
@@ -150,6 +155,11 @@ class _Runs:
     length: NDArray[np.int64]  # samples above the threshold
     peak: NDArray[np.float64]  # sub-voxel peak depth (voxels)
     edge: NDArray[np.float64]  # sub-voxel rising-edge depth (voxels)
+    fall: NDArray[np.float64]  # sub-voxel falling-edge depth (voxels): the structure's end
+    # Rising edge of the layer that ends the structure: ``edge`` unless a
+    # weaker diffuse band (residual lens) leads into a brighter thin layer
+    # (posterior capsule) at its end; then that layer's rising edge.
+    last_edge: NDArray[np.float64]
 
 
 def _structures_chunk(block: NDArray, smoothing_voxels: float, threshold: float,
@@ -173,14 +183,61 @@ def _structures_chunk(block: NDArray, smoothing_voxels: float, threshold: float,
     first = np.searchsorted(col, col, side="left")
     sel = (np.arange(col.size) - first) < MAX_RUNS_PER_ASCAN
     col, k, k_e = col[sel], k[sel], k_e[sel]
-    peak = _refine(prof, col, k, "peak") if col.size else np.zeros(0)
-    edge = _refine(prof, col, k, "edge") if col.size else np.zeros(0)
-    return _Runs(col + offset, k, k_e - k, peak, edge)
+    if not col.size:
+        z = np.zeros(0)
+        return _Runs(col + offset, k, k_e - k, z, z, z, z)
+    peak = _refine(prof, col, k, "peak")
+    edge = _refine(prof, col, k, "edge")
+    fall = _refine(prof, col, k_e - 1, "fall")
+    return _Runs(col + offset, k, k_e - k, peak, edge, fall,
+                 _last_edge(prof, col, k, k_e, edge))
+
+
+# A thin layer at the end of a longer structure (posterior capsule behind
+# residual lens material: ~30 um capsule after ~200 um of lens, optical) is
+# looked for in the structure's last _TAIL_VOXELS samples (~75 um: the thin
+# layer, its decay and the PSF; a longer window lets lens speckle win), and
+# counts when its smoothed peak stands above the median level of the
+# structure's first _TAIL_VOXELS samples by a fraction _TAIL_MARGIN (display
+# counts above the volume's floor; measured on the pig: lens ~72, capsule
+# peak ~108, speckle sd ~11 after lateral averaging) and above the brightest
+# of those first samples (an opaque layer's front). Its rising edge is the
+# steepest rise in the _TAIL_EDGE_VOXELS samples before that peak. An opaque
+# layer (phantom capsule, iris) is brightest at its start and decays, so it
+# keeps its leading edge.
+_TAIL_VOXELS = 8
+_TAIL_MARGIN = 0.25
+_TAIL_EDGE_VOXELS = 3
+
+
+def _last_edge(prof: NDArray[np.float32], rows: NDArray[np.int64], k: NDArray[np.int64],
+               k_e: NDArray[np.int64], edge: NDArray[np.float64]) -> NDArray[np.float64]:
+    nz = prof.shape[1]
+    offs = np.arange(_TAIL_VOXELS)
+    front = prof[rows[:, None], np.clip(k[:, None] + offs, 0, nz - 1)]
+    lead = np.median(front, axis=1)
+    tail_k = np.clip(k_e[:, None] - _TAIL_VOXELS + offs, 0, nz - 1)
+    tail = prof[rows[:, None], tail_k]
+    top = tail.argmax(axis=1)
+    peak_v = tail[np.arange(rows.size), top]
+    floor = float(prof.min())
+    use = (((k_e - k) >= 2 * _TAIL_VOXELS) & (peak_v > front.max(axis=1))
+           & (peak_v - floor > (1.0 + _TAIL_MARGIN) * (lead - floor)))
+    out = edge.copy()
+    if not np.any(use):
+        return out
+    r = rows[use]
+    ks = np.clip(tail_k[use, top[use]][:, None] + np.arange(-_TAIL_EDGE_VOXELS, 1), 2, nz - 3)
+    grad = 0.5 * (prof[r[:, None], ks + 1] - prof[r[:, None], ks - 1]).astype(np.float64)
+    km = ks[np.arange(r.size), grad.argmax(axis=1)]
+    g = [0.5 * (prof[r, km + d + 1] - prof[r, km + d - 1]).astype(np.float64) for d in (-1, 0, 1)]
+    out[use] = km + _parabolic(*g)
+    return out
 
 
 def _concat_runs(parts: list[_Runs]) -> _Runs:
     return _Runs(*(np.concatenate([getattr(r, f) for r in parts]) if parts else np.zeros(0)
-                   for f in ("col", "start", "length", "peak", "edge")))
+                   for f in ("col", "start", "length", "peak", "edge", "fall", "last_edge")))
 
 
 def _noise_threshold(vol: NDArray, smoothing_voxels: float) -> float:
@@ -215,10 +272,12 @@ def _components(depth: NDArray[np.float64], tol_m: float) -> NDArray[np.int64]:
 
 
 def _layer(depth_vox: NDArray[np.float64], keep: NDArray[np.bool_], vox: NDArray[np.float64],
-           org: NDArray[np.float64]) -> LayerPoints:
+           org: NDArray[np.float64], lead_vox: NDArray[np.float64] | None = None
+           ) -> LayerPoints:
     ii, jj = np.nonzero(keep)
     pts = org + np.column_stack([ii * vox[0], jj * vox[1], depth_vox[ii, jj] * vox[2]])
-    return LayerPoints(pts, np.column_stack([ii, jj]).astype(np.int64))
+    lead = None if lead_vox is None else org[2] + lead_vox[ii, jj] * vox[2]
+    return LayerPoints(pts, np.column_stack([ii, jj]).astype(np.int64), lead)
 
 
 # Outlier test: a smooth surface (polynomial in x, y of this degree) is fitted
@@ -310,9 +369,74 @@ def segment_vscan(
                                   cornea_in_view)
         # Averaging helps a faint cornea and smears a steep one (coarse steps,
         # a tilted eye): keep whichever finds more of both boundaries.
-        if _cornea_count(averaged) > _cornea_count(plain):
-            return averaged
+        best = averaged if _cornea_count(averaged) > _cornea_count(plain) else plain
+        # A scattering (tissue) cornea: the chamber layers (weak residual lens
+        # over a thin capsule) are found on the averaged A-scans as well.
+        band = _band_cornea(runs_cornea, runs_cornea, (nx, ny), vox, org, tol, thr)
+        if _thickness_m(band) > _thickness_m(best) + _BAND_MARGIN_VOXELS * float(vox[2]):
+            return band
+        return best
     return plain
+
+
+# A scattering cornea (tissue: the stroma backscatters) is one long band on
+# laterally averaged A-scans: outer boundary = its rising edge, inner = its
+# falling edge. A clear cornea (acrylic phantom) draws two thin peaks, with
+# at most a faint diffuse band between them that ends at (or, where it sinks
+# into the noise, before) the inner peak. The two readings are told apart by
+# the optical thickness they give: the thin-peak reading of a scattering
+# cornea takes stroma speckle just behind the outer boundary for the inner
+# one (a few samples), so the band is used when it is thicker than the
+# thin-peak cornea by more than _BAND_MARGIN_VOXELS (median over A-scans).
+_BAND_MARGIN_VOXELS = 10.0
+
+
+def _thickness_m(seg: VScanSegmentation) -> float:
+    """Median optical thickness of the cornea over A-scans with both boundaries."""
+    o, i = seg.cornea_outer, seg.cornea_inner
+    if o.n_points == 0 or i.n_points == 0:
+        return -np.inf
+    key_o = o.columns[:, 0] * (1 << 20) + o.columns[:, 1]
+    key_i = i.columns[:, 0] * (1 << 20) + i.columns[:, 1]
+    common, io, ii = np.intersect1d(key_o, key_i, return_indices=True)
+    if common.size == 0:
+        return -np.inf
+    return float(np.median(i.points_m[ii, 2] - o.points_m[io, 2]))
+
+
+def _first_run_index(rc: _Runs, n: int) -> NDArray[np.int64]:
+    """Index (into ``rc``) of each column's first run, -1 where it has none."""
+    out = np.full(n, -1, dtype=np.int64)
+    cols, first = np.unique(rc.col, return_index=True)
+    out[cols] = first
+    return out
+
+
+def _band_cornea(rc: _Runs, runs_chamber: _Runs, shape: tuple[int, int],
+                 vox: NDArray[np.float64], org: NDArray[np.float64], tol: float,
+                 thr: float) -> VScanSegmentation:
+    n = shape[0] * shape[1]
+    dz = float(vox[2])
+    band = _first_run_index(rc, n)
+    use = band >= 0
+    use[use] = rc.length[band[use]] >= MIN_LAYER_VOXELS
+    b = np.maximum(band, 0)
+    outer = np.where(use, rc.edge[b], np.nan)
+    inner = np.where(use, rc.fall[b], np.nan)
+    keep0, _ = _surface_model(outer, shape, dz, tol)
+    keep1, surf1 = _surface_model(inner, shape, dz, tol)
+    if not np.all(np.isfinite(surf1)):
+        surf1 = np.where(np.isfinite(inner), inner, np.inf)
+    rk = runs_chamber
+    sel = (rk.length >= MIN_LAYER_VOXELS) & _behind(rk, surf1)
+    d2 = _first_per_column(rk, sel, rk.last_edge, n)
+    lead = _first_per_column(rk, sel, _lead_of(rk), n)
+    return _finish(keep0, outer, keep1, inner, d2, shape, vox, org, tol, thr, lead)
+
+
+def _lead_of(r: _Runs) -> NDArray[np.float64]:
+    """Front (rising edge) of the structure where its last layer is not its front."""
+    return np.where(r.last_edge != r.edge, r.edge, np.nan)
 
 
 def _cornea_count(seg: VScanSegmentation) -> int:
@@ -441,8 +565,10 @@ def _assign_layers(runs: _Runs, runs_cornea: _Runs, shape: tuple[int, int],
     n = shape[0] * shape[1]
     dz = float(vox[2])
     if not cornea_in_view:
-        d2 = _first_per_column(runs, runs.length >= MIN_LAYER_VOXELS, runs.edge, n)
-        capsule, iris, pieces = _chamber_layers(d2, shape, vox, org, tol)
+        long_r = runs.length >= MIN_LAYER_VOXELS
+        d2 = _first_per_column(runs, long_r, runs.last_edge, n)
+        lead = _first_per_column(runs, long_r, _lead_of(runs), n)
+        capsule, iris, pieces = _chamber_layers(d2, shape, vox, org, tol, lead)
         ok = capsule.n_points > 0
         return VScanSegmentation(ok, "" if ok else "not found: posterior capsule", LayerPoints(),
                                  LayerPoints(), capsule, iris, thr, pieces)
@@ -458,8 +584,17 @@ def _assign_layers(runs: _Runs, runs_cornea: _Runs, shape: tuple[int, int],
     keep0, d0, surf0 = _cornea_layer(rc, thin_c, rc, thin_c, shape, dz, tol)
     inner_sel = thin_c & _behind(rc, surf0)
     keep1, d1, _ = _cornea_layer(rc, inner_sel, rc, inner_sel, shape, dz, tol)
-    d2 = _first_per_column(runs, runs.length >= MIN_LAYER_VOXELS, runs.edge, n)
-    capsule, iris, pieces = _chamber_layers(d2, shape, vox, org, tol)
+    long_r = runs.length >= MIN_LAYER_VOXELS
+    d2 = _first_per_column(runs, long_r, runs.last_edge, n)
+    lead = _first_per_column(runs, long_r, _lead_of(runs), n)
+    return _finish(keep0, d0, keep1, d1, d2, shape, vox, org, tol, thr, lead)
+
+
+def _finish(keep0: NDArray[np.bool_], d0: NDArray[np.float64], keep1: NDArray[np.bool_],
+            d1: NDArray[np.float64], d2: NDArray[np.float64], shape: tuple[int, int],
+            vox: NDArray[np.float64], org: NDArray[np.float64], tol: float, thr: float,
+            lead: NDArray[np.float64]) -> VScanSegmentation:
+    capsule, iris, pieces = _chamber_layers(d2, shape, vox, org, tol, lead)
     outer = _layer(d0.reshape(shape), keep0.reshape(shape), vox, org)
     inner = _layer(d1.reshape(shape), keep1.reshape(shape), vox, org)
     missing = [name for name, lay in (("cornea outer boundary", outer),
@@ -476,31 +611,69 @@ def _assign_layers(runs: _Runs, runs_cornea: _Runs, shape: tuple[int, int],
 _BOWL_TRACE_PER_M = -2.0 / 0.1
 
 
-def _depth_hessian_trace(points_m: NDArray[np.float64]) -> float:
-    """Trace of the Hessian of a quadratic z(x, y) fitted to the points (1/m)."""
-    x, y, z = (points_m - points_m.mean(axis=0)).T
+def is_posterior_bowl(points_m: NDArray[np.float64], bowl_trace_per_m: float) -> bool:
+    """A posterior capsule seen through the pupil: z(x, y) is a bowl (Hessian
+    trace below ``bowl_trace_per_m``) whose deepest point (the posterior
+    pole, a few tenths of a millimetre off-centre for a tilted eye) lies
+    within the piece's lateral extent. A patch of the iris or the periphery
+    seen in a corner of the field can curve the same way, but its fitted
+    apex lies far outside it."""
+    if points_m.shape[0] < 6:
+        return False
+    c = points_m - points_m.mean(axis=0)
+    x, y, z = c.T
     a = np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
     coef, *_ = np.linalg.lstsq(a, z, rcond=None)
-    return float(2.0 * (coef[3] + coef[5]))
+    if 2.0 * (coef[3] + coef[5]) >= bowl_trace_per_m:
+        return False
+    hess = np.array([[2.0 * coef[3], coef[4]], [coef[4], 2.0 * coef[5]]])
+    if abs(float(np.linalg.det(hess))) < 1e-12:
+        return False
+    apex = np.linalg.solve(hess, -coef[1:3])
+    lo, hi = c[:, :2].min(axis=0), c[:, :2].max(axis=0)
+    return bool(np.all(apex >= lo) and np.all(apex <= hi))
+
+
+def _clean_piece(d2: NDArray[np.float64], lead: NDArray[np.float64], sel: NDArray[np.bool_],
+                 shape: tuple[int, int], dz: float) -> NDArray[np.bool_]:
+    """Columns of a piece kept. A piece where no column shows lens material in
+    front of the layer is kept whole (the capsule itself is cleaned later).
+    Where most of it does, the lens lines the whole bag, so a column without
+    it is a lens front whose capsule was not resolved (dropped); otherwise
+    the few lens readings may be speckle. Then the smooth surface's outlier
+    test."""
+    has_lead = np.isfinite(lead) & sel
+    if not has_lead.any():
+        return sel
+    if has_lead.sum() > 0.5 * sel.sum():
+        sel = has_lead
+    return _poly_clean(d2, sel, shape, dz)[0]
 
 
 def _chamber_layers(d2: NDArray[np.float64], shape: tuple[int, int], vox: NDArray[np.float64],
-                    org: NDArray[np.float64], tol: float
+                    org: NDArray[np.float64], tol: float, lead: NDArray[np.float64]
                     ) -> tuple[LayerPoints, LayerPoints, tuple[LayerPoints, ...]]:
     """Posterior capsule = the deepest large jump-free piece shaped like a bowl;
     iris = the largest other piece; and every large piece, deepest first."""
     labels = _components((d2 * vox[2]).reshape(shape), tol)
     stats = _piece_stats(labels, d2.reshape(shape))
-    pieces = tuple(_layer(d2.reshape(shape), labels == t[0], vox, org)
+    lead2 = lead.reshape(shape)
+    dz = float(vox[2])
+    # A piece with lens readings is cleaned by its smooth surface (a column
+    # whose pick fell on another structure, e.g. a speckle tail read as a
+    # layer behind lens).
+    pieces = tuple(_layer(d2.reshape(shape),
+                          _clean_piece(d2, lead, (labels == t[0]).ravel(), shape, dz
+                                       ).reshape(shape), vox, org, lead2)
                    for t in sorted(stats, key=lambda t: -t[2]))
     bowls = [t for t in stats
-             if _depth_hessian_trace(_layer(d2.reshape(shape), labels == t[0], vox, org).points_m)
-             < _BOWL_TRACE_PER_M]
+             if is_posterior_bowl(_layer(d2.reshape(shape), labels == t[0], vox, org).points_m,
+                                  _BOWL_TRACE_PER_M)]
     capsule, cap_label = LayerPoints(), None
     if bowls:
         cap_label = max(bowls, key=lambda t: t[2])[0]
-        keep, _ = _poly_clean(d2, (labels == cap_label).ravel(), shape, float(vox[2]))
-        capsule = _layer(d2.reshape(shape), keep.reshape(shape), vox, org)
+        keep = _clean_piece(d2, lead, (labels == cap_label).ravel(), shape, dz)
+        capsule = _layer(d2.reshape(shape), keep.reshape(shape), vox, org, lead2)
     rest = [t for t in stats if t[0] != cap_label]
     iris = LayerPoints()
     if rest:

@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 from capsule_actors.eye import EyeModel, EyeParameters
 from capsule_actors.geometry import Ellipsoid
 from capsule_actors.refraction import (
+    CorneaModel,
     apparent_points,
     correct_vscan_points,
     fit_cornea,
@@ -211,3 +212,54 @@ def test_bad_arguments_raise() -> None:
         fit_sphere(np.zeros((10, 2)))
     with pytest.raises(ValueError, match="cornea_index"):
         fit_cornea(np.zeros((10, 3)), np.zeros((10, 3)), 0.5)
+
+
+def test_pig_eye_scattering_cornea_and_residual_lens() -> None:
+    # The built-in pig eye (in air, as for Step 2): the stroma draws the cornea
+    # as one band, and 150 um of residual lens (n 1.40) lies in front of a thin
+    # transparent capsule; a 14.5 mm window reaches it with the cornea in view.
+    from pathlib import Path
+
+    from capsule_actors.scenario import load_scenario, scenario_from_dict
+    path = Path(__file__).parents[1] / "capsule_actors" / "data" / "pig.toml"
+    d = load_scenario(path).to_dict()
+    d["eye"]["medium"] = "air"
+    d["transpupillary_oct"]["depth_range_mm"] = 14.5
+    s = scenario_from_dict(d)
+    eye = EyeModel.from_scenario(s)
+    cfg = vscan_model.VScanConfig.from_scenario(s)
+    vd = vscan_model.render_vscan(eye, None, cfg, s.transpupillary_oct.z_actuator_m,
+                                  np.random.default_rng(0))
+    sc = spatially_calibrate_vscan(vd.voxels, vd.voxel_size_m, vd.origin_m, s.eye.cornea_index,
+                                   s.eye.medium_index, s.eye.residual_lens_index)
+    assert sc.ok, sc.reason
+    assert abs(sc.cornea.outer.radius_m - s.eye.cornea_outer_radius_m) < 0.1e-3
+    assert abs(sc.cornea.inner.radius_m - s.eye.cornea_inner_radius_m) < 0.1e-3
+    assert sc.capsule_points_m.shape[0] > 500
+    before = _rms_to_truth(eye, sc.capsule_apparent_m)
+    after = _rms_to_truth(eye, sc.capsule_points_m)
+    # Measured (seed 0): see docs/imaging.md; the thin capsule's edge is found
+    # ~1.5 samples early in the dB display, the largest part of the error.
+    assert before > 250e-6
+    assert after < 35e-6, f"{before * 1e6:.0f} -> {after * 1e6:.1f} um"
+
+
+def test_lens_material_in_front_of_a_point_is_walked_at_its_index() -> None:
+    def cap(center_z_m: float, radius_m: float) -> np.ndarray:
+        xy = np.stack(np.meshgrid(np.linspace(-3e-3, 3e-3, 9), np.linspace(-3e-3, 3e-3, 9)),
+                      axis=-1).reshape(-1, 2)
+        z = center_z_m - np.sqrt(radius_m**2 - np.sum(xy**2, axis=1))
+        return np.column_stack([xy, z])
+
+    outer = fit_sphere(cap(10e-3 + 7.8e-3, 7.8e-3))
+    inner = fit_sphere(cap(10.6e-3 + 6.5e-3, 6.5e-3))
+    assert outer.ok
+    assert inner.ok
+    cornea = CorneaModel(True, "", outer, inner, 1.45)
+    p = np.array([[0.0, 0.0, 20e-3], [0.0, 0.0, 20e-3]])
+    plain = correct_vscan_points(p, cornea, 1.0)
+    lens = correct_vscan_points(p, cornea, 1.0, np.array([np.nan, 19.8e-3]), 1.40)
+    assert np.allclose(lens.points_m[0], plain.points_m[0])
+    # On the axis: 0.2 mm of OPL in lens is 0.2 / 1.40 mm long, not 0.2 mm.
+    assert lens.points_m[1, 2] == pytest.approx(plain.points_m[1, 2] - 0.2e-3 * (1 - 1 / 1.40),
+                                                abs=1e-9)
