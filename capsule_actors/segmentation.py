@@ -634,20 +634,27 @@ def is_posterior_bowl(points_m: NDArray[np.float64], bowl_trace_per_m: float) ->
     return bool(np.all(apex >= lo) and np.all(apex <= hi))
 
 
-def _clean_piece(d2: NDArray[np.float64], lead: NDArray[np.float64], sel: NDArray[np.bool_],
-                 shape: tuple[int, int], dz: float) -> NDArray[np.bool_]:
-    """Columns of a piece kept. A piece where no column shows lens material in
-    front of the layer is kept whole (the capsule itself is cleaned later).
-    Where most of it does, the lens lines the whole bag, so a column without
-    it is a lens front whose capsule was not resolved (dropped); otherwise
-    the few lens readings may be speckle. Then the smooth surface's outlier
-    test."""
-    has_lead = np.isfinite(lead) & sel
-    if not has_lead.any():
-        return sel
-    if has_lead.sum() > 0.5 * sel.sum():
-        sel = has_lead
-    return _poly_clean(d2, sel, shape, dz)[0]
+def _resolve_lens(d2: NDArray[np.float64], lead: NDArray[np.float64],
+                  labels: NDArray[np.int64]) -> tuple[NDArray[np.float64], NDArray[np.float64],
+                                                     NDArray[np.bool_]]:
+    """Per piece: where most columns show lens material in front of the layer,
+    the lens lines the whole bag, so a column without it is a lens front whose
+    capsule was not resolved (dropped: returned mask False). Where few do, those
+    readings are speckle in an opaque layer's tail: the layer's front is used."""
+    d2 = d2.copy()
+    lead = lead.copy()
+    keep = np.isfinite(d2)
+    lab = labels.ravel()
+    has = np.isfinite(lead)
+    for t in np.unique(lab[has & (lab >= 0)]):  # bounded by the number of pieces
+        piece = lab == t
+        if has[piece].sum() > 0.5 * piece.sum():
+            keep[piece & ~has] = False
+        else:
+            minority = piece & has
+            d2[minority] = lead[minority]
+            lead[minority] = np.nan
+    return d2, lead, keep
 
 
 def _chamber_layers(d2: NDArray[np.float64], shape: tuple[int, int], vox: NDArray[np.float64],
@@ -656,15 +663,12 @@ def _chamber_layers(d2: NDArray[np.float64], shape: tuple[int, int], vox: NDArra
     """Posterior capsule = the deepest large jump-free piece shaped like a bowl;
     iris = the largest other piece; and every large piece, deepest first."""
     labels = _components((d2 * vox[2]).reshape(shape), tol)
+    d2, lead, resolved = _resolve_lens(d2, lead, labels)
+    labels = np.where(resolved.reshape(shape), labels, -1)
     stats = _piece_stats(labels, d2.reshape(shape))
     lead2 = lead.reshape(shape)
     dz = float(vox[2])
-    # A piece with lens readings is cleaned by its smooth surface (a column
-    # whose pick fell on another structure, e.g. a speckle tail read as a
-    # layer behind lens).
-    pieces = tuple(_layer(d2.reshape(shape),
-                          _clean_piece(d2, lead, (labels == t[0]).ravel(), shape, dz
-                                       ).reshape(shape), vox, org, lead2)
+    pieces = tuple(_layer(d2.reshape(shape), labels == t[0], vox, org, lead2)
                    for t in sorted(stats, key=lambda t: -t[2]))
     bowls = [t for t in stats
              if is_posterior_bowl(_layer(d2.reshape(shape), labels == t[0], vox, org).points_m,
@@ -672,7 +676,7 @@ def _chamber_layers(d2: NDArray[np.float64], shape: tuple[int, int], vox: NDArra
     capsule, cap_label = LayerPoints(), None
     if bowls:
         cap_label = max(bowls, key=lambda t: t[2])[0]
-        keep = _clean_piece(d2, lead, (labels == cap_label).ravel(), shape, dz)
+        keep, _ = _poly_clean(d2, (labels == cap_label).ravel(), shape, dz)
         capsule = _layer(d2.reshape(shape), keep.reshape(shape), vox, org, lead2)
     rest = [t for t in stats if t[0] != cap_label]
     iris = LayerPoints()
