@@ -193,9 +193,7 @@ class RobotServer:
         return _corrupt_line_checksum(reply)
 
     def handle(self, frame: bytes, now_s: float) -> Reply | None:
-        if self._last_s is not None:
-            self.model.advance(max(0.0, now_s - self._last_s))
-        self._last_s = now_s
+        self._last_s = _advance_model(self.model, self._last_s, now_s)
         seq_text = frame[1:].split(b" ", 1)[0]
         seq = int(seq_text) if seq_text.isdigit() and int(seq_text) < p.ROBOT_SEQ_MODULUS else 0
         if not _line_checksum_ok(frame):
@@ -308,6 +306,13 @@ class IOPModel:
         return round(self.pressure_pa + self.rng.normal(0.0, self.noise_pa))
 
 
+def _advance_model(model: RobotModel | IOPModel, last_s: float | None, now_s: float) -> float:
+    """Step a device model by the time since the previous frame; returns the new mark."""
+    if last_s is not None:
+        model.advance(max(0.0, now_s - last_s))
+    return now_s
+
+
 class IOPServer:
     """Serves the IOP protocol from an :class:`IOPModel`."""
 
@@ -325,9 +330,7 @@ class IOPServer:
         return _corrupt_line_checksum(reply)
 
     def handle(self, frame: bytes, now_s: float) -> Reply | None:
-        if self._last_s is not None:
-            self.model.advance(max(0.0, now_s - self._last_s))
-        self._last_s = now_s
+        self._last_s = _advance_model(self.model, self._last_s, now_s)
         if not _line_checksum_ok(frame):
             return self._reply("ERR", (p.IOP_ERR_CHECKSUM, "CHECKSUM"))
         try:
