@@ -214,6 +214,11 @@ def detect_threshold(
     return _at(i - 1 + float(frac), spacing, float(a[i]))
 
 
+def _refined(a: NDArray[np.float64], i: int) -> float:
+    """Sample index ``i`` of a local maximum, refined by a parabola through its neighbours."""
+    return i + (_parabolic_offset(a[i - 1], a[i], a[i + 1]) if 0 < i < a.size - 1 else 0.0)
+
+
 def detect_peak(
     samples: ArrayLike, sample_spacing_m: float, start: int = 0, stop: int | None = None
 ) -> Detection:
@@ -222,8 +227,7 @@ def detect_peak(
     spacing = _check_spacing(sample_spacing_m)
     lo, hi = _window(a.size, start, stop)
     i = lo + int(np.argmax(a[lo:hi]))
-    off = _parabolic_offset(a[i - 1], a[i], a[i + 1]) if 0 < i < a.size - 1 else 0.0
-    return _at(i + off, spacing, float(a[i]))
+    return _at(_refined(a, i), spacing, float(a[i]))
 
 
 def detect_max_slope(
@@ -246,8 +250,7 @@ def detect_max_slope(
         return Detection.missed(f"max slope {g[i]:.4g}/m <= {min_slope_per_m:.4g}/m")
     if hi - lo >= 3 and (i == lo or i == hi - 1) and not (i == 0 or i == g.size - 1):
         return Detection.missed("max slope on the window border")
-    off = _parabolic_offset(g[i - 1], g[i], g[i + 1]) if 0 < i < g.size - 1 else 0.0
-    return _at(i + off, spacing, float(g[i]))
+    return _at(_refined(g, i), spacing, float(g[i]))
 
 
 def detect_edge(
