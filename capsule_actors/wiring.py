@@ -262,17 +262,14 @@ def _drivers(g: Graph, d: Any, monitor: Monitor) -> None:
                      "procedure_status": "block", "distance": "drop_oldest"})
 
 
-PREOP_EYE_OFFSET_M = (0.0, 0.0, 0.05)  # 50 mm deeper: out of the 9.4 mm V-scan and the probe's
-
-
 def preop_world(world: Any, monitor: Monitor) -> None:
-    """Simulation: the eye is not in place for the pre-op registration; the
-    operator driver puts it back (``monitor.place_eye``) when that step ends."""
-    eye = world.eye
-    world.eye = eye.translated(PREOP_EYE_OFFSET_M)
+    """Simulation: the eye is not in place for the pre-op registration
+    (:meth:`SimWorld.move_eye_out_of_view`); the operator driver puts it back
+    (``monitor.place_eye`` -> :meth:`SimWorld.restore_eye`) when that step ends."""
+    world.move_eye_out_of_view()
 
     def place() -> None:
-        world.eye = eye
+        world.restore_eye()
         monitor.ascans_paused = False
 
     monitor.place_eye = place

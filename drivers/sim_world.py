@@ -56,6 +56,9 @@ SWITCH_HISTORY_LEN = 256
 TRUTH_HISTORY_LEN = 72_000  # A-scan truths kept: one hour at 20 Hz (~300 B each)
 ROBOT_FAULT_KINDS = ("motor_stall", "following_error", "encoder_freeze")
 _JOINT_INDEX = {"theta1": 0, "theta2": 1, "d3": 2, "theta4": 3}
+# Eye out of view: 50 mm deeper along the OCT axis, far beyond the 9.4 mm V-scan
+# window (z actuator at most 40 mm) and the intraocular probe's few-mm range.
+EYE_OUT_OF_VIEW_M = (0.0, 0.0, 0.05)
 
 
 class SimWorld:
@@ -94,6 +97,7 @@ class SimWorld:
         self.frozen_snapshot: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         self._robot_boundaries = self._boundaries_steps()
         self.eye = EyeModel.from_scenario(scenario) if eye is None else eye
+        self._eye_in_place: EyeModel | None = None  # set while the eye is out of view
         self.motion = TissueMotion.from_config(scenario.motion, scenario.rng("motion"))
         self.switch_channel = scenario.switch.initial_channel
         self._switch_events: deque[tuple[int, int, int]] = deque(maxlen=SWITCH_HISTORY_LEN)
@@ -258,6 +262,33 @@ class SimWorld:
         return self._oct_from_base.copy()
 
     # ------------------------------------------------------------------ eye
+
+    def move_eye_out_of_view(self, offset_m: tuple[float, float, float] = EYE_OUT_OF_VIEW_M
+                             ) -> None:
+        """Take the eye away from both OCTs (pre-op, in-air steps); :meth:`restore_eye` undoes it.
+
+        ``offset_m`` is a translation in the OCT frame; the default moves the
+        eye 50 mm deeper along the OCT axis, beyond the 9.4 mm V-scan window
+        and the intraocular probe's range. Idempotent: a second call while
+        out of view keeps the first offset.
+        """
+        off = np.asarray(offset_m, dtype=float)
+        if off.shape != (3,) or not np.all(np.isfinite(off)) or not np.any(off):
+            raise ValueError(f"offset_m: expected 3 finite numbers, not all zero, got {offset_m!r}")
+        if self._eye_in_place is None:
+            self._eye_in_place = self.eye
+            self.eye = self.eye.translated(tuple(float(v) for v in off))
+
+    def restore_eye(self) -> None:
+        """Put the eye back where :meth:`move_eye_out_of_view` found it (no-op if in view)."""
+        if self._eye_in_place is not None:
+            self.eye = self._eye_in_place
+            self._eye_in_place = None
+
+    @property
+    def eye_in_view(self) -> bool:
+        """False between :meth:`move_eye_out_of_view` and :meth:`restore_eye`."""
+        return self._eye_in_place is None
 
     def eye_at(self, t_s: float) -> EyeModel:
         """The true eye at ``t_s``, displaced by the tissue motion."""
