@@ -111,6 +111,14 @@ def test_plot_writes_a_png(dropout_run, tmp_path):
     assert main(["plot", str(dropout_run), "-o", str(tmp_path / "p")]) == 2
 
 
+@pytest.mark.parametrize("window", [["--start", "nan"], ["--end", "inf"],
+                                    ["--start", "5", "--end", "3"]])
+def test_plot_bad_window_is_bad_input(dropout_run, tmp_path, capsys, window):
+    assert main(["plot", str(dropout_run), "-o", str(tmp_path / "p"), *window]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert not (tmp_path / "p").exists()
+
+
 def test_plot_of_a_recording_without_signals_is_bad_input(runtime_golden, tmp_path, capsys):
     assert main(["plot", str(runtime_golden), "-o", str(tmp_path / "p")]) == 2
     assert "nothing to plot" in capsys.readouterr().err

@@ -10,6 +10,7 @@ and prints its path.
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 from typing import Any
 
@@ -139,6 +140,9 @@ def run(args: argparse.Namespace) -> int:
     from capsule_actors.errors import BadInput
     from capsule_actors.runtime.reading import read_recording
 
+    for flag, value in (("--start", args.start), ("--end", args.end)):
+        if value is not None and not math.isfinite(value):
+            raise BadInput(f"{flag}: {value} is not a finite number of seconds")
     if args.start is not None and args.end is not None and not args.start < args.end:
         raise BadInput(f"--start {args.start} must be before --end {args.end}")
     out = check_output_dir(args.out, "-o", (PLOT_NAME,))
