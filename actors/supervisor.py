@@ -6,7 +6,8 @@ Inputs
     ``distance_estimate`` (DistanceEstimate); ``pressure`` (Pressure);
     ``switch_command`` / ``switch_state``; ``procedure_status``
     (ProcedureStatus: arms the distance interlocks); ``safety_tick`` (Tick,
-    100 Hz, for the deadlines).
+    100 Hz, for the deadlines); ``overflow`` (Drop: the runtime's overflow
+    events, :meth:`Graph.overflow_topic`; the wiring selects which edges).
 Outputs
     ``robot_command`` (JointCommand): forwarded commands, the supervisor's own
     ``supervisor:hold`` and ``supervisor:retract``; ``safety_event``
@@ -16,6 +17,14 @@ State
 Timing budget
     The rules of :mod:`capsule_actors.safety` on each tick and message:
     a few µs; the 100 Hz tick bounds the reaction latency to 10 ms.
+Overflow policy
+    A drop on a ``fault``-policy edge (a lost safety input) is a ``fault``
+    (``channel_overflow``): retract, refuse everything. A drop on a
+    latest-value edge of the distance path (``hold_on_drop_topics``, default
+    the A-scan channels) while the distance interlocks are armed is a
+    ``warn`` (``channel_drop``: hold) until ``DROP_HOLD_S`` without another;
+    the hold timeout turns a lasting one into a retract. Other drops are
+    counted (``drops_seen``) and change nothing.
 Failure
     ``warn`` holds (only pure withdrawal passes), ``retract`` backs out along
     the shaft and refuses motion until clear for ``retract_hold_s``, ``fault``
@@ -40,7 +49,7 @@ from capsule_actors.messages import (
     SwitchState,
 )
 from capsule_actors.procedure import ProcedureStatus
-from capsule_actors.runtime.records import Tick
+from capsule_actors.runtime.records import Drop, Tick
 from capsule_actors.safety import (
     Finding,
     SafetyLimits,
@@ -52,6 +61,7 @@ from capsule_actors.safety import (
     check_switch,
     encoder_frozen,
     hold_command,
+    overflow_finding,
     rank,
     retract_command,
     worst,
@@ -59,14 +69,20 @@ from capsule_actors.safety import (
 
 JOINT_STATE_GRACE_NS = 1_000_000_000  # the robot must report within 1 s of start
 SETPOINT_PERIOD_S = 0.01  # the controller's set-point period: credit for the first command
+# A dropped A-scan on the distance path holds this long: 10 A-scan periods at 20 Hz,
+# long enough for the tracker to have re-locked on fresh blocks.
+DROP_HOLD_S = 0.5
+DROP_HOLD_NS = round(DROP_HOLD_S * 1e9)
+HOLD_ON_DROP_TOPICS = ("ascan_raw", "ascan")
 
 
 class Supervisor:
     accepts = (JointCommand, JointState, Distance, DistanceEstimate, Pressure, SwitchCommand,
-               SwitchState, ProcedureStatus, Tick)
+               SwitchState, ProcedureStatus, Tick, Drop)
 
     def __init__(self, following_error_max_m: float = 200e-6, iop_target_pa: float | None = None,
-                 switch_echo_timeout_s: float = 0.1) -> None:
+                 switch_echo_timeout_s: float = 0.1,
+                 hold_on_drop_topics: list[str] | tuple[str, ...] = HOLD_ON_DROP_TOPICS) -> None:
         kw = {"following_error_max_m": following_error_max_m,
               "switch_echo_timeout_s": switch_echo_timeout_s}
         if iop_target_pa is not None:
@@ -94,6 +110,10 @@ class Supervisor:
         self.forwarded = 0
         self.refusing: set[str] = set()  # command findings reported since the last forward
         self.last_sent: JointCommand | None = None  # whatever went to the robot last
+        self.hold_on_drop_topics = frozenset(hold_on_drop_topics)
+        self.overflow_fault: Finding | None = None  # latched: a safety input was lost
+        self.last_path_drop: Drop | None = None  # latest drop on the distance path
+        self.drops_seen = 0
 
     # ------------------------------------------------------------ dispatch
 
@@ -131,6 +151,8 @@ class Supervisor:
             self.switch_echo = None  # only an echo after this command counts
         elif isinstance(msg, SwitchState):
             self.switch_echo = msg.channel
+        elif isinstance(msg, Drop):
+            self._on_drop(msg)
         elif isinstance(msg, ProcedureStatus):
             if msg.distance_guarded and not self.guarded:
                 self.gated = 0
@@ -139,11 +161,30 @@ class Supervisor:
             return []
         return self._evaluate(now_ns)
 
+    def _on_drop(self, drop: Drop) -> None:
+        self.drops_seen += 1
+        finding = overflow_finding(drop.topic, drop.subscriber, drop.policy)
+        if finding.level == "fault":
+            if self.overflow_fault is None:
+                self.overflow_fault = Finding(
+                    "fault", finding.reason,
+                    f"{finding.detail}: #{drop.topic_seq} lost, inbox full "
+                    f"({drop.dropped_total} on this edge)")
+        elif drop.topic in self.hold_on_drop_topics:
+            self.last_path_drop = drop
+
     # ------------------------------------------------------------ rules
 
     def findings(self, now_ns: int) -> list[Finding]:
         lim = self.limits
         out: list[Finding] = []
+        if self.overflow_fault is not None:
+            out.append(self.overflow_fault)
+        drop = self.last_path_drop
+        if self.guarded and drop is not None and now_ns - drop.stamp_ns <= DROP_HOLD_NS:
+            out.append(Finding("warn", "channel_drop",
+                               f"{drop.topic} -> {drop.subscriber} #{drop.topic_seq} dropped "
+                               f"({drop.policy}): distance feedback incomplete"))
         if self.js is not None or now_ns - (self.first_ns or now_ns) > JOINT_STATE_GRACE_NS:
             out += check_joint_state(self.js, now_ns, lim, self.frozen_since_ns)
         if self.eye_in_place:

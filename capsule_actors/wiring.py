@@ -9,6 +9,7 @@
   procedure -motion_request-> controller -motion_command-> supervisor -robot_command-> robot
   robot -joint_state-> smoother, controller, supervisor, procedure
   iop -pressure-> supervisor -safety_event-> controller, procedure, monitor
+  (kernel) -overflow-> supervisor   drops on its safety inputs and the A-scan path
   operator -operator-> procedure -procedure_status-> supervisor, monitor
 
 The supervisor is the only producer of ``robot_command``: nothing else can
@@ -60,6 +61,7 @@ from capsule_actors.procedure import (
     VolumeRequest,
 )
 from capsule_actors.runtime.graph import Graph, restart
+from capsule_actors.runtime.kernel import OVERFLOW_RESERVE
 
 # ------------------------------------------------------------------ rates
 CONTROL_RATE_HZ = 100.0  # controller set-points to the 1 kHz inner loop (PI at 10 Hz inside)
@@ -91,6 +93,16 @@ assert ACQUISITION_CAPACITY / 20.0 >= 0.4
 assert SUPERVISOR_CAPACITY >= 0.5 * (3 * SAFETY_RATE_HZ)
 
 ACTOR_MODULE = "capsule_actors.actors"
+
+# ------------------------------------------------------------------ overflow events
+SUPERVISOR_SAFETY_INPUTS = ("joint_state", "distance", "distance_estimate", "pressure",
+                            "switch_command", "switch_state")
+HOLD_ON_DROP_TOPICS = ("ascan_raw", "ascan")  # the distance feedback's latest-value path
+# The only drops the supervisor hears of (on the "overflow" topic): its own safety
+# inputs and the A-scan path into acquisition and tracker.
+OVERFLOW_EDGES = (*(f"{t}->supervisor" for t in SUPERVISOR_SAFETY_INPUTS),
+                  "ascan_raw->acquisition", "ascan->tracker")
+assert len(OVERFLOW_EDGES) <= OVERFLOW_RESERVE  # one reserved slot per edge (superseded events)
 
 
 @dataclass
@@ -210,15 +222,19 @@ def build_graph(scenario: Any, drivers: Any, options: RunOptions, monitor: Monit
                     "safety_event": "block"},
             outputs={"motion_command": JointCommand, "motion_status": MotionStatus})
     # Safety inputs use the fault policy: a supervisor that cannot keep up is unsafe.
+    # Their drops, and those of the A-scan path, reach it as overflow events
+    # (policy in actors/supervisor.py: fault -> retract and refuse; A-scan drop
+    # while guarded -> hold). If even its reserved room is full, ChannelOverflow.
+    g.overflow_topic("overflow", edges=OVERFLOW_EDGES)
     g.actor("supervisor", f"{m}.supervisor:Supervisor", capacity=SUPERVISOR_CAPACITY,
-            inputs={"motion_command": "block", "joint_state": "fault", "distance": "fault",
-                    "distance_estimate": "fault", "pressure": "fault",
-                    "switch_command": "fault", "switch_state": "fault",
-                    "procedure_status": "block", "safety_tick": "drop_oldest"},
+            inputs={"motion_command": "block", **dict.fromkeys(SUPERVISOR_SAFETY_INPUTS, "fault"),
+                    "procedure_status": "block", "safety_tick": "drop_oldest",
+                    "overflow": "fault"},
             outputs={"robot_command": JointCommand, "safety_event": SafetyEvent},
             config={"following_error_max_m": scenario.robot.following_error_limit_m,
                     "iop_target_pa": scenario.iop.target_pa,
-                    "switch_echo_timeout_s": 2 * scenario.switch.echo_timeout_s})
+                    "switch_echo_timeout_s": 2 * scenario.switch.echo_timeout_s,
+                    "hold_on_drop_topics": list(HOLD_ON_DROP_TOPICS)})
     g.actor("procedure", f"{m}.procedure:Procedure", capacity=PROCEDURE_CAPACITY,
             inputs={"operator": "block", "procedure_tick": "drop_oldest",
                     "motion_status": "block", "distance": "block",

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any, Literal, Protocol
 from capsule_actors.errors import ScenarioError
 from capsule_actors.messages import Message
 from capsule_actors.runtime.codec import TRUSTED_MODULE_PREFIX, schema_name
-from capsule_actors.runtime.records import RUNTIME_TOPIC_PREFIX, Tick
+from capsule_actors.runtime.records import RUNTIME_TOPIC_PREFIX, Drop, Tick
 
 if TYPE_CHECKING:
     from capsule_actors.runtime.kernel import DriverContext
@@ -32,6 +32,13 @@ Policy = Literal["block", "drop_oldest", "drop_newest", "fault"]
 POLICIES: tuple[str, ...] = ("block", "drop_oldest", "drop_newest", "fault")
 MAX_CAPACITY = 65_536  # an inbox deeper than this is a design error, not a buffer
 MAX_RESTARTS_LIMIT = 100
+DROPPING_POLICIES: tuple[str, ...] = ("drop_oldest", "drop_newest", "fault")
+# Producer name of the overflow topic: the kernel itself (the reserved prefix
+# means no actor, driver or timer can claim it).
+OVERFLOW_PRODUCER = RUNTIME_TOPIC_PREFIX + "kernel"
+# What a subscriber of the overflow topic may declare for when even the room
+# reserved for overflow events is full: end the run, or count the lost event.
+OVERFLOW_SUBSCRIBER_POLICIES: tuple[str, ...] = ("fault", "drop_newest")
 
 
 class GraphError(ScenarioError):
@@ -112,6 +119,22 @@ class DriverSpec:
     capacity: int | None
 
 
+@dataclass(frozen=True)
+class OverflowSpec:
+    """Drops delivered as :class:`~capsule_actors.runtime.records.Drop` messages on ``topic``.
+
+    A drop on an edge is published when its policy is in ``policies`` and,
+    if ``edges`` is given, its ``"topic->subscriber"`` key is in ``edges``.
+    """
+
+    topic: str
+    policies: tuple[str, ...]
+    edges: tuple[str, ...] | None
+
+    def selects(self, edge_key: str, policy: str) -> bool:
+        return policy in self.policies and (self.edges is None or edge_key in self.edges)
+
+
 @dataclass
 class Graph:
     """The whole system's wiring, declared in one place.
@@ -126,6 +149,7 @@ class Graph:
     actors: dict[str, ActorSpec] = field(default_factory=dict)
     timers: dict[str, TimerSpec] = field(default_factory=dict)
     drivers: dict[str, DriverSpec] = field(default_factory=dict)
+    overflow: OverflowSpec | None = None
 
     def actor(self, name: str, factory: Callable[..., Actor] | str, *,
               capacity: int | None = None, inputs: Mapping[str, str],
@@ -162,6 +186,32 @@ class Graph:
             raise GraphError(f"timer {topic!r}: period must be > 0 and phase >= 0")
         self.timers[topic] = TimerSpec(topic, period_ns, phase_ns)
 
+    def overflow_topic(self, topic: str, *, policies: Iterable[str] = DROPPING_POLICIES,
+                       edges: Iterable[str] | None = None) -> None:
+        """Publish every selected drop as a :class:`Drop` message on ``topic``.
+
+        The kernel is the topic's producer. Subscribers (actors or drivers)
+        name ``topic`` in their inputs like any other; its events get room
+        reserved beyond the inbox capacity (``OVERFLOW_RESERVE`` per inbox), so
+        an actor whose own inbox is full still hears of its drops. Their edge
+        policy (``"fault"`` or ``"drop_newest"``) says what happens when even
+        that room is full. A ``fault``-policy drop delivered to at least one
+        subscriber does not end the run (the subscriber reacts); one nobody
+        hears of still raises ``ChannelOverflow``. Drops of overflow events
+        are never published again. ``edges`` limits delivery to those
+        ``"topic->subscriber"`` edges (checked at validation); at most one
+        overflow topic per graph.
+        """
+        self._claim(topic)
+        if self.overflow is not None:
+            raise GraphError(f"overflow topic {topic!r}: the graph already has "
+                             f"{self.overflow.topic!r}")
+        chosen = tuple(policies)
+        if not chosen or any(p not in DROPPING_POLICIES for p in chosen):
+            raise GraphError(f"overflow topic {topic!r}: policies {chosen!r} must be a non-empty "
+                             f"subset of {DROPPING_POLICIES}")
+        self.overflow = OverflowSpec(topic, chosen, None if edges is None else tuple(edges))
+
     def sink(self, name: str, *, topic: str, capacity: int | None = None,
              policy: str = "block", run: DriverFn) -> None:
         """A driver with one input: ``await run(ctx)`` consumes ``topic`` via ``ctx.receive()``."""
@@ -170,7 +220,8 @@ class Graph:
     def _claim(self, name: str) -> None:
         if not name or name.startswith(RUNTIME_TOPIC_PREFIX):
             raise GraphError(f"name {name!r} is empty or uses the reserved prefix")
-        if name in self.actors or name in self.drivers or name in self.timers:
+        if (name in self.actors or name in self.drivers or name in self.timers
+                or (self.overflow is not None and name == self.overflow.topic)):
             raise GraphError(f"name {name!r} declared twice")
 
     # ------------------------------------------------------------- validation
@@ -191,6 +242,8 @@ class Graph:
 
         for timer in self.timers.values():
             add(timer.topic, Tick, timer.topic)
+        if self.overflow is not None:
+            add(self.overflow.topic, Drop, OVERFLOW_PRODUCER)
         for drv in self.drivers.values():
             for topic, msg_type in drv.outputs.items():
                 add(topic, msg_type, drv.name)
@@ -225,6 +278,29 @@ class Graph:
             json.dumps(self.config, sort_keys=True)
         except TypeError as exc:
             raise GraphError(f"graph config is not JSON: {exc}") from exc
+        self._validate_overflow()
+
+    def _validate_overflow(self) -> None:
+        spec = self.overflow
+        if spec is None:
+            return
+        edges: dict[str, str] = {}
+        for name, inputs in [*((a.name, a.inputs) for a in self.actors.values()),
+                             *((d.name, d.inputs) for d in self.drivers.values())]:
+            for topic, policy in inputs.items():
+                if topic == spec.topic:
+                    if policy not in OVERFLOW_SUBSCRIBER_POLICIES:
+                        raise GraphError(f"{name!r}: overflow topic {topic!r} needs policy "
+                                         f"{' or '.join(OVERFLOW_SUBSCRIBER_POLICIES)} "
+                                         f"(no waiting inside a drop), got {policy!r}")
+                else:
+                    edges[f"{topic}->{name}"] = policy
+        for key in spec.edges or ():
+            if key not in edges:
+                raise GraphError(f"overflow topic {spec.topic!r}: no edge {key!r}")
+            if edges[key] not in spec.policies:
+                raise GraphError(f"overflow topic {spec.topic!r}: edge {key!r} has policy "
+                                 f"{edges[key]!r}, not one of {spec.policies}")
 
     def check_accepts(self, name: str, actor: Actor) -> None:
         """Refuse an actor instance whose ``accepts`` misses one of its input types."""
@@ -258,6 +334,9 @@ class Graph:
                                  "capacity": d.capacity} for d in self.drivers.values()},
             "timers": {t.topic: {"period_ns": t.period_ns, "phase_ns": t.phase_ns}
                        for t in self.timers.values()},
+            **({} if self.overflow is None else {"overflow": {
+                "topic": self.overflow.topic, "policies": list(self.overflow.policies),
+                "edges": None if self.overflow.edges is None else list(self.overflow.edges)}}),
         }
 
 

@@ -29,7 +29,7 @@ from capsule_actors.errors import CapsuleError, ChannelOverflow, SystemFault
 from capsule_actors.messages import Message
 from capsule_actors.runtime.clock import Clock, VirtualClock, WallClock, run_virtual, run_wall
 from capsule_actors.runtime.codec import encode
-from capsule_actors.runtime.graph import Actor, Graph, GraphError, resolve_factory
+from capsule_actors.runtime.graph import Actor, Graph, GraphError, OverflowSpec, resolve_factory
 from capsule_actors.runtime.recorder import Recorder, RecorderStats
 from capsule_actors.runtime.records import (
     CONSUMED_TOPIC_PREFIX,
@@ -44,6 +44,11 @@ from capsule_actors.runtime.records import (
 RUN_METADATA = "capsule_actors.run"
 RUN_END_METADATA = "capsule_actors.run_end"
 MAX_OUTPUTS_PER_MESSAGE = 1024  # a handler returning more is a bug, not a burst
+# Room per inbox beyond its capacity, for overflow events only (Graph.overflow_topic):
+# an actor whose own inbox overflowed still hears of it. A queued event is superseded
+# by the next one of the same edge, so this is room for 16 distinct overflowing edges
+# (the capsule wiring selects 8).
+OVERFLOW_RESERVE = 16
 # A year of clock time: far beyond any procedure, far inside int64 nanoseconds (292 years).
 MAX_RUN_DURATION_S = 365 * 86_400.0
 assert MAX_RUN_DURATION_S * 1e9 < 2**63
@@ -79,6 +84,16 @@ class _Inbox:
 
     def put_nowait(self, item: tuple[_Topic, int, Message]) -> None:
         assert len(self.items) < self.capacity
+        self._append(item)
+
+    def put_reserved(self, item: tuple[_Topic, int, Message]) -> bool:
+        """Queue an overflow event in the room beyond capacity; False when that is full too."""
+        if len(self.items) >= self.capacity + OVERFLOW_RESERVE:
+            return False
+        self._append(item)
+        return True
+
+    def _append(self, item: tuple[_Topic, int, Message]) -> None:
         self.items.append(item)
         waiter = self.waiter
         if waiter is not None:
@@ -228,6 +243,8 @@ class _Kernel:
         self.drop_records = 0
         self.supervision_records = 0
         self.start_ns = clock.now_ns()
+        self.overflow: OverflowSpec | None = graph.overflow
+        self.overflow_topic: _Topic | None = None
 
     # ------------------------------------------------------------- building
 
@@ -253,6 +270,8 @@ class _Kernel:
             self.driver_inboxes[drv.name] = inbox
             for topic, policy in drv.inputs.items():
                 self.topics[topic].edges.append(_Edge(drv.name, inbox, policy))
+        if self.overflow is not None:
+            self.overflow_topic = self.topics[self.overflow.topic]
 
     def attach_recorder(self, rec: Recorder) -> None:
         """Record from now on: run metadata, then one channel per topic and runtime record."""
@@ -303,18 +322,73 @@ class _Kernel:
                     del edge.inbox.items[i]
                     edge.inbox.put_nowait((topic, seq, msg))
                     break
-        edge.dropped += 1
-        now_ns = self.clock.now_ns()
-        if self.recorder is not None:
-            drop = Drop(stamp_ns=now_ns, topic=topic.name, topic_seq=lost_seq,
-                        subscriber=edge.subscriber, policy=edge.policy,
-                        dropped_total=edge.dropped)
-            self.recorder.write(self.drop_channel, now_ns, self.drop_records, encode(drop))
-            self.drop_records += 1
-        if edge.policy == "fault":
+        drop = self._record_drop(edge, topic, lost_seq)
+        heard = self._publish_overflow(edge, topic, drop)
+        if edge.policy == "fault" and not heard:
             raise ChannelOverflow(
                 f"topic {topic.name!r} -> {edge.subscriber!r}: inbox full "
-                f"(capacity {edge.inbox.capacity}) under fault policy at t={now_ns} ns")
+                f"(capacity {edge.inbox.capacity}) under fault policy at t={drop.stamp_ns} ns")
+
+    def _record_drop(self, edge: _Edge, topic: _Topic, lost_seq: int) -> Drop:
+        edge.dropped += 1
+        now_ns = self.clock.now_ns()
+        drop = Drop(stamp_ns=now_ns, topic=topic.name, topic_seq=lost_seq,
+                    subscriber=edge.subscriber, policy=edge.policy, dropped_total=edge.dropped)
+        if self.recorder is not None:
+            self.recorder.write(self.drop_channel, now_ns, self.drop_records, encode(drop))
+            self.drop_records += 1
+        return drop
+
+    def _publish_overflow(self, edge: _Edge, topic: _Topic, drop: Drop) -> bool:
+        """Publish ``drop`` on the overflow topic if the wiring selects it; True if heard.
+
+        Synchronous (called inside a delivery): each subscriber gets it in the
+        room reserved beyond its capacity. Where even that is full, the
+        subscriber's own policy for the overflow topic applies: the lost event
+        is recorded on ``_rt/drops`` (never published again) and ``fault``
+        ends the run.
+        """
+        out = self.overflow_topic
+        spec = self.overflow
+        if out is None or spec is None or topic is out:
+            return False
+        if not spec.selects(f"{topic.name}->{edge.subscriber}", edge.policy):
+            return False
+        seq = self.stamp(out, drop)
+        heard = False
+        for sub in out.edges:
+            if self._supersede(sub, out, seq, drop) or sub.inbox.put_reserved((out, seq, drop)):
+                heard = True
+                continue
+            lost = self._record_drop(sub, out, seq)
+            if sub.policy == "fault":
+                raise ChannelOverflow(
+                    f"overflow topic {out.name!r} -> {sub.subscriber!r}: inbox and its reserve "
+                    f"full at t={lost.stamp_ns} ns (event for {topic.name!r} -> "
+                    f"{edge.subscriber!r})")
+        return heard
+
+    def _supersede(self, sub: _Edge, out: _Topic, seq: int, drop: Drop) -> bool:
+        """Replace a still-queued event of the same edge by ``drop`` (its newer count).
+
+        So a burst of drops on one edge takes one reserved slot per subscriber,
+        not one per drop; the superseded event is recorded as dropped.
+        """
+        items = sub.inbox.items
+        for i, (topic, old_seq, old) in enumerate(items):
+            if (topic is out and isinstance(old, Drop) and old.topic == drop.topic
+                    and old.subscriber == drop.subscriber):
+                items[i] = (out, seq, drop)
+                lost = Drop(stamp_ns=drop.stamp_ns, topic=out.name, topic_seq=old_seq,
+                            subscriber=sub.subscriber, policy="drop_oldest",
+                            dropped_total=sub.dropped + 1)
+                sub.dropped += 1
+                if self.recorder is not None:
+                    self.recorder.write(self.drop_channel, drop.stamp_ns, self.drop_records,
+                                        encode(lost))
+                    self.drop_records += 1
+                return True
+        return False
 
     async def run_actor(self, state: _ActorState) -> None:
         inbox = state.inbox
