@@ -13,8 +13,10 @@ Two roles are kept apart, as in :mod:`capsule_actors.experiments`:
   evaluator.
 
 At each waypoint the window-search tracker (:mod:`capsule_actors.tracker`)
-is started at the distance the model predicts and run over
-``ascans_per_waypoint`` A-scans; the capsule point is then estimated with
+is started at the distance the model predicts (+-0.5 mm) and run over
+A-scans until three find the tissue (the procedure's protocol); where the
+structure found is lens material lining the bag, its last layer is the
+capsule (:func:`layer_edges`). The capsule point is then estimated with
 the paper's Eq. (tissueEst): ``p = tip + z (d_tip + d)`` from the planner's
 forward kinematics and registration. Its localisation error is the
 Euclidean distance to the true capsule surface
@@ -29,19 +31,29 @@ What is simulated and what is assumed (see docs/planning.md):
   along the OCT beam of ``vscan_sigma_m`` (42 um: the paper's RMS after
   spatial calibration, Table III) -- the V-scan rendering, segmentation and
   refraction correction are not run here;
-* the planner uses the scenario's true registration and pupil, the nominal
-  link parameters (the world has the scenario's hidden link errors) and the
-  true ``d_tip`` as if fibre-offset calibration (Step 3) had found it.
+* the planner's registration and link parameters come from a simulated
+  pre-operative registration (:func:`simulate_registration`): the tooltip
+  and axis at ``REGISTRATION_POSES`` poses of the true arm, detected with the
+  tooltip detector's measured error, then the imaging engineer's
+  :func:`~capsule_actors.registration.register_robot_to_oct` and
+  :func:`~capsule_actors.registration.calibrate_kinematics` (the joint fit
+  of the registration and the identifiable link parameters), as the
+  procedure's registration step does. ``kinematics="nominal"`` keeps the
+  nominal links and the registration fitted with them (the old behaviour,
+  for comparison);
+* the pupil is the scenario's true pupil and ``d_tip`` the true one, as if
+  fibre-offset calibration (Step 3) had found it.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from capsule_actors import ascan
 from capsule_actors.ascan_model import AScanConfig, synthesize_ascan
 from capsule_actors.capsule_model import (
     CapsuleFit,
@@ -52,13 +64,21 @@ from capsule_actors.capsule_model import (
 from capsule_actors.eye import EyeModel
 from capsule_actors.geometry import Ellipsoid, apply_rotation, apply_transform
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
+from capsule_actors.refraction import LENS_INDEX
 from capsule_actors.tracker import TrackerConfig, TrackerState, track
 from capsule_actors.waypoints import REGION_EQUATORIAL, REGION_PUPILLARY, PupilAperture
 
 VSCAN_SIGMA_M = 42e-6  # paper Table III: RMS error after spatial calibration
 VSCAN_SPACING_M = 0.1e-3  # 100 um between transpupillary capsule points (V-scan step 50 um)
-ASCANS_PER_WAYPOINT = 3  # 0.15 s dwell at 20 Hz: the tracker converges in one
 MAX_WAYPOINTS = 5000
+# Simulated pre-operative registration (what the procedure's registration
+# step does with rendered V-scans): the run's default pose count, and the
+# tooltip detector's measured error on rendered tool V-scans (docs/imaging.md:
+# tip 7.2 um RMS 3-D, axis 0.66 mrad RMS), split evenly over the components.
+REGISTRATION_POSES = 12
+TOOLTIP_SIGMA_M = 7.2e-6 / np.sqrt(3.0)
+TOOL_AXIS_SIGMA_RAD = 0.66e-3 / np.sqrt(2.0)
+KINEMATICS_MODES = ("calibrated", "nominal")
 
 
 @dataclass(frozen=True)
@@ -74,6 +94,7 @@ class PlanningScene:
     start_q: NDArray[np.float64]
     tool_diameter_m: float
     fiber_offset_m: float
+    registration: SimulatedRegistration | None = None
 
     @property
     def capsule(self) -> Ellipsoid:
@@ -100,13 +121,19 @@ class MappingResult:
     ``points_in_oct_m`` (n, 3) estimated capsule points (NaN where the
     tracker found nothing), ``found`` (n,) bool, ``error_m`` (n,) distance of
     each estimate to the true capsule (NaN where not found), ``region`` (n,)
-    ``REGION_*`` of the planned target.
+    ``REGION_*`` of the planned target. ``n_ascans`` (n,) A-scans taken;
+    ``lens_led`` (n,) the structure found has lens material in front of the
+    capsule; ``unresolved`` (n,) a find dropped because the capsule behind the
+    lens was not resolved (see :func:`simulate_mapping`).
     """
 
     points_in_oct_m: NDArray[np.float64]
     found: NDArray[np.bool_]
     error_m: NDArray[np.float64]
     region: NDArray[np.int64]
+    n_ascans: NDArray[np.int64] | None = None
+    lens_led: NDArray[np.bool_] | None = None
+    unresolved: NDArray[np.bool_] | None = None
 
     def rms_m(self, region: int | None = None) -> float:
         sel = self.found if region is None else self.found & (self.region == region)
@@ -130,13 +157,107 @@ def transpupillary_points(eye: EyeModel, rng: np.random.Generator,
     return vis + noise
 
 
-def scene_from_scenario(scenario: Any) -> tuple[PlanningScene, MappingWorld]:
-    """Planner's knowledge and the simulated world of a scenario.
+@dataclass(frozen=True)
+class SimulatedRegistration:
+    """Outcome of :func:`simulate_registration` (planner's view and its hidden check).
+
+    ``params`` / ``oct_from_base``: what the planner uses (calibrated, or
+    nominal links with their registration); ``residual_rms_m`` the fit's tip
+    residual; ``tip_error_rms_m`` the true-vs-predicted tooltip error at
+    ``n_check`` fresh poses (hidden truth, evaluation only); ``identified``
+    the link parameters estimated.
+    """
+
+    kinematics: str
+    params: KinematicParams
+    oct_from_base: NDArray[np.float64]
+    residual_rms_m: float
+    tip_error_rms_m: float
+    n_poses: int
+    n_check: int
+    identified: tuple[str, ...]
+
+
+def simulate_registration(scenario: Any, rng: np.random.Generator,
+                          kinematics: str = "calibrated",
+                          n_poses: int = REGISTRATION_POSES) -> SimulatedRegistration:
+    """Pre-operative registration (and kinematic calibration) of a scenario's arm.
+
+    Poses from :func:`~capsule_actors.registration.choose_registration_poses`
+    on the true arm (where the operator jogs it) in the transpupillary field
+    of view; each detection is the true tooltip and axis plus the detector's
+    measured error; the fits see the commanded joints and the nominal links.
 
     Raises
     ------
     ValueError
-        When the transpupillary fit fails (message says why).
+        When pose selection or a fit fails, or ``kinematics`` is unknown.
+    """
+    from capsule_actors.registration import (
+        calibrate_kinematics,
+        choose_registration_poses,
+        register_robot_to_oct,
+    )
+
+    if kinematics not in KINEMATICS_MODES:
+        raise ValueError(f"kinematics: expected one of {KINEMATICS_MODES}, got {kinematics!r}")
+    tp = scenario.transpupillary_oct
+    fov_min = (-tp.field_of_view_m[0] / 2, -tp.field_of_view_m[1] / 2, tp.z_actuator_m)
+    fov_max = (tp.field_of_view_m[0] / 2, tp.field_of_view_m[1] / 2,
+               tp.z_actuator_m + tp.depth_range_m)
+    true_kin = scenario.true_kinematics()
+    o_from_b = scenario.robot.true_oct_from_base()
+    stage = np.asarray(scenario.robot.stage_m, dtype=np.float64)
+    limits = JointLimits()
+    nominal = KinematicParams.nominal()
+
+    def tools(q: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
+        fk = forward_kinematics(q, true_kin, stage)
+        return apply_transform(o_from_b, fk[:, :3, 3]), apply_rotation(o_from_b, fk[:, :3, 2])
+
+    sel = choose_registration_poses(n_poses, true_kin, o_from_b, fov_min, fov_max, limits,
+                                    stage, seed=int(rng.integers(0, 2**31 - 1)))
+    if not sel.ok:
+        raise ValueError(f"registration: pose selection failed ({sel.reason})")
+    tips, axes = tools(sel.q)
+    tips = tips + rng.normal(0.0, TOOLTIP_SIGMA_M, tips.shape)
+    axes = axes + rng.normal(0.0, TOOL_AXIS_SIGMA_RAD, axes.shape)
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    fk = forward_kinematics(sel.q, nominal, stage)
+    reg = register_robot_to_oct(tips, axes, fk[:, :3, 3], fk[:, :3, 2])
+    if not reg.ok:
+        raise ValueError(f"registration: fit failed ({reg.reason})")
+    params, t, resid, ident = nominal, reg.oct_from_base, reg.residual_rms_m, ()
+    if kinematics == "calibrated":
+        cal = calibrate_kinematics(sel.q, tips, axes, nominal, reg, stage)
+        if not cal.ok:
+            raise ValueError(f"registration: kinematic calibration failed ({cal.reason})")
+        params, t, resid, ident = cal.params, cal.oct_from_base, cal.residual_rms_m, \
+            cal.identified
+    check = choose_registration_poses(20, true_kin, o_from_b, fov_min, fov_max, limits, stage,
+                                      seed=int(rng.integers(0, 2**31 - 1)))
+    err = float("nan")
+    if check.ok:
+        fk_c = forward_kinematics(check.q, params, stage)
+        err = float(np.sqrt(np.mean(np.sum(
+            (apply_transform(t, fk_c[:, :3, 3]) - tools(check.q)[0]) ** 2, axis=1))))
+    return SimulatedRegistration(kinematics, params, t, float(resid), err, len(sel.q),
+                                 len(check.q) if check.ok else 0, tuple(ident))
+
+
+def scene_from_scenario(scenario: Any, kinematics: str = "calibrated"
+                        ) -> tuple[PlanningScene, MappingWorld]:
+    """Planner's knowledge and the simulated world of a scenario.
+
+    ``kinematics``: ``"calibrated"`` (default) -- the registration and link
+    parameters of :func:`simulate_registration` with kinematic calibration;
+    ``"nominal"`` -- nominal links and their registration. The simulated
+    registration is in :attr:`PlanningScene.registration`.
+
+    Raises
+    ------
+    ValueError
+        When the transpupillary fit or the registration fails (message says why).
     """
     eye = EyeModel.from_scenario(scenario)
     points = transpupillary_points(eye, scenario.rng("planning.vscan"))
@@ -148,11 +269,13 @@ def scene_from_scenario(scenario: Any) -> tuple[PlanningScene, MappingWorld]:
                           scenario.eye.iris_thickness_m)
     o_from_b = scenario.robot.true_oct_from_base()
     stage = np.asarray(scenario.robot.stage_m, dtype=np.float64)
-    scene = PlanningScene(capsule_fit=fit, pupil=pupil, oct_from_base=o_from_b,
-                          params=KinematicParams.nominal(), limits=JointLimits(), stage_m=stage,
+    reg = simulate_registration(scenario, scenario.rng("planning.registration"), kinematics)
+    scene = PlanningScene(capsule_fit=fit, pupil=pupil, oct_from_base=reg.oct_from_base,
+                          params=reg.params, limits=JointLimits(), stage_m=stage,
                           start_q=scenario.robot.initial_joints,
                           tool_diameter_m=float(scenario.robot.tool_diameter_m),
-                          fiber_offset_m=float(scenario.noise.fiber_offset_m))
+                          fiber_offset_m=float(scenario.noise.fiber_offset_m),
+                          registration=reg)
     tracker = TrackerConfig().with_refractive_index(float(scenario.eye.medium_index))
     world = MappingWorld(eye=eye, oct_from_base=o_from_b, params=scenario.true_kinematics(),
                          fiber_offset_m=float(scenario.noise.fiber_offset_m),
@@ -168,13 +291,112 @@ def _fiber_rays(q: NDArray[np.float64], params: KinematicParams, oct_from_base: 
     return faces, axes
 
 
+# The scan's A-scan protocol, as the procedure's scanning step runs it
+# (actors/_steps.py): the tracker re-centred on the planned distance with a
+# +-0.5 mm window, A-scans until ``FOUND_PER_WAYPOINT`` found the tissue or
+# ``MAX_ASCANS_PER_WAYPOINT`` (2 s at 20 Hz) passed; the median is used.
+PLANNED_WINDOW_M = 0.5e-3
+FOUND_PER_WAYPOINT = 3
+MAX_ASCANS_PER_WAYPOINT = 40
+# Layers of one structure along an A-scan (residual lens material lining the
+# capsule): samples of the low-passed signal below the tracker's threshold
+# for fewer than _BRIDGE_SAMPLES do not end it (speckle dips); it is at most
+# _MAX_STRUCTURE_M long (optical). A thin bright layer at its end (the
+# posterior capsule behind the lens) is looked for in its last _TAIL_M and
+# counts when its peak exceeds _TAIL_RATIO x the median and the maximum of
+# the structure's first _TAIL_M (an opaque layer, the phantom's capsule, is
+# brightest at its front and decays). Measured on the pig A-scans: lens
+# ~30-45, capsule peak ~100-250, noise floor 1 (so 2x leaves room for the
+# lens speckle after the 40 um low-pass). Same rule as the V-scan
+# segmentation's "last layer of a structure".
+_BRIDGE_SAMPLES = 3
+_MAX_STRUCTURE_M = 2.0e-3
+_TAIL_M = 75e-6
+_TAIL_RATIO = 2.0
+EDGE_MODES = ("capsule", "first")
+
+
+@dataclass(frozen=True)
+class LayerEdges:
+    """Edges of the structure an A-scan found (optical distances from the fibre face, m).
+
+    ``front_m`` its first rising edge (what the tracker follows); ``last_m``
+    the rising edge of its last layer (the capsule behind lens material;
+    equal to ``front_m`` when the structure has one layer); ``lens_led``
+    whether a weaker layer leads into it.
+    """
+
+    front_m: float
+    last_m: float
+    lens_led: bool
+
+
+def layer_edges(samples: ArrayLike, sample_spacing_m: float, optical_hint_m: float,
+                config: TrackerConfig) -> LayerEdges | None:
+    """The structure at ``optical_hint_m`` (a tracker find) and its front and last layer.
+
+    The structure is the run of the low-passed A-scan above the tracker's
+    threshold that contains (or starts just after) the hint. ``None`` when
+    there is none.
+    """
+    raw = ascan.as_ascan(samples)
+    dz = float(sample_spacing_m)
+    lp = ascan.low_pass(raw, dz, config.cutoff_length_m, config.filter_order)
+    thr = ascan.noise_floor(raw, config.tail_fraction) * config.gain
+    above = lp > thr
+    n = raw.size
+    k = int(np.clip(round(optical_hint_m / dz), 0, n - 1))
+    if not above[k]:
+        nxt = np.flatnonzero(above[k:k + _BRIDGE_SAMPLES + 4])
+        if nxt.size == 0:
+            return None
+        k += int(nxt[0])
+    lo = k
+    while lo > 0:  # back to the structure's front (across short dips)
+        prev = above[max(0, lo - 1 - _BRIDGE_SAMPLES):lo]
+        if not prev.any():
+            break
+        lo = max(0, lo - 1 - _BRIDGE_SAMPLES) + int(np.flatnonzero(prev)[0])
+    cap = lo + round(_MAX_STRUCTURE_M / dz)
+    hi = k
+    while hi < min(n - 1, cap):
+        ahead = above[hi + 1:hi + 2 + _BRIDGE_SAMPLES]
+        if not ahead.any():
+            break
+        hi = hi + 1 + int(np.flatnonzero(ahead)[-1])
+    g = ascan.slope(lp, dz)
+    e = max(1, round(config.edge_half_width_m / dz))
+
+    def edge_before(i: int) -> float:
+        a, b = max(0, i - e), min(n, i + 1)
+        j = a + int(np.argmax(g[a:b]))
+        if not 0 < j < n - 1:
+            return j * dz
+        den = g[j - 1] - 2.0 * g[j] + g[j + 1]
+        off = float(np.clip(0.5 * (g[j - 1] - g[j + 1]) / den, -0.5, 0.5)) if den < 0 else 0.0
+        return (j + off) * dz
+
+    front = edge_before(min(n - 1, lo + e // 2))
+    t = max(2, round(_TAIL_M / dz))
+    if hi - lo + 1 < 2 * t:
+        return LayerEdges(front, front, False)
+    head = lp[lo:lo + t]
+    tail_peak = lo + (hi - t + 1 - lo) + int(np.argmax(lp[hi - t + 1:hi + 1]))
+    if lp[tail_peak] > _TAIL_RATIO * float(np.median(head)) and lp[tail_peak] > float(head.max()):
+        return LayerEdges(front, edge_before(tail_peak), True)
+    return LayerEdges(front, front, False)
+
+
 def simulate_mapping(
     scene: PlanningScene,
     world: MappingWorld,
     q: ArrayLike,
     region: ArrayLike,
     rng: np.random.Generator,
-    ascans_per_waypoint: int = ASCANS_PER_WAYPOINT,
+    found_per_waypoint: int = FOUND_PER_WAYPOINT,
+    max_ascans_per_waypoint: int = MAX_ASCANS_PER_WAYPOINT,
+    window_m: float = PLANNED_WINDOW_M,
+    edge: str = "capsule",
 ) -> MappingResult:
     """Visit the waypoints ``q`` (n, 4) in order and localise the capsule at each.
 
@@ -188,8 +410,17 @@ def simulate_mapping(
         ``REGION_*`` of each waypoint.
     rng : numpy.random.Generator
         A-scan speckle and detection noise.
-    ascans_per_waypoint : int
-        Tracker steps at each waypoint, 1..100; the last distance is used.
+    found_per_waypoint, max_ascans_per_waypoint : int
+        A-scans are taken until this many found the tissue (1..100) or the
+        maximum (1..400) passed; the median of the found ones is used.
+    window_m : float
+        Physical half-width of the tracker's first search window around the
+        distance the model predicts (it grows by the tracker's rule on a miss).
+    edge : ``"capsule"`` | ``"first"``
+        Which edge is the capsule point: the last layer of the structure
+        found (the capsule behind residual lens, :func:`layer_edges`; the
+        lens layer walked at ``refraction.LENS_INDEX``), or the tracker's
+        first surface (the old behaviour).
     """
     qa = np.asarray(q, dtype=np.float64)
     reg = np.asarray(region, dtype=np.int64)
@@ -199,8 +430,17 @@ def simulate_mapping(
         raise ValueError(f"q: expected 1..{MAX_WAYPOINTS} waypoints, got {qa.shape[0]}")
     if reg.shape != (qa.shape[0],):
         raise ValueError(f"region: expected ({qa.shape[0]},), got {reg.shape}")
-    if not 1 <= ascans_per_waypoint <= 100:
-        raise ValueError(f"ascans_per_waypoint: expected 1..100, got {ascans_per_waypoint}")
+    if not 1 <= found_per_waypoint <= 100:
+        raise ValueError(f"found_per_waypoint: expected 1..100, got {found_per_waypoint}")
+    if not found_per_waypoint <= max_ascans_per_waypoint <= 400:
+        raise ValueError(f"max_ascans_per_waypoint: expected {found_per_waypoint}..400, got "
+                         f"{max_ascans_per_waypoint}")
+    if not (np.isfinite(window_m) and 10e-6 <= window_m <= 5e-3):
+        raise ValueError(f"window_m: expected 10 um..5 mm, got {window_m}")
+    if edge not in EDGE_MODES:
+        raise ValueError(f"edge: expected one of {EDGE_MODES}, got {edge!r}")
+    n_med = world.tracker.refractive_index
+    tcfg = replace(world.tracker, initial_window_half_width_m=window_m * n_med)
     true_face, true_axis = _fiber_rays(qa, world.params, world.oct_from_base, scene.stage_m,
                                        world.fiber_offset_m)
     est_face, est_axis = _fiber_rays(qa, scene.params, scene.oct_from_base, scene.stage_m,
@@ -208,22 +448,51 @@ def simulate_mapping(
     _, t_model = scene.capsule.ray_intersect(est_face, est_axis)
     points = np.full((len(qa), 3), np.nan)
     found = np.zeros(len(qa), dtype=bool)
+    n_ascans = np.zeros(len(qa), dtype=np.int64)
+    lens_led = np.zeros(len(qa), dtype=bool)
     for i in range(len(qa)):
         expected = float(t_model[i]) if np.isfinite(t_model[i]) and t_model[i] > 0 else None
         if expected is None:
             continue
-        state = TrackerState.start(expected, world.tracker)
-        last = None
-        for _ in range(ascans_per_waypoint):
+        state = TrackerState.start(expected, tcfg)
+        dist: list[float] = []
+        led = 0
+        for _ in range(max_ascans_per_waypoint):
             scan = synthesize_ascan(world.eye, true_face[i], true_axis[i], world.ascan, rng)
-            state, last = track(state, scan.samples, scan.sample_spacing_m, world.tracker)
-        if last is not None and last.found:
+            n_ascans[i] += 1
+            state, last = track(state, scan.samples, scan.sample_spacing_m, tcfg)
+            if not last.found:
+                continue
+            d = last.distance_m
+            if edge == "capsule":
+                layers = layer_edges(scan.samples, scan.sample_spacing_m,
+                                     last.optical_distance_m, tcfg)
+                if layers is None:
+                    continue
+                if layers.lens_led:  # the lens layer walked at its index
+                    hint = last.optical_distance_m
+                    d = hint / n_med + max(layers.last_m - hint, 0.0) / LENS_INDEX
+                    led += 1
+            dist.append(d)
+            if len(dist) >= found_per_waypoint:
+                break
+        if dist:
             found[i] = True
-            points[i] = est_face[i] + est_axis[i] * last.distance_m
+            lens_led[i] = 2 * led > len(dist)
+            points[i] = est_face[i] + est_axis[i] * float(np.median(dist))
+    unresolved = np.zeros(len(qa), dtype=bool)
+    if edge == "capsule" and 2 * int(lens_led.sum()) > int(found.sum()):
+        # Most finds show lens material in front of the capsule: the lens lines
+        # the bag, so a find without it is a lens front whose capsule was not
+        # resolved (long oblique paths through the layer): not a capsule point.
+        unresolved = found & ~lens_led
+        found &= ~unresolved
+        points[unresolved] = np.nan
     err = np.full(len(qa), np.nan)
     if np.any(found):
         err[found] = np.abs(world.eye.capsule_surface.signed_distance(points[found]))
-    return MappingResult(points_in_oct_m=points, found=found, error_m=err, region=reg)
+    return MappingResult(points_in_oct_m=points, found=found, error_m=err, region=reg,
+                         n_ascans=n_ascans, lens_led=lens_led, unresolved=unresolved)
 
 
 @dataclass(frozen=True)
@@ -236,7 +505,7 @@ class ModellingError:
     capsule (dense points of the posterior and equatorial capsule up to the
     iris) to the model, from the hidden truth; ``*_equatorial_truth_rms_m``
     the same over the truth points outside the pupil radius (hidden from the
-    transpupillary OCT).
+    transpupillary OCT), ``*_pupillary_truth_rms_m`` over those inside it.
     """
 
     refit: CapsuleFit
@@ -247,6 +516,8 @@ class ModellingError:
     n_points: int
     without_equatorial_truth_rms_m: float = float("nan")
     with_equatorial_truth_rms_m: float = float("nan")
+    without_pupillary_truth_rms_m: float = float("nan")
+    with_pupillary_truth_rms_m: float = float("nan")
 
 
 def refit_with_mapping(
@@ -271,6 +542,7 @@ def refit_with_mapping(
     rel = truth - eye.pupil_center_m
     radial = np.linalg.norm(rel - np.outer(rel @ eye.axis, eye.axis), axis=1)
     equatorial = truth[radial >= eye.pupil_radius_m]
+    pupillary = truth[radial < eye.pupil_radius_m]
 
     def rms(e: Ellipsoid, p: NDArray[np.float64]) -> float:
         if len(p) == 0:
@@ -286,18 +558,24 @@ def refit_with_mapping(
         n_points=len(pts),
         without_equatorial_truth_rms_m=rms(scene.capsule, equatorial),
         with_equatorial_truth_rms_m=rms(refit.ellipsoid, equatorial),
+        without_pupillary_truth_rms_m=rms(scene.capsule, pupillary),
+        with_pupillary_truth_rms_m=rms(refit.ellipsoid, pupillary),
     )
 
 
 __all__ = [
     "REGION_EQUATORIAL",
     "REGION_PUPILLARY",
+    "LayerEdges",
     "MappingResult",
     "MappingWorld",
     "ModellingError",
     "PlanningScene",
+    "SimulatedRegistration",
+    "layer_edges",
     "refit_with_mapping",
     "scene_from_scenario",
     "simulate_mapping",
+    "simulate_registration",
     "transpupillary_points",
 ]

@@ -32,14 +32,15 @@ def test_every_waypoint_localises_the_capsule(phantom) -> None:
     m = simulate_mapping(scene, world, q, region, s.rng("test.ascan"))
     assert m.found.all()
     assert np.any(region == REGION_EQUATORIAL)
-    # the planner's arm is nominal while the world's has tens of um of link
-    # error: the error is that order, far below the 1 mm stand-off
-    assert 5e-6 < m.rms_m() < 200e-6
+    # the planner's arm is calibrated (a few um of tip error left of the
+    # world's tens of um of link error): far below the 1 mm stand-off
+    assert 1e-6 < m.rms_m() < 50e-6
 
 
 def test_without_model_error_localisation_is_at_the_ascan_precision(phantom) -> None:
     s, scene, world, q, region = phantom
-    exact = replace(world, params=scene.params)  # the arm is exactly as the planner knows it
+    # the arm and its registration exactly as the planner knows them
+    exact = replace(world, params=scene.params, oct_from_base=scene.oct_from_base)
     m = simulate_mapping(scene, exact, q, region, s.rng("test.ascan"))
     assert m.found.all()
     # speckle-limited edge detection: the paper's 5.6 um precision, 7 um accuracy
@@ -61,5 +62,30 @@ def test_mapping_rejects_bad_input(phantom) -> None:
     s, scene, world, q, region = phantom
     with pytest.raises(ValueError, match="region"):
         simulate_mapping(scene, world, q, region[:-1], s.rng("x"))
-    with pytest.raises(ValueError, match="ascans_per_waypoint"):
-        simulate_mapping(scene, world, q, region, s.rng("x"), ascans_per_waypoint=0)
+    with pytest.raises(ValueError, match="found_per_waypoint"):
+        simulate_mapping(scene, world, q, region, s.rng("x"), found_per_waypoint=0)
+    with pytest.raises(ValueError, match="edge"):
+        simulate_mapping(scene, world, q, region, s.rng("x"), edge="middle")
+
+
+def test_calibrated_kinematics_localise_better_than_nominal() -> None:
+    s = load_scenario()
+    errors = {}
+    for kin in ("nominal", "calibrated"):
+        scene, world = scene_from_scenario(s, kin)
+        assert scene.registration is not None
+        assert scene.registration.kinematics == kin
+        wp = generate_waypoints(scene.capsule, scene.pupil, scene.oct_from_base, scene.params,
+                                scene.limits, WaypointConfig(np.deg2rad(6.0)), scene.stage_m)
+        m = simulate_mapping(scene, world, wp.q, wp.region, s.rng("test.ascan"))
+        assert m.found.all()
+        errors[kin] = (m.rms_m(), scene.registration.tip_error_rms_m)
+    # the scenario's link errors leave tens of um at the tip with the nominal
+    # arm; the joint registration + calibration removes most of it
+    assert errors["calibrated"][1] < 0.5 * errors["nominal"][1]
+    assert errors["calibrated"][0] < 0.5 * errors["nominal"][0]
+
+
+def test_unknown_kinematics_mode_is_refused() -> None:
+    with pytest.raises(ValueError, match="kinematics"):
+        scene_from_scenario(load_scenario(), "true")

@@ -59,3 +59,65 @@ def test_refit_with_equatorial_points_reduces_the_equatorial_modelling_error(see
     heavy = refit_with_mapping(scene, world, m, intraocular_weight=10.0)
     assert heavy.with_equatorial_truth_rms_m < 0.85 * heavy.without_equatorial_truth_rms_m
     assert heavy.with_truth_rms_m < heavy.without_truth_rms_m
+
+
+@pytest.fixture(scope="module")
+def pig_scan():
+    from capsule_actors.tour import joint_costs, solve_local
+    from capsule_actors.waypoints import WaypointConfig, generate_waypoints
+
+    s = load_scenario(PIG)
+    scene, world = scene_from_scenario(s)
+    wp = generate_waypoints(scene.capsule, scene.pupil, scene.oct_from_base, scene.params,
+                            scene.limits, WaypointConfig(np.deg2rad(8.0)), scene.stage_m)
+    tour = solve_local(joint_costs(scene.start_q, wp.q), wp.q)
+    return s, scene, world, wp.q[tour.order], wp.region[tour.order]
+
+
+def test_layer_edges_find_the_capsule_behind_the_residual_lens(pig_scan) -> None:
+    from capsule_actors.ascan_model import synthesize_ascan
+    from capsule_actors.eye import SURFACE_CAPSULE, SURFACE_RESIDUAL_LENS
+    from capsule_actors.mapping import _fiber_rays, layer_edges
+    from capsule_actors.tracker import TrackerState, track
+
+    _, scene, world, q, _ = pig_scan
+    faces, axes = _fiber_rays(q[:8], world.params, world.oct_from_base, scene.stage_m,
+                              world.fiber_offset_m)
+    rng = np.random.default_rng(5)
+    checked = 0
+    for face, axis in zip(faces, axes, strict=True):
+        scan = synthesize_ascan(world.eye, face, axis, world.ascan, rng)
+        kinds = scan.trace.kind[0]
+        if scan.surface_kind != "residual_lens" or np.degrees(scan.incidence_angle_rad) > 45:
+            continue
+        opt = scan.trace.optical_path_m[0]
+        lens_front = opt[np.flatnonzero(kinds == SURFACE_RESIDUAL_LENS)[0]]
+        capsule = opt[np.flatnonzero(kinds == SURFACE_CAPSULE)[0]]
+        state = TrackerState.start(scan.true_distance_m, world.tracker)
+        state, res = track(state, scan.samples, scan.sample_spacing_m, world.tracker)
+        assert res.found
+        # the tracker follows the first surface: the lens, ~150 um before the capsule
+        assert abs(res.optical_distance_m - lens_front) < 30e-6
+        edges = layer_edges(scan.samples, scan.sample_spacing_m, res.optical_distance_m,
+                            world.tracker)
+        assert edges is not None
+        assert edges.lens_led
+        assert abs(edges.last_m - capsule) < 30e-6
+        checked += 1
+    assert checked >= 3
+
+
+def test_pig_scan_localises_the_capsule_not_the_lens_front(pig_scan) -> None:
+    from capsule_actors.mapping import simulate_mapping
+
+    s, scene, world, q, region = pig_scan
+    q, region = q[:40], region[:40]
+    first = simulate_mapping(scene, world, q, region, s.rng("test.ascan"), edge="first")
+    capsule = simulate_mapping(scene, world, q, region, s.rng("test.ascan"))
+    # the first edge is the residual lens (150 um thick): ~150 um off the capsule
+    assert first.rms_m() > 100e-6
+    assert capsule.rms_m() < 25e-6
+    assert capsule.lens_led.sum() >= 0.8 * len(q)
+    # a find is either behind lens material or dropped as unresolved
+    assert np.all(capsule.lens_led[capsule.found])
+    assert not np.any(capsule.found & capsule.unresolved)

@@ -24,7 +24,7 @@ from typing import Any
 DEFAULT_ALPHA_DEG = 3.0  # the paper's choice
 TOUR_TIME_LIMIT_S = 0.3  # fast_tsp budget; polishing adds ~0.05-0.15 s at alpha = 2 deg
 MAX_SWEEP = 12
-SCAN_DWELL_S = 0.15  # three A-scans at 20 Hz per waypoint (mapping.ASCANS_PER_WAYPOINT)
+SCAN_DWELL_S = 0.15  # three found A-scans at 20 Hz per waypoint (mapping.FOUND_PER_WAYPOINT)
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -43,6 +43,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--no-map", action="store_true",
                         help="skip the simulated mapping (and the cleaning that needs it)")
     parser.add_argument("--no-clean", action="store_true", help="skip the cleaning sweep")
+    parser.add_argument("--kinematics", choices=("calibrated", "nominal"), default="calibrated",
+                        help="link parameters of the planner after the simulated registration: "
+                             "calibrated (joint registration + kinematic calibration, default) "
+                             "or nominal (registration with the design links)")
     parser.add_argument("--clean-speed", type=float, metavar="MM_S",
                         help="cleaning surface speed in mm/s (default: the measured safe "
                              "speed, cleaning.DEFAULT_SURFACE_SPEED_M_S)")
@@ -169,6 +173,10 @@ def _alpha_record(scene: Any, world: Any, res: dict[str, Any], do_map: bool,
         model = me.refit.ellipsoid
         rec["localisation"] = {
             "found": int(m.found.sum()),
+            "capsule_behind_lens": int(m.lens_led.sum()),
+            "unresolved_behind_lens": int(m.unresolved.sum()),
+            "nothing_found": int((~m.found & ~m.unresolved).sum()),
+            "ascans": int(m.n_ascans.sum()),
             "rms_um": m.rms_m() * 1e6,
             "pupillary_rms_um": m.rms_m(REGION_PUPILLARY) * 1e6,
             "equatorial_rms_um": m.rms_m(REGION_EQUATORIAL) * 1e6,
@@ -178,6 +186,12 @@ def _alpha_record(scene: Any, world: Any, res: dict[str, Any], do_map: bool,
             "with_intraocular_at_points_rms_um": me.with_at_points_rms_m * 1e6,
             "without_intraocular_vs_truth_rms_um": me.without_truth_rms_m * 1e6,
             "with_intraocular_vs_truth_rms_um": me.with_truth_rms_m * 1e6,
+            "without_intraocular_vs_truth_pupillary_rms_um":
+                me.without_pupillary_truth_rms_m * 1e6,
+            "with_intraocular_vs_truth_pupillary_rms_um": me.with_pupillary_truth_rms_m * 1e6,
+            "without_intraocular_vs_truth_equatorial_rms_um":
+                me.without_equatorial_truth_rms_m * 1e6,
+            "with_intraocular_vs_truth_equatorial_rms_um": me.with_equatorial_truth_rms_m * 1e6,
             "intraocular_points": me.n_points,
         }
     joints = [[math.degrees(r[0]), math.degrees(r[1]), r[2] * 1e3, math.degrees(r[3])]
@@ -282,6 +296,13 @@ def _clean_record(scene: Any, model: Any, alpha_deg: float, speed_m_s: float | N
     return rec
 
 
+def _registration_record(reg: Any) -> dict[str, Any]:
+    return {"kinematics": reg.kinematics, "poses": reg.n_poses,
+            "residual_rms_um": reg.residual_rms_m * 1e6,
+            "true_tip_error_rms_um": _finite_or_none(reg.tip_error_rms_m * 1e6),
+            "check_poses": reg.n_check, "identified": list(reg.identified)}
+
+
 def _finite_or_none(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
@@ -313,7 +334,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json and args.json != "-":
         check_new_file(args.json, "--json")
     try:
-        scene, world = scene_from_scenario(scenario)
+        scene, world = scene_from_scenario(scenario, args.kinematics)
     except ValueError as exc:
         raise ScenarioError(f"{args.scenario or 'built-in phantom'}: {exc}") from None
     records, models = [], {}
@@ -329,6 +350,7 @@ def run(args: argparse.Namespace) -> int:
     out: dict[str, Any] = {"scenario": args.scenario or "built-in phantom",
                            "eye_kind": scenario.eye.kind, "seed": scenario.seed,
                            "weights": WEIGHTS_DOC, "tour_time_limit_s": args.time_limit,
+                           "registration": _registration_record(scene.registration),
                            "alphas": records}
     if not args.no_map and not args.no_clean:
         a_clean = DEFAULT_ALPHA_DEG if DEFAULT_ALPHA_DEG in models else alphas[0]
@@ -351,6 +373,12 @@ def run(args: argparse.Namespace) -> int:
 def _print_human(out: dict[str, Any], err: Any) -> None:
     print(f"scenario: {out['scenario']} ({out['eye_kind']}, seed {out['seed']}); cost = "
           f"{out['weights']['cost']}", file=err)
+    r = out["registration"]
+    tip = r["true_tip_error_rms_um"]
+    print(f"registration (simulated, {r['poses']} poses, {r['kinematics']} kinematics): "
+          f"residual {r['residual_rms_um']:.1f} um, true tooltip error at "
+          f"{r['check_poses']} fresh poses {'-' if tip is None else f'{tip:.1f}'} um, "
+          f"{len(r['identified'])} link parameters identified", file=err)
     head = (f"{'alpha':>6} {'wps':>5} {'pup/eq':>9} {'unr':>4} {'cost':>9} {'plan s':>7} "
             f"{'tip mm':>7} {'scan s':>7} {'loc um':>7} {'pup/eq um':>11} {'model w/o->w um':>16}")
     print(head, file=err)
@@ -367,6 +395,15 @@ def _print_human(out: dict[str, Any], err: Any) -> None:
               f"{r['unreachable']:4d} {r['tour_cost']:9.1f} {r['planning_time_s']:7.3f} "
               f"{r['travel']['tooltip_mm']:7.1f} {r['scan_duration_s']:7.1f} {locs} {pe:>11} "
               f"{ms:>16}", file=err)
+        if mod:
+            print(f"{'':6} vs the true capsule w/o -> with: pupillary "
+                  f"{mod['without_intraocular_vs_truth_pupillary_rms_um']:.1f} -> "
+                  f"{mod['with_intraocular_vs_truth_pupillary_rms_um']:.1f} um, equatorial "
+                  f"{mod['without_intraocular_vs_truth_equatorial_rms_um']:.1f} -> "
+                  f"{mod['with_intraocular_vs_truth_equatorial_rms_um']:.1f} um; "
+                  f"{loc['found']} points ({loc['capsule_behind_lens']} behind lens material, "
+                  f"{loc['unresolved_behind_lens']} dropped: capsule not resolved behind it, "
+                  f"{loc['nothing_found']} found nothing)", file=err)
         if "tour_gap_to_bound" in r:
             print(f"{'':6} lower bound {r['tour_lower_bound']:.1f}: gap <= "
                   f"{100 * r['tour_gap_to_bound']:.2f} %", file=err)
