@@ -43,6 +43,7 @@ import numpy as np
 
 from capsule_actors import protocols as p
 from capsule_actors.errors import BadInput, FrameError
+from capsule_actors.kinematics import JointLimits
 
 EMULATOR_READ_BYTES = 4_096
 EMULATOR_CALL_TIMEOUT_S = 5.0  # a control call (unplug, inject) the thread must finish in
@@ -95,12 +96,20 @@ def _line_checksum_ok(frame: bytes) -> bool:
 
 ROBOT_AXES = ("theta1", "theta2", "d3", "theta4", "x", "y", "z")
 ROBOT_LINEAR = np.array([False, False, True, False, True, True, True])
-# Joint limits (rad for rotations, m for d3 and the stage): θ1/θ2 tilt about
-# the RCM ±35°, d3 insertion 0..30 mm, θ4 roll ±180°, stage ±25 mm.
-ROBOT_LOWER = np.array([-0.61, -0.61, 0.0, -math.pi, -0.025, -0.025, -0.025])
-ROBOT_UPPER = np.array([0.61, 0.61, 0.030, math.pi, 0.025, 0.025, 0.025])
-# Rate limits: 0.5 rad/s tilt, 10 mm/s insertion, 2 rad/s roll, 5 mm/s stage.
-ROBOT_RATE = np.array([0.5, 0.5, 0.010, 2.0, 0.005, 0.005, 0.005])
+# Joint limits (rad for rotations, m for d3 and the stage), the controller's hard
+# travel: θ1 -85..+35°, θ2 ±45° tilt about the RCM, d3 insertion 0..30 mm, θ4
+# roll ±180°, stage ±25 mm. They contain the arm's software limits
+# (kinematics.JointLimits, checked below), so every pose the procedure plans is
+# accepted (its start pose has θ1 = -50°).
+ROBOT_LOWER = np.array([math.radians(-85.0), math.radians(-45.0), 0.0, -math.pi,
+                        -0.025, -0.025, -0.025])
+ROBOT_UPPER = np.array([math.radians(35.0), math.radians(45.0), 0.030, math.pi,
+                        0.025, 0.025, 0.025])
+_ARM = JointLimits()
+# Rate limits: 0.6 rad/s tilt, 10 mm/s insertion, 2 rad/s roll, 5 mm/s stage: above
+# the arm's velocity limits x 1.05 (what the supervisor lets through), so the
+# emulated axes keep up with every command the system may send.
+ROBOT_RATE = np.array([0.6, 0.6, 0.010, 2.0, 0.005, 0.005, 0.005])
 ROBOT_SERVO_TAU_S = 0.010  # first-order lag of each axis behind its profile
 ROBOT_STEP_S = 0.001  # integration step: tau / 10
 ROBOT_MAX_STEPS = 5_000  # 5 s of motion per advance; longer gaps use coarser steps
@@ -110,6 +119,9 @@ ROBOT_WIRE_PER_SI = np.where(ROBOT_LINEAR, p.NM_PER_M, p.URAD_PER_RAD)
 ROBOT_REPLY_DELAY_S = 0.002
 ROBOT_IDENTITY = ("CAPSULE", "RCM4-EMU", "1.0")
 assert np.all(ROBOT_LOWER < ROBOT_UPPER)
+assert np.all(ROBOT_LOWER[:4] <= _ARM.lower)
+assert np.all(_ARM.upper <= ROBOT_UPPER[:4])
+assert np.all(ROBOT_RATE[:4] >= 1.05 * _ARM.velocity)
 assert ROBOT_RATE[2] * ROBOT_SERVO_TAU_S < ROBOT_FOLLOWING_LIMIT_M
 assert ROBOT_STEP_S <= ROBOT_SERVO_TAU_S / 10
 

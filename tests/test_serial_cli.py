@@ -84,7 +84,7 @@ def test_serial_cli_robot_move_reaches_the_device_in_si(emulators: dict[str, Pty
 def test_serial_cli_robot_limit_is_one_line_exit_1(emulators: dict[str, PtyEmulator],
                                                    capsys: pytest.CaptureFixture[str]) -> None:
     code, out, err = _run(capsys, "robot", "--port", emulators["robot"].port,
-                          "move", "0", "40", "0", "0")
+                          "move", "0", "50", "0", "0")
     assert (code, out) == (1, "")
     assert "ERR 4 LIMIT THETA2" in _one_line_error(err)
 

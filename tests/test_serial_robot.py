@@ -129,7 +129,7 @@ async def test_serial_robot_joint_limit_is_refused(emulator: PtyEmulator) -> Non
     await robot.open()
     try:
         with pytest.raises(DeviceRejected, match="MOV refused: ERR 4 LIMIT THETA2"):
-            await robot.command(_setpoint(theta2_rad=0.62))
+            await robot.command(_setpoint(theta2_rad=0.80))  # beyond the +-45 deg travel
         with pytest.raises(DeviceRejected, match="STG refused: ERR 4 LIMIT Z"):
             await robot.move_stage(0.0, 0.0, 0.026)
         with pytest.raises(ValueError, match="d3_m"):
