@@ -495,11 +495,18 @@ class _Setup:
 # (shifts are whole axial pixels, so the voxel grids stay aligned; the
 # actuator's resolution is ~1 um). At most this many extra volumes.
 MAX_EXTRA_VOLUMES = 3
+# A posterior capsule whose A-scans run out of the window in more than this
+# share of its columns may be another surface (lens material whose capsule
+# lies deeper: measured on the pig in gel, 95 % of the "capsule" columns were
+# the lens front with the capsule below the window): one volume deeper is
+# taken. A few columns may touch the window's end by speckle.
+MAX_TRUNCATED_FRACTION = 0.05
 
 
 def _stitched_vscan(world: _World, setup: _Setup, n_extra: int,
-                    rng: np.random.Generator) -> tuple[NDArray[np.uint8], Any, Any]:
-    """V-scan at the set-up's Z position plus ``n_extra`` deeper ones, stitched in depth."""
+                    rng: np.random.Generator) -> tuple[NDArray[np.uint8], Any, Any, Any]:
+    """V-scan at the set-up's Z position plus ``n_extra`` deeper ones, stitched in
+    depth: (voxels, voxel size, origin, display scale)."""
     cfg = setup.vscan_config
     first = render_vscan(world.eye, None, cfg, setup.z_actuator_m, rng)
     vox = np.asarray(first.voxel_size_m)
@@ -508,7 +515,7 @@ def _stitched_vscan(world: _World, setup: _Setup, n_extra: int,
     for k in range(1, n_extra + 1):
         nxt = render_vscan(world.eye, None, cfg, setup.z_actuator_m + k * shift * vox[2], rng)
         parts.append(nxt.voxels[:, :, -shift:])
-    return np.concatenate(parts, axis=2), first.voxel_size_m, first.origin_m
+    return np.concatenate(parts, axis=2), first.voxel_size_m, first.origin_m, first.display
 
 
 def spatial_calibration(world: _World, setup: _Setup, refractive_index: float,
@@ -526,11 +533,13 @@ def spatial_calibration(world: _World, setup: _Setup, refractive_index: float,
     nan_block = _rms_std(np.zeros(0))
     cal = None
     n_extra = 0
-    for n_extra in range(MAX_EXTRA_VOLUMES + 1):
-        voxels, vox, origin = _stitched_vscan(world, setup, n_extra, rng)
-        cal = spatially_calibrate_vscan(voxels, vox, origin, setup.cornea_index,
-                                        refractive_index)
-        if cal.ok:
+    for k in range(MAX_EXTRA_VOLUMES + 1):
+        voxels, vox, origin, display = _stitched_vscan(world, setup, k, rng)
+        attempt = spatially_calibrate_vscan(voxels, vox, origin, setup.cornea_index,
+                                            refractive_index, display=display)
+        if attempt.ok or cal is None or not cal.ok:
+            cal, n_extra = attempt, k
+        if cal.ok and cal.capsule_truncated_fraction <= MAX_TRUNCATED_FRACTION:
             break
     assert cal is not None
     if not cal.ok:

@@ -133,7 +133,7 @@ class OperatorCommand(Message, frozen=True):
     argument: str = ""
 
 
-class Volume(Message, frozen=True):
+class Volume(Message, frozen=True, kw_only=True):
     """One transpupillary OCT volume (V-scan), as the OCT sees it (uncorrected).
 
     ``voxels`` is uint8 intensity, C order, shape ``(n_x, n_y, n_z)``: x and y
@@ -144,6 +144,13 @@ class Volume(Message, frozen=True):
     ``capsule_actors.refraction`` for the correction). ``z_actuator_m`` is the
     position of the OCT's Z actuator when the volume was taken (already
     folded into ``origin_m``).
+
+    ``display_min_db`` .. ``display_max_db`` is the intensity range (dB) the
+    device mapped to 0..255 and ``axial_resolution_m`` its axial PSF (FWHM):
+    with them the segmentation corrects the bias a dB display puts on edges
+    (``capsule_actors.oct_display``). Optional (None: unknown, edges are used
+    as found), so recordings made before they existed still decode; they
+    precede ``voxels``, which stays the one large trailing field.
     """
 
     seq: int
@@ -151,4 +158,7 @@ class Volume(Message, frozen=True):
     voxel_size_m: tuple[float, float, float]
     origin_m: tuple[float, float, float]
     z_actuator_m: float
+    display_min_db: float | None = None
+    display_max_db: float | None = None
+    axial_resolution_m: float | None = None
     voxels: bytes

@@ -38,6 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
 from capsule_actors.geometry import Ellipsoid
+from capsule_actors.oct_display import DisplayScale
 
 BEAM_DIRECTION = np.array([0.0, 0.0, 1.0])
 # A sphere needs 4 points; a fit from a handful is too fragile to trust.
@@ -380,6 +381,9 @@ class SpatialCalibration:
     ``capsule_points_m`` (N, 3) are the corrected posterior-capsule points
     (``capsule_apparent_m`` before correction), ``iris_points_m`` the
     corrected iris points (for the pupil), ``cornea`` the fitted cornea.
+    ``capsule_truncated_fraction``: share of the capsule's A-scans that run
+    out of the window (what ends them, e.g. a capsule behind lens material,
+    may lie deeper).
     """
 
     ok: bool
@@ -388,6 +392,10 @@ class SpatialCalibration:
     capsule_points_m: NDArray[np.float64]
     capsule_apparent_m: NDArray[np.float64]
     iris_points_m: NDArray[np.float64]
+    # Fraction of the capsule's A-scans whose structure runs out of the
+    # window (:func:`capsule_actors.segmentation.truncated_fraction`): above a
+    # few per cent, image deeper and compare.
+    capsule_truncated_fraction: float = 0.0
 
 
 # After correction the true shapes tell the chamber pieces apart: the
@@ -422,6 +430,7 @@ def _classify_pieces(pieces: list[NDArray[np.float64]]
 def spatially_calibrate_vscan(
     volume_voxels: ArrayLike, voxel_size_m: ArrayLike, origin_m: ArrayLike,
     cornea_index: float, medium_index: float, lens_index: float = LENS_INDEX,
+    display: DisplayScale | None = None,
 ) -> SpatialCalibration:
     """Step 2 end to end: segment the V-scan, fit the cornea, correct the capsule.
 
@@ -443,13 +452,16 @@ def spatially_calibrate_vscan(
     lens_index : float
         Index of lens material found in front of the posterior capsule
         (a pig eye's residual lens; paper Table II: 1.40).
+    display : DisplayScale, optional
+        The volume's display scale: edges are then corrected for the dB
+        display's bias (:func:`capsule_actors.segmentation.segment_vscan`).
     """
-    from capsule_actors.segmentation import segment_vscan
+    from capsule_actors.segmentation import segment_vscan, truncated_fraction
 
     _check_index("cornea_index", cornea_index)
     _check_index("medium_index", medium_index)
     empty = np.zeros((0, 3))
-    seg = segment_vscan(volume_voxels, voxel_size_m, origin_m)
+    seg = segment_vscan(volume_voxels, voxel_size_m, origin_m, display=display)
     if not seg.ok:
         return SpatialCalibration(False, f"segmentation: {seg.reason}", None, empty, empty, empty)
     cornea = fit_cornea(seg.cornea_outer.points_m, seg.cornea_inner.points_m, cornea_index)
@@ -469,4 +481,5 @@ def spatially_calibrate_vscan(
                                   empty if iris is None else iris)
     k = next(i for i, c in enumerate(corrected) if c is capsule)
     return SpatialCalibration(True, "", cornea, capsule, apparent[k],
-                              empty if iris is None else iris)
+                              empty if iris is None else iris,
+                              truncated_fraction(seg.chamber_pieces[k]))

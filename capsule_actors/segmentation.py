@@ -38,6 +38,8 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from capsule_actors.oct_display import DisplayScale, display_to_level_db, edge_bias_voxels
+
 _NOISE_SIGMAS = 5.0
 # Structures kept per A-scan: cornea (2), a few speckle blips, the chamber layer.
 MAX_RUNS_PER_ASCAN = 12
@@ -67,6 +69,10 @@ class LayerPoints:
     # the same A-scan (residual lens over a posterior capsule); NaN where the
     # point is itself the front of what the beam meets; None: not looked for.
     lead_z_m: NDArray[np.float64] | None = None
+    # (N,) True where the structure the point starts is still above the
+    # threshold at the window's last sample: what ends it (e.g. a capsule
+    # behind lens material) may lie beyond the window. None: not looked for.
+    truncated: NDArray[np.bool_] | None = None
 
     @property
     def n_points(self) -> int:
@@ -160,12 +166,46 @@ class _Runs:
     # weaker diffuse band (residual lens) leads into a brighter thin layer
     # (posterior capsule) at its end; then that layer's rising edge.
     last_edge: NDArray[np.float64]
+    # The structure is still above the threshold at the window's last sample.
+    open_end: NDArray[np.bool_]
+
+
+# Levels either side of an edge for its bias model: the base is the median of
+# the smoothed display _BASE_SPAN_VOXELS samples ending _BASE_GAP_VOXELS before
+# it (clear of the blurred rise: 4 samples = 3.7 sigma of the PSF and the
+# smoothing combined, where a 35 dB step has risen by < 0.1 dB), the top is
+# the largest of the _TOP_SPAN_VOXELS samples from it on (a thin layer peaks
+# within ~2 samples).
+_BASE_GAP_VOXELS = 4
+_BASE_SPAN_VOXELS = 5
+_TOP_SPAN_VOXELS = 4
+
+
+def _debias(prof: NDArray[np.float32], rows: NDArray[np.int64], pos: NDArray[np.float64],
+            display: DisplayScale, dz_m: float, smoothing_voxels: float,
+            falling: bool = False) -> NDArray[np.float64]:
+    """Edge positions (voxels) corrected by the display's edge-bias model
+    (:func:`capsule_actors.oct_display.edge_bias_voxels`), levels read off ``prof``."""
+    if pos.size == 0:
+        return pos
+    nz = prof.shape[1]
+    k = np.rint(pos).astype(np.int64)
+    side = 1 if falling else -1  # where the base (the low side) lies
+    base_k = k[:, None] + side * (_BASE_GAP_VOXELS + np.arange(_BASE_SPAN_VOXELS))[None, :]
+    top_k = k[:, None] - side * np.arange(_TOP_SPAN_VOXELS)[None, :]
+    base = np.median(prof[rows[:, None], np.clip(base_k, 0, nz - 1)], axis=1)
+    top = prof[rows[:, None], np.clip(top_k, 0, nz - 1)].max(axis=1)
+    bias = edge_bias_voxels(display_to_level_db(base, display), display_to_level_db(top, display),
+                            display, dz_m, smoothing_voxels)
+    return pos + bias if falling else pos - bias
 
 
 def _structures_chunk(block: NDArray, smoothing_voxels: float, threshold: float,
-                      bridge: int, offset: int) -> _Runs:
+                      bridge: int, offset: int, display: DisplayScale | None = None,
+                      dz_m: float = 1.0) -> _Runs:
     """All runs above ``threshold`` (at most ``MAX_RUNS_PER_ASCAN`` per column)
-    of the smoothed columns of ``block`` (m, nz)."""
+    of the smoothed columns of ``block`` (m, nz); edges corrected for the
+    display's bias when its scale is known."""
     prof = ndimage.gaussian_filter1d(block.astype(np.float32), smoothing_voxels, axis=1)
     above = prof > threshold
     if bridge > 2:
@@ -185,12 +225,18 @@ def _structures_chunk(block: NDArray, smoothing_voxels: float, threshold: float,
     col, k, k_e = col[sel], k[sel], k_e[sel]
     if not col.size:
         z = np.zeros(0)
-        return _Runs(col + offset, k, k_e - k, z, z, z, z)
+        return _Runs(col + offset, k, k_e - k, z, z, z, z, np.zeros(0, dtype=bool))
     peak = _refine(prof, col, k, "peak")
     edge = _refine(prof, col, k, "edge")
     fall = _refine(prof, col, k_e - 1, "fall")
-    return _Runs(col + offset, k, k_e - k, peak, edge, fall,
-                 _last_edge(prof, col, k, k_e, edge))
+    last = _last_edge(prof, col, k, k_e, edge)
+    if display is not None:
+        inner = last != edge
+        edge = _debias(prof, col, edge, display, dz_m, smoothing_voxels)
+        fall = _debias(prof, col, fall, display, dz_m, smoothing_voxels, falling=True)
+        last = np.where(inner, last, edge)
+        last[inner] = _debias(prof, col[inner], last[inner], display, dz_m, smoothing_voxels)
+    return _Runs(col + offset, k, k_e - k, peak, edge, fall, last, k_e >= block.shape[1])
 
 
 # A thin layer at the end of a longer structure (posterior capsule behind
@@ -237,7 +283,8 @@ def _last_edge(prof: NDArray[np.float32], rows: NDArray[np.int64], k: NDArray[np
 
 def _concat_runs(parts: list[_Runs]) -> _Runs:
     return _Runs(*(np.concatenate([getattr(r, f) for r in parts]) if parts else np.zeros(0)
-                   for f in ("col", "start", "length", "peak", "edge", "fall", "last_edge")))
+                   for f in ("col", "start", "length", "peak", "edge", "fall", "last_edge",
+                             "open_end")))
 
 
 def _noise_threshold(vol: NDArray, smoothing_voxels: float) -> float:
@@ -272,12 +319,13 @@ def _components(depth: NDArray[np.float64], tol_m: float) -> NDArray[np.int64]:
 
 
 def _layer(depth_vox: NDArray[np.float64], keep: NDArray[np.bool_], vox: NDArray[np.float64],
-           org: NDArray[np.float64], lead_vox: NDArray[np.float64] | None = None
-           ) -> LayerPoints:
+           org: NDArray[np.float64], lead_vox: NDArray[np.float64] | None = None,
+           truncated: NDArray[np.float64] | None = None) -> LayerPoints:
     ii, jj = np.nonzero(keep)
     pts = org + np.column_stack([ii * vox[0], jj * vox[1], depth_vox[ii, jj] * vox[2]])
     lead = None if lead_vox is None else org[2] + lead_vox[ii, jj] * vox[2]
-    return LayerPoints(pts, np.column_stack([ii, jj]).astype(np.int64), lead)
+    trunc = None if truncated is None else truncated[ii, jj] > 0.5
+    return LayerPoints(pts, np.column_stack([ii, jj]).astype(np.int64), lead, trunc)
 
 
 # Outlier test: a smooth surface (polynomial in x, y of this degree) is fitted
@@ -309,6 +357,7 @@ def segment_vscan(
     jump_tolerance_m: float | None = None,
     cornea_in_view: bool = True,
     cornea_lateral_smoothing: float = 1.0,
+    display: DisplayScale | None = None,
 ) -> VScanSegmentation:
     """Segment cornea outer/inner boundaries, posterior capsule and iris.
 
@@ -335,12 +384,20 @@ def segment_vscan(
         the first scattering layer of each A-scan is then the chamber layer.
         Segment the cornea from a second, shallower volume; both give points
         in the OCT frame, so they combine directly.
+    display : DisplayScale, optional
+        How the volume's values were drawn (dB range, axial PSF; carried by
+        :class:`capsule_actors.messages.Volume`). Given, every rising and
+        falling edge is corrected by the model of the bias the dB display
+        puts on it (:mod:`capsule_actors.oct_display`: ~0.4-1.5 voxel ahead
+        of the surface otherwise); None keeps the uncorrected edges.
 
     Returns
     -------
     VScanSegmentation
     """
     vol, vox, org = _validate(volume_voxels, voxel_size_m, origin_m)
+    if display is not None and not isinstance(display, DisplayScale):
+        raise ValueError(f"display: expected a DisplayScale or None, got {type(display).__name__}")
     if not (np.isfinite(smoothing_voxels) and 0 < smoothing_voxels <= 20):
         raise ValueError(f"smoothing_voxels: expected in (0, 20], got {smoothing_voxels}")
     if not (np.isfinite(bridge_m) and bridge_m >= 0):
@@ -353,7 +410,7 @@ def segment_vscan(
     nx, ny, nz = vol.shape
     flat = vol.reshape(nx * ny, nz)
     bridge = round(float(bridge_m / vox[2]))
-    runs = _runs_of(flat, smoothing_voxels, thr, bridge)
+    runs = _runs_of(flat, smoothing_voxels, thr, bridge, display, float(vox[2]))
     plain = _assign_layers(runs, runs, (nx, ny), vox, org, tol, thr, cornea_in_view)
     if cornea_in_view and cornea_lateral_smoothing > 0:
         # The cornea is faint (diffuse backscatter near the noise floor away
@@ -363,7 +420,8 @@ def segment_vscan(
         lat = ndimage.gaussian_filter(vol.astype(np.float32), (cornea_lateral_smoothing,
                                                               cornea_lateral_smoothing, 0.0))
         thr_lat = _noise_threshold(lat, smoothing_voxels)
-        runs_cornea = _runs_of(lat.reshape(nx * ny, nz), smoothing_voxels, thr_lat, bridge)
+        runs_cornea = _runs_of(lat.reshape(nx * ny, nz), smoothing_voxels, thr_lat, bridge,
+                               display, float(vox[2]))
         del lat
         averaged = _assign_layers(runs, runs_cornea, (nx, ny), vox, org, tol, thr,
                                   cornea_in_view)
@@ -429,9 +487,8 @@ def _band_cornea(rc: _Runs, runs_chamber: _Runs, shape: tuple[int, int],
         surf1 = np.where(np.isfinite(inner), inner, np.inf)
     rk = runs_chamber
     sel = (rk.length >= MIN_LAYER_VOXELS) & _behind(rk, surf1)
-    d2 = _first_per_column(rk, sel, rk.last_edge, n)
-    lead = _first_per_column(rk, sel, _lead_of(rk), n)
-    return _finish(keep0, outer, keep1, inner, d2, shape, vox, org, tol, thr, lead)
+    return _finish(keep0, outer, keep1, inner, _chamber_map(rk, sel, n), shape, vox, org, tol,
+                   thr)
 
 
 def _lead_of(r: _Runs) -> NDArray[np.float64]:
@@ -443,9 +500,10 @@ def _cornea_count(seg: VScanSegmentation) -> int:
     return min(seg.cornea_outer.n_points, seg.cornea_inner.n_points)
 
 
-def _runs_of(flat: NDArray, smoothing_voxels: float, thr: float, bridge: int) -> _Runs:
+def _runs_of(flat: NDArray, smoothing_voxels: float, thr: float, bridge: int,
+             display: DisplayScale | None, dz_m: float) -> _Runs:
     return _concat_runs([_structures_chunk(flat[s:s + _CHUNK_COLUMNS], smoothing_voxels, thr,
-                                           bridge, s)
+                                           bridge, s, display, dz_m)
                          for s in range(0, flat.shape[0], _CHUNK_COLUMNS)])
 
 
@@ -566,12 +624,11 @@ def _assign_layers(runs: _Runs, runs_cornea: _Runs, shape: tuple[int, int],
     dz = float(vox[2])
     if not cornea_in_view:
         long_r = runs.length >= MIN_LAYER_VOXELS
-        d2 = _first_per_column(runs, long_r, runs.last_edge, n)
-        lead = _first_per_column(runs, long_r, _lead_of(runs), n)
-        capsule, iris, pieces = _chamber_layers(d2, shape, vox, org, tol, lead)
-        ok = capsule.n_points > 0
-        return VScanSegmentation(ok, "" if ok else "not found: posterior capsule", LayerPoints(),
-                                 LayerPoints(), capsule, iris, thr, pieces)
+        capsule, iris, pieces = _chamber_layers(_chamber_map(runs, long_r, n), shape, vox, org,
+                                                tol)
+        why = _capsule_problem(capsule)
+        return VScanSegmentation(not why, why, LayerPoints(), LayerPoints(), capsule, iris, thr,
+                                 pieces)
     # The cornea's boundaries are thin specular peaks in front of the first
     # long run (the chamber layer: iris or capsule). Outer = the first thin
     # run, inner = the first thin run behind the outer boundary's smooth
@@ -585,23 +642,61 @@ def _assign_layers(runs: _Runs, runs_cornea: _Runs, shape: tuple[int, int],
     inner_sel = thin_c & _behind(rc, surf0)
     keep1, d1, _ = _cornea_layer(rc, inner_sel, rc, inner_sel, shape, dz, tol)
     long_r = runs.length >= MIN_LAYER_VOXELS
-    d2 = _first_per_column(runs, long_r, runs.last_edge, n)
-    lead = _first_per_column(runs, long_r, _lead_of(runs), n)
-    return _finish(keep0, d0, keep1, d1, d2, shape, vox, org, tol, thr, lead)
+    return _finish(keep0, d0, keep1, d1, _chamber_map(runs, long_r, n), shape, vox, org, tol,
+                   thr)
+
+
+@dataclass(frozen=True)
+class _ChamberMap:
+    """Flat depth maps (voxels) of the chamber layer: ``depth`` of the layer,
+    ``lead`` where lens material in front of it begins (NaN: none) and
+    ``truncated`` (1.0 where the structure runs out of the window, else 0.0;
+    NaN where the column has no layer)."""
+
+    depth: NDArray[np.float64]
+    lead: NDArray[np.float64]
+    truncated: NDArray[np.float64]
+
+
+def _chamber_map(runs: _Runs, sel: NDArray[np.bool_], n: int) -> _ChamberMap:
+    """The first selected run of each column as the chamber layer."""
+    return _ChamberMap(_first_per_column(runs, sel, runs.last_edge, n),
+                       _first_per_column(runs, sel, _lead_of(runs), n),
+                       _first_per_column(runs, sel, runs.open_end.astype(np.float64), n))
+
+
+def truncated_fraction(layer: LayerPoints) -> float:
+    """Fraction of a layer's points whose structure runs out of the window (0 if unknown).
+
+    Such a structure may end in a layer beyond the window (a capsule behind
+    lens material: the front seen is then another surface), or be an opaque
+    layer whose decaying tail the window cuts off (the phantom's capsule near
+    the window's bottom). One A-scan cannot tell the two apart; a caller that
+    can image deeper should (:func:`capsule_actors.experiments.spatial_calibration`).
+    """
+    if layer.truncated is None or layer.n_points == 0:
+        return 0.0
+    return float(np.mean(layer.truncated))
+
+
+def _capsule_problem(capsule: LayerPoints) -> str:
+    return "not found: posterior capsule" if capsule.n_points == 0 else ""
 
 
 def _finish(keep0: NDArray[np.bool_], d0: NDArray[np.float64], keep1: NDArray[np.bool_],
-            d1: NDArray[np.float64], d2: NDArray[np.float64], shape: tuple[int, int],
-            vox: NDArray[np.float64], org: NDArray[np.float64], tol: float, thr: float,
-            lead: NDArray[np.float64]) -> VScanSegmentation:
-    capsule, iris, pieces = _chamber_layers(d2, shape, vox, org, tol, lead)
+            d1: NDArray[np.float64], chamber: _ChamberMap, shape: tuple[int, int],
+            vox: NDArray[np.float64], org: NDArray[np.float64], tol: float, thr: float
+            ) -> VScanSegmentation:
+    capsule, iris, pieces = _chamber_layers(chamber, shape, vox, org, tol)
     outer = _layer(d0.reshape(shape), keep0.reshape(shape), vox, org)
     inner = _layer(d1.reshape(shape), keep1.reshape(shape), vox, org)
     missing = [name for name, lay in (("cornea outer boundary", outer),
-                                      ("cornea inner boundary", inner),
-                                      ("posterior capsule", capsule)) if lay.n_points == 0]
+                                      ("cornea inner boundary", inner)) if lay.n_points == 0]
     reason = ("not found: " + ", ".join(missing)) if missing else ""
-    return VScanSegmentation(not missing, reason, outer, inner, capsule, iris, thr, pieces)
+    why = _capsule_problem(capsule)
+    if why:
+        reason = f"{reason}; {why}" if reason else why
+    return VScanSegmentation(not reason, reason, outer, inner, capsule, iris, thr, pieces)
 
 
 # Posterior capsule = a bowl seen from the OCT: its apparent depth is largest
@@ -657,29 +752,33 @@ def _resolve_lens(d2: NDArray[np.float64], lead: NDArray[np.float64],
     return d2, lead, keep
 
 
-def _chamber_layers(d2: NDArray[np.float64], shape: tuple[int, int], vox: NDArray[np.float64],
-                    org: NDArray[np.float64], tol: float, lead: NDArray[np.float64]
+def _chamber_layers(chamber: _ChamberMap, shape: tuple[int, int], vox: NDArray[np.float64],
+                    org: NDArray[np.float64], tol: float
                     ) -> tuple[LayerPoints, LayerPoints, tuple[LayerPoints, ...]]:
     """Posterior capsule = the deepest large jump-free piece shaped like a bowl;
-    iris = the largest other piece; and every large piece, deepest first."""
-    labels = _components((d2 * vox[2]).reshape(shape), tol)
-    d2, lead, resolved = _resolve_lens(d2, lead, labels)
+    iris = the largest other piece; and every large piece, deepest first, each
+    cleaned by its smooth surface (a column whose pick fell on another
+    structure, e.g. a lens front where the capsule was not resolved)."""
+    labels = _components((chamber.depth * vox[2]).reshape(shape), tol)
+    d2, lead, resolved = _resolve_lens(chamber.depth, chamber.lead, labels)
     labels = np.where(resolved.reshape(shape), labels, -1)
     stats = _piece_stats(labels, d2.reshape(shape))
     lead2 = lead.reshape(shape)
+    trunc2 = chamber.truncated.reshape(shape)
+    depth2 = d2.reshape(shape)
     dz = float(vox[2])
-    pieces = tuple(_layer(d2.reshape(shape), labels == t[0], vox, org, lead2)
-                   for t in sorted(stats, key=lambda t: -t[2]))
-    bowls = [t for t in stats
-             if is_posterior_bowl(_layer(d2.reshape(shape), labels == t[0], vox, org).points_m,
-                                  _BOWL_TRACE_PER_M)]
+    cleaned = {t[0]: _poly_clean(d2, (labels == t[0]).ravel(), shape, dz)[0].reshape(shape)
+               for t in stats}
+    layers = {lab: _layer(depth2, keep, vox, org, lead2, trunc2)
+              for lab, keep in cleaned.items()}
+    pieces = tuple(layers[t[0]] for t in sorted(stats, key=lambda t: -t[2]))
+    bowls = [t for t in stats if is_posterior_bowl(layers[t[0]].points_m, _BOWL_TRACE_PER_M)]
     capsule, cap_label = LayerPoints(), None
     if bowls:
         cap_label = max(bowls, key=lambda t: t[2])[0]
-        keep, _ = _poly_clean(d2, (labels == cap_label).ravel(), shape, dz)
-        capsule = _layer(d2.reshape(shape), keep.reshape(shape), vox, org, lead2)
+        capsule = layers[cap_label]
     rest = [t for t in stats if t[0] != cap_label]
     iris = LayerPoints()
     if rest:
-        iris = _layer(d2.reshape(shape), labels == max(rest, key=lambda t: t[1])[0], vox, org)
+        iris = _layer(depth2, labels == max(rest, key=lambda t: t[1])[0], vox, org)
     return capsule, iris, pieces

@@ -46,6 +46,7 @@ from capsule_actors.eye import (
     TissueOptics,
     event_backscatter,
 )
+from capsule_actors.oct_display import DisplayScale
 from capsule_actors.optics import (
     FWHM_PER_SIGMA,
     cylinder_intersect,
@@ -139,6 +140,10 @@ class VScanConfig:
                    snr_db=snr, display_max_db=snr + 5.0,
                    rolloff_m=float(t.depth_range_m),  # assumption: -6 dB at the window bottom
                    z_actuator_range_m=float(t.z_actuator_range_m))
+
+    def display_scale(self) -> DisplayScale:
+        """The dB display range and axial PSF of the volumes this configuration draws."""
+        return DisplayScale(self.display_min_db, self.display_max_db, self.axial_resolution_m)
 
     @property
     def n_x(self) -> int:
@@ -269,6 +274,8 @@ class VolumeData:
     origin_m: tuple[float, float, float]
     z_actuator_m: float
     rays: VScanRays | None = None
+    # How the values were drawn (dB range, axial PSF), for edge-bias correction.
+    display: DisplayScale | None = None
 
     def apparent_point_m(self, index: ArrayLike) -> NDArray[np.float64]:
         """Apparent OCT-frame points of voxel indices ``(..., 3)``."""
@@ -590,4 +597,5 @@ def render_vscan(
         origin_m=(float(rays.galvo_x_m[0]), float(rays.galvo_y_m[0]), float(z_actuator_m)),
         z_actuator_m=float(z_actuator_m),
         rays=rays if keep_rays else None,
+        display=config.display_scale(),
     )

@@ -263,3 +263,37 @@ def test_lens_material_in_front_of_a_point_is_walked_at_its_index() -> None:
     # On the axis: 0.2 mm of OPL in lens is 0.2 / 1.40 mm long, not 0.2 mm.
     assert lens.points_m[1, 2] == pytest.approx(plain.points_m[1, 2] - 0.2e-3 * (1 - 1 / 1.40),
                                                 abs=1e-9)
+
+
+def _pig_gel_volume(depth_mm: float):
+    from pathlib import Path
+
+    from capsule_actors.scenario import load_scenario, scenario_from_dict
+    path = Path(__file__).parents[1] / "capsule_actors" / "data" / "pig.toml"
+    d = load_scenario(path).to_dict()
+    d["transpupillary_oct"]["depth_range_mm"] = depth_mm
+    d["transpupillary_oct"]["lateral_step_um"] = 100.0
+    s = scenario_from_dict(d)
+    eye = EyeModel.from_scenario(s)
+    cfg = vscan_model.VScanConfig.from_scenario(s)
+    vd = vscan_model.render_vscan(eye, None, cfg, s.transpupillary_oct.z_actuator_m,
+                                  np.random.default_rng(1))
+    return s, eye, vd
+
+
+def test_pig_gel_capsule_beyond_the_window_is_flagged_not_passed_off() -> None:
+    # Pig eye in gel: a 14.0 mm window ends between the residual lens front
+    # (apparent ~23.76 mm at the pole) and the capsule behind it (~23.97 mm).
+    # The lens front is bowl-shaped too; it must come back flagged (its
+    # A-scans run out of the window), and a deeper window must find the capsule.
+    s, eye, vd = _pig_gel_volume(14.0)
+    sc = spatially_calibrate_vscan(vd.voxels, vd.voxel_size_m, vd.origin_m, s.eye.cornea_index,
+                                   s.eye.medium_index, s.eye.residual_lens_index)
+    assert (not sc.ok) or sc.capsule_truncated_fraction > 0.5, sc.capsule_truncated_fraction
+    s, eye, vd = _pig_gel_volume(15.0)
+    sc = spatially_calibrate_vscan(vd.voxels, vd.voxel_size_m, vd.origin_m, s.eye.cornea_index,
+                                   s.eye.medium_index, s.eye.residual_lens_index)
+    assert sc.ok, sc.reason
+    assert sc.capsule_truncated_fraction <= 0.05
+    after = _rms_to_truth(eye, sc.capsule_points_m)
+    assert after < 30e-6, f"{after * 1e6:.1f} um"
