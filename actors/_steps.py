@@ -7,9 +7,10 @@ when the awaited message arrives. The generator returns ``(ok, reason,
 figures)``. Everything here is a deterministic function of the config and
 the messages consumed, so replay reproduces it.
 
-Only forward kinematics with the *nominal* link parameters, the registration
-the procedure measured and the calibrations it measured are used: never the
-simulator's truth.
+Only the kinematics and registration the procedure measured (the joint
+registration + kinematic calibration of the registration step, nominal link
+parameters where it could not identify them) and the calibrations it
+measured are used: never the simulator's truth.
 """
 
 from __future__ import annotations
@@ -248,6 +249,7 @@ def _register(ctx: StepContext) -> Script:
     from capsule_actors.registration import choose_registration_poses
 
     cfg = ctx.config
+    ctx.params = KinematicParams.nominal()  # a restarted step selects and fits from nominal
     yield ("joints",)
     q_start = ctx.q_now()
     guess = np.asarray(cfg["oct_from_base_guess"], dtype=np.float64).reshape(4, 4)
@@ -257,13 +259,14 @@ def _register(ctx: StepContext) -> Script:
     if not sel.ok:
         return False, sel.reason, {}
     yield from ctx.switch_to(2)
-    rows, failed = [], 0
+    rows, joints, failed = [], [], 0
     for q in sel.q:
         status = yield from ctx.move_to(q)
         if status.state != "arrived":
             return False, f"move to a registration pose: {status.state} {status.detail}", {}
         yield from ctx.wait_s(REGISTRATION_SETTLE_S)
-        tip_b, axis_b = ctx.tool_in_base(ctx.q_now())
+        q_meas = ctx.q_now()
+        tip_b, axis_b = ctx.tool_in_base(q_meas)
         hint = (guess[:3, :3] @ axis_b).tolist()
         res = yield from ctx.fit("calibrator", "tooltip", params={"axis_hint": hint}, volume=True)
         if not res.ok:
@@ -271,6 +274,7 @@ def _register(ctx: StepContext) -> Script:
             continue
         v = json.loads(res.values_json)
         rows.append(np.concatenate([v["tip_m"], v["axis"], tip_b, axis_b]))
+        joints.append(q_meas)
     yield from ctx.switch_to(1)
     status = yield from ctx.move_to(q_start)
     if status.state != "arrived":
@@ -282,9 +286,44 @@ def _register(ctx: StepContext) -> Script:
         return False, f"registration fit: {res.reason}", {}
     v = json.loads(res.values_json)
     ctx.results["oct_from_base"] = np.asarray(v["oct_from_base"]).reshape(4, 4)
-    return True, "", {"oct_from_base": v["oct_from_base"], "residual_rms_m": v["residual_rms_m"],
-                      "n_poses": v["n_poses"], "detections_failed": failed,
-                      "orientation_rms_rad": v["orientation_rms_rad"]}
+    figures = {"oct_from_base": v["oct_from_base"], "residual_rms_m": v["residual_rms_m"],
+               "n_poses": v["n_poses"], "detections_failed": failed,
+               "orientation_rms_rad": v["orientation_rms_rad"]}
+    figures.update(_calibrate(ctx, np.array(rows), np.array(joints)))
+    return True, "", figures
+
+
+def _calibrate(ctx: StepContext, rows: np.ndarray, joints: np.ndarray) -> dict[str, Any]:
+    """Joint registration + kinematic calibration on the registration poses.
+
+    :func:`capsule_actors.registration.calibrate_kinematics` (a pure,
+    deterministic fit, milliseconds) refines ``oct_from_base`` together with
+    the link parameters the poses identify; every later step uses both
+    (``ctx.params``). Measured in the planner's simulation: intraocular
+    points with the nominal links carry the link errors (tens of um); see
+    docs/planning.md. When the fit fails, the nominal links and the plain
+    registration stay, and the figures say so.
+    """
+    from capsule_actors.registration import calibrate_kinematics, register_robot_to_oct
+
+    if not ctx.config.get("kinematic_calibration", True):
+        return {"kinematics": "nominal", "kinematics_reason": "disabled by config"}
+    # The plain registration again (same rows, same deterministic fit as the
+    # calibrator's): calibrate_kinematics needs its inliers and start point.
+    reg = register_robot_to_oct(rows[:, 0:3], rows[:, 3:6], rows[:, 6:9], rows[:, 9:12])
+    if not reg.ok:
+        return {"kinematics": "nominal", "kinematics_reason": reg.reason}
+    cal = calibrate_kinematics(joints, rows[:, 0:3], rows[:, 3:6], ctx.params, reg,
+                               ctx.stage_m())
+    if not cal.ok or not np.all(np.isfinite(cal.oct_from_base)):
+        return {"kinematics": "nominal", "kinematics_reason": cal.reason or "non-finite fit"}
+    ctx.params = cal.params
+    ctx.results["oct_from_base"] = np.asarray(cal.oct_from_base)
+    return {"kinematics": "calibrated", "calibrated_residual_rms_m": cal.residual_rms_m,
+            "calibrated_orientation_rms_rad": cal.orientation_rms_rad,
+            "identified": list(cal.identified),
+            "link_parameters": cal.params.as_vector().tolist(),
+            "calibrated_oct_from_base": cal.oct_from_base.ravel().tolist()}
 
 
 # ---------------------------------------------------------------- step 1

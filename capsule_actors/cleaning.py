@@ -60,6 +60,7 @@ half the working width.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -459,8 +460,16 @@ def plan_cleaning(
     waypoint_config: WaypointConfig,
     config: CleaningConfig | None = None,
     stage_m: ArrayLike = (0.0, 0.0, 0.0),
+    axial_correction: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None = None,
 ) -> CleaningPlan:
     """Plan, time and score the cleaning sweep on the (refitted) capsule model.
+
+    ``axial_correction`` (optional): maps aims ``(m, 2)`` ``(theta1, theta2)``
+    to a ``d3`` offset (m) added to the model's insertion -- the measured
+    minus modelled tissue distance of the scan
+    (:class:`capsule_actors.mapping.AxialCorrection`), so the feed-forward
+    holds the stand-off to the tissue the scan saw. Samples the offset
+    pushes out of the joint limits leave the region (eroded like any other).
 
     Raises
     ------
@@ -475,7 +484,7 @@ def plan_cleaning(
                           cfg.region_step_rad, stage_m)
     axes = ("theta1", "theta2") if cfg.slow_axis == "auto" else (cfg.slow_axis,)
     plans = [_sweep_plan(region, SLOW_AXES.index(a), capsule, pupil, oct_from_base, params,
-                         limits, clean_wcfg, cfg, stage_m) for a in axes]
+                         limits, clean_wcfg, cfg, stage_m, axial_correction) for a in axes]
     best = min(plans, key=lambda p: p.trajectory.duration_s)
     if clean_wcfg.min_clearance_m <= waypoint_config.min_clearance_m:
         return best
@@ -534,13 +543,22 @@ def time_sweep(q_path: ArrayLike, surface_points_m: ArrayLike, limits: JointLimi
 
 def _sweep_plan(region: MappedRegion, slow: int, capsule: Ellipsoid, pupil: PupilAperture,
                 oct_from_base: ArrayLike, params: KinematicParams, limits: JointLimits,
-                waypoint_config: WaypointConfig, cfg: CleaningConfig, stage_m: ArrayLike
-                ) -> CleaningPlan:
+                waypoint_config: WaypointConfig, cfg: CleaningConfig, stage_m: ArrayLike,
+                axial_correction: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None
+                = None) -> CleaningPlan:
     for erode in range(MAX_ERODE + 1):
         aims, passes = sweep_aims(region, cfg.spacing_m, slow, erode)
         res = classify_aims(aims, capsule, pupil, oct_from_base, params, limits,
                             waypoint_config, stage_m)
         bad = res.status != STATUS_OK
+        if axial_correction is not None and not np.any(bad):
+            q = res.q.copy()
+            off = np.asarray(axial_correction(aims), dtype=np.float64)
+            if off.shape != (len(aims),) or not np.all(np.isfinite(off)):
+                raise ValueError("axial_correction: expected a finite offset per aim")
+            q[:, 2] += off
+            res = replace(res, q=q)
+            bad = ~limits.contains(q)
         if not np.any(bad):
             break
     else:

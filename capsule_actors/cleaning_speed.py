@@ -398,6 +398,7 @@ def speed_curve(
     window: tuple[float, float] | None = None,
     config: CleaningConfig | None = None,
     incidence_cos: ArrayLike | None = None,
+    planner_params: KinematicParams | None = None,
 ) -> SpeedCurve:
     """Closed-loop stand-off at each speed (same seed for all) and the fastest safe one."""
     speeds = np.asarray(speeds_m_s, dtype=np.float64)
@@ -405,7 +406,8 @@ def speed_curve(
         raise ValueError(f"speeds_m_s: expected 1..20 finite speeds, got {speeds!r}")
     crit = criterion or SafetyCriterion()
     runs = tuple(run_speed(q_path, surface_points_m, float(v), plant, limits, seed, config,
-                           window=window, incidence_cos=incidence_cos)
+                           window=window, incidence_cos=incidence_cos,
+                           planner_params=planner_params)
                  for v in np.sort(speeds))
     return SpeedCurve(runs=runs, criterion=crit, safe_speed_m_s=max_safe_surface_speed(runs, crit))
 

@@ -124,7 +124,9 @@ class MappingResult:
     ``REGION_*`` of the planned target. ``n_ascans`` (n,) A-scans taken;
     ``lens_led`` (n,) the structure found has lens material in front of the
     capsule; ``unresolved`` (n,) a find dropped because the capsule behind the
-    lens was not resolved (see :func:`simulate_mapping`).
+    lens was not resolved (see :func:`simulate_mapping`); ``front_distance_m``
+    (n,) median physical distance from the fibre face to the first tissue
+    surface the tracker followed (NaN where nothing was found).
     """
 
     points_in_oct_m: NDArray[np.float64]
@@ -134,6 +136,7 @@ class MappingResult:
     n_ascans: NDArray[np.int64] | None = None
     lens_led: NDArray[np.bool_] | None = None
     unresolved: NDArray[np.bool_] | None = None
+    front_distance_m: NDArray[np.float64] | None = None
 
     def rms_m(self, region: int | None = None) -> float:
         sel = self.found if region is None else self.found & (self.region == region)
@@ -450,12 +453,14 @@ def simulate_mapping(
     found = np.zeros(len(qa), dtype=bool)
     n_ascans = np.zeros(len(qa), dtype=np.int64)
     lens_led = np.zeros(len(qa), dtype=bool)
+    front = np.full(len(qa), np.nan)
     for i in range(len(qa)):
         expected = float(t_model[i]) if np.isfinite(t_model[i]) and t_model[i] > 0 else None
         if expected is None:
             continue
         state = TrackerState.start(expected, tcfg)
         dist: list[float] = []
+        fronts: list[float] = []
         led = 0
         for _ in range(max_ascans_per_waypoint):
             scan = synthesize_ascan(world.eye, true_face[i], true_axis[i], world.ascan, rng)
@@ -464,6 +469,7 @@ def simulate_mapping(
             if not last.found:
                 continue
             d = last.distance_m
+            fronts.append(d)
             if edge == "capsule":
                 layers = layer_edges(scan.samples, scan.sample_spacing_m,
                                      last.optical_distance_m, tcfg)
@@ -476,6 +482,8 @@ def simulate_mapping(
             dist.append(d)
             if len(dist) >= found_per_waypoint:
                 break
+        if fronts:
+            front[i] = float(np.median(fronts))
         if dist:
             found[i] = True
             lens_led[i] = 2 * led > len(dist)
@@ -492,7 +500,64 @@ def simulate_mapping(
     if np.any(found):
         err[found] = np.abs(world.eye.capsule_surface.signed_distance(points[found]))
     return MappingResult(points_in_oct_m=points, found=found, error_m=err, region=reg,
-                         n_ascans=n_ascans, lens_led=lens_led, unresolved=unresolved)
+                         n_ascans=n_ascans, lens_led=lens_led, unresolved=unresolved,
+                         front_distance_m=front)
+
+
+@dataclass(frozen=True)
+class AxialCorrection:
+    """Measured minus modelled distance to the first tissue surface along the beam.
+
+    At each scanned waypoint ``aims_rad`` (k, 2) ``(theta1, theta2)`` the
+    tracker measured the distance to the tissue it follows (the residual lens
+    where it lines the bag); ``offset_m`` (k,) is that minus the distance the
+    capsule model predicts along the same planned axis. Added to a pose's
+    ``d3`` it moves the tip along the beam so that the stand-off is measured
+    to the tissue, not the model: what remains for the distance loop is the
+    interpolation error between waypoints and the motion of the eye.
+    :meth:`at` interpolates linearly between the waypoints (Delaunay, in
+    joint angles) and takes the nearest waypoint outside their hull.
+    """
+
+    aims_rad: NDArray[np.float64]
+    offset_m: NDArray[np.float64]
+
+    def at(self, aims_rad: ArrayLike) -> NDArray[np.float64]:
+        from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+
+        a = np.asarray(aims_rad, dtype=np.float64)
+        if a.ndim != 2 or a.shape[1] != 2:
+            raise ValueError(f"aims_rad: expected (m, 2), got {a.shape}")
+        out = LinearNDInterpolator(self.aims_rad, self.offset_m)(a)
+        miss = ~np.isfinite(out)
+        if np.any(miss):
+            out[miss] = NearestNDInterpolator(self.aims_rad, self.offset_m)(a[miss])
+        return np.asarray(out, dtype=np.float64)
+
+
+MIN_CORRECTION_POINTS = 4
+
+
+def axial_correction(scene: PlanningScene, q: ArrayLike, mapping: MappingResult,
+                     model: Ellipsoid) -> AxialCorrection:
+    """The :class:`AxialCorrection` of the scanned waypoints ``q`` (visiting order) on ``model``.
+
+    Raises
+    ------
+    ValueError
+        When fewer than 4 waypoints measured the tissue (no interpolation).
+    """
+    qa = np.asarray(q, dtype=np.float64)
+    if mapping.front_distance_m is None or qa.shape != (len(mapping.found), 4):
+        raise ValueError("mapping: expected the result of simulate_mapping over q")
+    face, axis = _fiber_rays(qa, scene.params, scene.oct_from_base, scene.stage_m,
+                             scene.fiber_offset_m)
+    _, t = model.ray_intersect(face, axis)
+    off = mapping.front_distance_m - t
+    ok = np.isfinite(off)
+    if int(ok.sum()) < MIN_CORRECTION_POINTS:
+        raise ValueError(f"mapping: only {int(ok.sum())} waypoints measured the tissue")
+    return AxialCorrection(aims_rad=qa[ok][:, :2].copy(), offset_m=off[ok])
 
 
 @dataclass(frozen=True)
@@ -566,12 +631,14 @@ def refit_with_mapping(
 __all__ = [
     "REGION_EQUATORIAL",
     "REGION_PUPILLARY",
+    "AxialCorrection",
     "LayerEdges",
     "MappingResult",
     "MappingWorld",
     "ModellingError",
     "PlanningScene",
     "SimulatedRegistration",
+    "axial_correction",
     "layer_edges",
     "refit_with_mapping",
     "scene_from_scenario",

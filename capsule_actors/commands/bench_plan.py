@@ -120,7 +120,7 @@ def _bench_cleaning(scene: Any, world: Any, scenario: Any) -> dict[str, Any]:
     res = plan_alpha(scene, 3.0, TOUR_TIME_LIMIT_S)
     m = simulate_mapping(scene, world, res["q"], res["region"], scenario.rng("planning.ascan"))
     me = refit_with_mapping(scene, world, m)
-    rec = _clean_record(scene, me.refit.ellipsoid, 3.0)
+    rec = _clean_record(scene, (me.refit.ellipsoid, res["q"], m), 3.0)
     rec["modelling"] = {
         "without_intraocular_at_points_rms_um": me.without_at_points_rms_m * 1e6,
         "with_intraocular_at_points_rms_um": me.with_at_points_rms_m * 1e6,

@@ -19,6 +19,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import replace
 from typing import Any
 
 DEFAULT_ALPHA_DEG = 3.0  # the paper's choice
@@ -43,6 +44,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--no-map", action="store_true",
                         help="skip the simulated mapping (and the cleaning that needs it)")
     parser.add_argument("--no-clean", action="store_true", help="skip the cleaning sweep")
+    parser.add_argument("--no-axial-correction", action="store_true",
+                        help="cleaning feed-forward from the capsule model alone (default: plus "
+                             "the scan's measured-minus-modelled tissue distance per aim)")
+    parser.add_argument("--sensitivity-rate", type=float, metavar="PER_S",
+                        help="cap |d sec(incidence)/dt| of the cleaning sweep (1/s; 0: no cap; "
+                             "default cleaning.DEFAULT_SENSITIVITY_RATE_PER_S)")
     parser.add_argument("--kinematics", choices=("calibrated", "nominal"), default="calibrated",
                         help="link parameters of the planner after the simulated registration: "
                              "calibrated (joint registration + kinematic calibration, default) "
@@ -170,7 +177,7 @@ def _alpha_record(scene: Any, world: Any, res: dict[str, Any], do_map: bool,
     if do_map:
         m = simulate_mapping(scene, world, res["q"], res["region"], rng_factory())
         me = refit_with_mapping(scene, world, m)
-        model = me.refit.ellipsoid
+        model = (me.refit.ellipsoid, res["q"], m)
         rec["localisation"] = {
             "found": int(m.found.sum()),
             "capsule_behind_lens": int(m.lens_led.sum()),
@@ -228,7 +235,7 @@ def _speed_curve_record(scenario: Any, world: Any, scene: Any, plan: Any, cfg: A
     plant = cs.LoopPlant.from_scenario(scenario, world)
     curve = cs.speed_curve(plan.path_q, plan.path_target_in_oct_m, speeds_m_s, plant,
                            scene.limits, int(scenario.seed), config=cfg,
-                           incidence_cos=plan.path_incidence_cos)
+                           incidence_cos=plan.path_incidence_cos, planner_params=scene.params)
     c = curve.criterion
     return {
         "criterion": {"max_mean_abs_error_um": c.max_mean_abs_error_m * 1e6,
@@ -248,25 +255,33 @@ def _speed_curve_record(scenario: Any, world: Any, scene: Any, plan: Any, cfg: A
     }
 
 
-def _clean_record(scene: Any, model: Any, alpha_deg: float, speed_m_s: float | None = None,
-                  curve: tuple[Any, Any, list[float]] | None = None) -> dict[str, Any]:
+def _clean_record(scene: Any, mapped: Any, alpha_deg: float, speed_m_s: float | None = None,
+                  curve: tuple[Any, Any, list[float]] | None = None,
+                  correct: bool = True, sensitivity_rate: float | None = -1.0
+                  ) -> dict[str, Any]:
     from capsule_actors.cleaning import CleaningConfig, plan_cleaning
+    from capsule_actors.mapping import axial_correction
     from capsule_actors.waypoints import WaypointConfig
 
-    cfg = CleaningConfig(working_width_m=scene.tool_diameter_m, surface_speed_m_s=speed_m_s)
+    model, q_scan, mapping = mapped
+    corr = axial_correction(scene, q_scan, mapping, model) if correct else None
+    extra = {} if sensitivity_rate is not None and sensitivity_rate < 0 else {
+        "sensitivity_rate_per_s": sensitivity_rate}
+    cfg = CleaningConfig(working_width_m=scene.tool_diameter_m, surface_speed_m_s=speed_m_s,
+                         **extra)
     wcfg = WaypointConfig(math.radians(alpha_deg))
     t0 = time.perf_counter()
     plan = plan_cleaning(model, scene.pupil, scene.oct_from_base, scene.params, scene.limits,
-                         wcfg, cfg, scene.stage_m)
+                         wcfg, cfg, scene.stage_m, None if corr is None else corr.at)
     t1 = time.perf_counter()
     curve_rec = None
     if curve is not None:
         curve_rec = _speed_curve_record(curve[0], curve[1], scene, plan, cfg, curve[2])
         if curve_rec["safe_speed_mm_s"] is not None:
-            cfg = CleaningConfig(working_width_m=scene.tool_diameter_m,
-                                 surface_speed_m_s=curve_rec["safe_speed_mm_s"] * 1e-3)
+            cfg = replace(cfg, surface_speed_m_s=curve_rec["safe_speed_mm_s"] * 1e-3)
             plan = plan_cleaning(model, scene.pupil, scene.oct_from_base, scene.params,
-                                 scene.limits, wcfg, cfg, scene.stage_m)
+                                 scene.limits, wcfg, cfg, scene.stage_m,
+                                 None if corr is None else corr.at)
     traj = plan.trajectory
     rec = {
         "model_from_alpha_deg": alpha_deg,
@@ -290,6 +305,9 @@ def _clean_record(scene: Any, model: Any, alpha_deg: float, speed_m_s: float | N
         "unrestricted_area_mm2": _finite_or_none(plan.unrestricted_area_m2 * 1e6),
         "unrestricted_coverage": _finite_or_none(plan.unrestricted_coverage),
         "slow_axis": plan.slow_axis,
+        "axial_correction": corr is not None,
+        "axial_correction_rms_um": None if corr is None
+        else float(math.sqrt(float((corr.offset_m ** 2).mean())) * 1e6),
     }
     if curve_rec is not None:
         rec["speed_curve"] = curve_rec
@@ -330,6 +348,9 @@ def run(args: argparse.Namespace) -> int:
             raise BadInput(f"--clean-speed: expected 0.1..50 mm/s, got {args.clean_speed}")
         speed = args.clean_speed * 1e-3
     speeds = parse_speeds(args.speed_curve) if args.speed_curve else None
+    if args.sensitivity_rate is not None and not (
+            math.isfinite(args.sensitivity_rate) and 0 <= args.sensitivity_rate <= 100):
+        raise BadInput(f"--sensitivity-rate: expected 0..100 /s, got {args.sensitivity_rate}")
     scenario = load_scenario(args.scenario, seed=args.seed)
     if args.json and args.json != "-":
         check_new_file(args.json, "--json")
@@ -355,9 +376,12 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_map and not args.no_clean:
         a_clean = DEFAULT_ALPHA_DEG if DEFAULT_ALPHA_DEG in models else alphas[0]
         try:
+            rate = -1.0 if args.sensitivity_rate is None else (
+                None if args.sensitivity_rate == 0 else args.sensitivity_rate)
             out["cleaning"] = _clean_record(
                 scene, models[a_clean], a_clean, speed,
-                None if speeds is None else (scenario, world, speeds))
+                None if speeds is None else (scenario, world, speeds),
+                correct=not args.no_axial_correction, sensitivity_rate=rate)
         except ValueError as exc:
             raise BadInput(f"cleaning: {exc}") from None
     _print_human(out, sys.stderr if args.json == "-" else sys.stdout)

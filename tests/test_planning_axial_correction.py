@@ -1,0 +1,78 @@
+"""The scan's measured-minus-modelled tissue distance corrects the cleaning
+feed-forward (mapping.axial_correction -> cleaning.plan_cleaning)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from capsule_actors import cleaning_speed as cs
+from capsule_actors.cleaning import CleaningConfig, plan_cleaning
+from capsule_actors.geometry import Ellipsoid
+from capsule_actors.mapping import (
+    AxialCorrection,
+    axial_correction,
+    scene_from_scenario,
+    simulate_mapping,
+)
+from capsule_actors.scenario import load_scenario
+from capsule_actors.waypoints import WaypointConfig, generate_waypoints
+
+
+def test_interpolates_between_waypoints_and_takes_the_nearest_outside() -> None:
+    g = np.array([[a, b] for a in (0.0, 0.1, 0.2) for b in (0.0, 0.1, 0.2)])
+    corr = AxialCorrection(g, 1e-3 * g[:, 0] - 2e-3 * g[:, 1])
+    inside = np.array([[0.05, 0.15], [0.12, 0.03]])
+    assert np.allclose(corr.at(inside), 1e-3 * inside[:, 0] - 2e-3 * inside[:, 1])
+    assert np.allclose(corr.at(np.array([[0.5, 0.0]])), [1e-3 * 0.2])
+    with pytest.raises(ValueError, match="aims_rad"):
+        corr.at(np.zeros(3))
+
+
+@pytest.fixture(scope="module")
+def biased():
+    s = load_scenario(None)
+    scene, world = scene_from_scenario(s)
+    # a model 150 um too deep along the pupil axis: the feed-forward inherits it
+    m = scene.capsule
+    model = Ellipsoid(m.center_m + 150e-6 * scene.pupil.axis, m.radii_m, m.rotation)
+    scene = replace(scene, capsule_fit=replace(scene.capsule_fit, ellipsoid=model))
+    wp = generate_waypoints(model, scene.pupil, scene.oct_from_base, scene.params, scene.limits,
+                            WaypointConfig(math.radians(6.0)), scene.stage_m)
+    mapping = simulate_mapping(scene, world, wp.q, wp.region, s.rng("test.ascan"))
+    return s, scene, world, model, axial_correction(scene, wp.q, mapping, model)
+
+
+def test_correction_removes_the_model_error_from_the_feed_forward(biased) -> None:
+    s, scene, world, model, corr = biased
+    # the model is ~150 um off the tissue (seen along each beam: +-150 um and more)
+    assert 50e-6 < float(np.sqrt(np.mean(corr.offset_m**2))) < 300e-6
+    cfg = CleaningConfig(working_width_m=scene.tool_diameter_m, slow_axis="theta1")
+    args = (model, scene.pupil, scene.oct_from_base, scene.params, scene.limits,
+            WaypointConfig(math.radians(3.0)), cfg, scene.stage_m)
+    plain = plan_cleaning(*args)
+    fixed = plan_cleaning(*args, axial_correction=corr.at)
+    assert fixed.coverage > 0.9
+    plant = cs.LoopPlant.from_scenario(s, world)
+    err = {}
+    for name, plan in (("plain", plain), ("fixed", fixed)):
+        q = plan.trajectory.q[::50]
+        err[name] = float(np.nanmean(np.abs(cs.true_standoff(q, plant) - 1e-3)))
+    assert err["plain"] > 50e-6, err
+    assert err["fixed"] < 0.2 * err["plain"], err
+
+
+def test_constant_correction_shifts_d3_only(biased) -> None:
+    _, scene, _, model, _ = biased
+    cfg = CleaningConfig(working_width_m=scene.tool_diameter_m, slow_axis="theta2")
+    args = (model, scene.pupil, scene.oct_from_base, scene.params, scene.limits,
+            WaypointConfig(math.radians(3.0)), cfg, scene.stage_m)
+    plain = plan_cleaning(*args)
+    shifted = plan_cleaning(*args, axial_correction=lambda a: np.full(len(a), -50e-6))
+    assert np.allclose(shifted.path_q[:, 2], plain.path_q[:, 2] - 50e-6)
+    assert np.array_equal(shifted.path_q[:, [0, 1, 3]], plain.path_q[:, [0, 1, 3]])
+    with pytest.raises(ValueError, match="axial_correction"):
+        plan_cleaning(*args, axial_correction=lambda a: np.full(len(a), np.nan))
