@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
+import anyio
 import numpy as np
 from capsule_actors.drivers.sim_truth import AScanTruth
 from numpy.typing import NDArray
@@ -61,6 +62,11 @@ class SimIntraocularOCT:
     """IntraocularOCTDriver over :class:`SimWorld`; create it through the world."""
 
     name = "sim_intraocular_oct"
+    # Wall clock only (a bench dry run sets it, drivers/bench_devices.py): synthesise
+    # each block in a worker thread. Inline, one block holds the event loop for 15 ms,
+    # 30-80 ms on a loaded 2-core machine (measured), which can starve the 100 Hz joint
+    # polls past the supervisor's 100 ms deadline. Never on the virtual clock.
+    offload_synthesis = False
 
     def __init__(self, world: SimWorld) -> None:
         self._world = world
@@ -108,7 +114,8 @@ class SimIntraocularOCT:
             await w.sleep_until_ns(t1)
             self._next_block = k + 1
             w.check_link(DEVICE)
-            block = self._produce(t0, t1)
+            block = (await anyio.to_thread.run_sync(self._produce, t0, t1)
+                     if self.offload_synthesis else self._produce(t0, t1))
             if block is not None:
                 return block
             self.missing_blocks += 1

@@ -45,6 +45,7 @@ from capsule_actors.faults import FaultSchedule, FaultSpec
 from capsule_actors.geometry import apply_rotation
 from capsule_actors.iop_model import IOPModel
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
+from capsule_actors.messages import JointState
 from capsule_actors.robot_model import ArmModel, design_servo
 from capsule_actors.scenario import Scenario
 from capsule_actors.tissue_motion import TissueMotion
@@ -54,6 +55,9 @@ POSE_HISTORY_PERIOD_STEPS = 5  # keep the true joints every 5 loop periods (5 ms
 POSE_HISTORY_LEN = 2000  # 10 s of look-back at 5 ms for OCT mid-block poses
 SWITCH_HISTORY_LEN = 256
 TRUTH_HISTORY_LEN = 72_000  # A-scan truths kept: one hour at 20 Hz (~300 B each)
+# Bench dry run: measured joint states kept for the OCTs' look-back, 10 s at 100 Hz
+# (as POSE_HISTORY_LEN); the A-scan block and V-scan mid-times lie within 0.1 s.
+MEASURED_HISTORY_LEN = 1000
 ROBOT_FAULT_KINDS = ("motor_stall", "following_error", "encoder_freeze")
 _JOINT_INDEX = {"theta1": 0, "theta2": 1, "d3": 2, "theta4": 3}
 # Eye out of view: 50 mm deeper along the OCT axis, far beyond the 9.4 mm V-scan
@@ -184,6 +188,8 @@ class SimWorld:
 
     def advance_robot(self) -> None:
         """Step the inner loop up to now (whole loop periods), honouring robot faults."""
+        if self._measured is not None:
+            return  # bench: a real robot moves the tool (follow_measured_joints)
         target = (int(self.now_ns()) - self.start_ns) // self._step_ns
         rate = self.scenario.robot.inner_loop_rate_hz
         while self.arm.steps < target:
@@ -209,6 +215,8 @@ class SimWorld:
 
     def true_axes_at(self, t_s: float) -> NDArray[np.float64]:
         """True positions of the 7 axes at ``t_s`` (interpolated from the recent history)."""
+        if self._measured is not None:
+            return self._measured_axes_at(t_s)
         self.advance_robot()
         rate = self.scenario.robot.inner_loop_rate_hz
         step = t_s * rate
@@ -252,6 +260,61 @@ class SimWorld:
             return math.nan, math.nan, "none"
         return (float(trace.path_m[0, 0]), float(trace.optical_path_m[0, 0]),
                 SURFACE_NAMES[code])
+
+    # ------------------------------------------------------------------ bench robot
+
+    # None in simulation. In a bench dry run (docs/lab.md) the joint states read
+    # from the real robot, ``(stamp_ns, 7 axes)``; they then place the tool.
+    _measured: deque[tuple[int, NDArray[np.float64]]] | None = None
+
+    def follow_measured_joints(self) -> None:
+        """Bench dry run: place the tool where a real robot's encoders say it is.
+
+        From now on :meth:`true_axes_at` (and so every OCT view of the tool)
+        interpolates the joint states given to :meth:`observe_joint_state`,
+        holding the latest one after it; the internal arm model is no longer
+        stepped and robot faults of the schedule do nothing. The encoders are
+        the best knowledge of the real pose there is: the virtual eye sees the
+        tool at the measured joints through the scenario's true kinematics and
+        base pose. Call :meth:`observe_joint_state` once before any OCT reads.
+        """
+        if self._measured is None:
+            self._measured = deque(maxlen=MEASURED_HISTORY_LEN)
+
+    @property
+    def follows_measured_joints(self) -> bool:
+        return self._measured is not None
+
+    def observe_joint_state(self, state: JointState) -> None:
+        """A joint state read from the real robot (ignored unless following measured joints).
+
+        Readings older than the latest are dropped (the history stays ordered);
+        a non-finite one is dropped too (the supervisor faults on it).
+        """
+        if self._measured is None:
+            return
+        axes = np.array([state.theta1_rad, state.theta2_rad, state.d3_m, state.theta4_rad,
+                         state.stage_x_m, state.stage_y_m, state.stage_z_m], dtype=np.float64)
+        if not np.all(np.isfinite(axes)):
+            return
+        if self._measured and state.stamp_ns < self._measured[-1][0]:
+            return
+        self._measured.append((int(state.stamp_ns), axes))
+
+    def _measured_axes_at(self, t_s: float) -> NDArray[np.float64]:
+        # A snapshot (tuple() of a deque is one C call): an OCT may read from a worker thread.
+        hist = tuple(self._measured)
+        assert hist, "SimWorld: observe_joint_state() before the OCTs look at the tool"
+        t_ns = self.ns_at(t_s)
+        if t_ns >= hist[-1][0]:
+            return hist[-1][1].copy()
+        if t_ns <= hist[0][0]:
+            return hist[0][1].copy()
+        stamps = [s for s, _ in hist]
+        i = int(np.searchsorted(stamps, t_ns, side="right")) - 1
+        (s0, p0), (s1, p1) = hist[i], hist[i + 1]
+        frac = (t_ns - s0) / (s1 - s0) if s1 > s0 else 1.0
+        return p0 + frac * (p1 - p0)
 
     @property
     def true_kinematics(self) -> KinematicParams:
@@ -314,7 +377,7 @@ class SimWorld:
         still in the probe's buffer.
         """
         channel = self._switch_base_channel
-        for s0, s1, ch in self._switch_events:
+        for s0, s1, ch in tuple(self._switch_events):  # a snapshot: an OCT may read off-loop
             if s0 < t1_ns and t0_ns < s1:
                 return None
             if s1 <= t0_ns:

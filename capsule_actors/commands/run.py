@@ -44,6 +44,10 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--duration", type=float, default=DEFAULT_DURATION_S, metavar="S",
                    help=f"cap on simulated seconds (default {DEFAULT_DURATION_S:g})")
     p.add_argument("--realtime", action="store_true", help="wall clock instead of virtual")
+    p.add_argument("--devices", metavar="FILE.toml",
+                   help="bench dry run (docs/lab.md): the serial robot, switch and IOP named "
+                        "in FILE are real, the rest (always both OCTs) simulated; implies "
+                        "--realtime")
     p.add_argument("--quick", action="store_true", help="fewer poses and waypoints (tests)")
     p.add_argument("--skip", action="append", default=[], metavar="STEP",
                    help="skip a procedure step, repeatable")
@@ -108,13 +112,14 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise BadInput(f"--inject {text!r}: {exc}") from exc
     scenario = load_scenario(args.scenario, seed=args.seed, faults=tuple(faults))
+    devices = _load_devices(args.devices, faults)
     out = _out_path(args, scenario.seed)
     steps, missing = available_steps()
     outcome = simulate_procedure(scenario, out, quick=args.quick, available=steps,
                                  skip=tuple(args.skip), duration_s=args.duration,
-                                 realtime=args.realtime,
+                                 realtime=args.realtime or devices is not None,
                                  progress=not args.no_progress and sys.stderr.isatty(),
-                                 compare_open_loop=args.compare_open_loop)
+                                 compare_open_loop=args.compare_open_loop, devices=devices)
     outcome["missing_algorithms"] = missing
     error = outcome.pop("error")
     if args.json:
@@ -137,12 +142,33 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_devices(path: str | None, faults: list[Any]) -> Any:
+    """The ``--devices`` file (None without it); faults may target simulated devices only."""
+    from capsule_actors.devices_config import load_devices
+    from capsule_actors.errors import BadInput
+
+    if path is None:
+        return None
+    devices = load_devices(path)
+    for f in faults:
+        if devices.is_real(f.device):
+            raise BadInput(f"--inject {f.kind}: the {f.device} is real (--devices {path}); "
+                           "inject faults on its emulator instead (docs/lab.md)")
+    return devices
+
+
 def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
                        available: tuple[str, ...], skip: tuple[str, ...] = (),
                        duration_s: float = DEFAULT_DURATION_S, realtime: bool = False,
                        progress: bool = False, compare_open_loop: bool = False,
-                       overrides: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Run the procedure on the simulated world; return the measured summary."""
+                       overrides: dict[str, Any] | None = None,
+                       devices: Any = None) -> dict[str, Any]:
+    """Run the procedure on the simulated world; return the measured summary.
+
+    ``devices`` (a :class:`~capsule_actors.devices_config.DevicesConfig`, wall
+    clock only): the devices it names are the serial drivers
+    (:mod:`capsule_actors.drivers.bench_devices`), the rest simulated.
+    """
     import anyio
 
     from capsule_actors.drivers.sim_world import SimWorld
@@ -167,7 +193,13 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
         if "registration" in available and "registration" not in skip:
             preop_world(world, monitor)
         monitor.truth_probe = lambda: world.ascan_truth[-1] if world.ascan_truth else None
-        graph = build_graph(scenario, world, options, monitor)
+        drivers: Any = world
+        if devices is not None:
+            drivers = await _bench(world, scenario, devices, clock)
+            box["bench"] = drivers
+        graph = build_graph(scenario, drivers, options, monitor)
+        if devices is not None:  # the recording says which devices were real, and where
+            graph.config = {**graph.config, "devices": drivers.describe()}
         box["world"] = world
         wall0 = time.monotonic()
         try:
@@ -192,7 +224,21 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
             display.stop()
     summary = summarise(scenario, monitor, box["world"], box.get("result"), box["wall_s"], out)
     summary["error"] = box.get("error")
+    if "bench" in box:
+        summary["devices"] = {"real": box["bench"].describe(), "links": box["bench"].report(),
+                              "setup": box["bench"].notes}
     return summary
+
+
+async def _bench(world: Any, scenario: Any, devices: Any, clock: Any) -> Any:
+    from capsule_actors.drivers.bench_devices import bench_drivers, prepare_bench
+
+    assert not clock.virtual, "--devices needs the wall clock"
+    bench = bench_drivers(world, devices, clock.now_ns)
+    await prepare_bench(bench, scenario)
+    print(f"capsule-actors run: bench dry run, real {', '.join(devices.devices)} "
+          f"({devices.path}); wall clock (--devices implies --realtime)", file=sys.stderr)
+    return bench
 
 
 # ------------------------------------------------------------------ summary
@@ -357,6 +403,11 @@ def print_summary(s: dict[str, Any]) -> None:
         f"drops              {s['drops'] or 'none'}",
         f"recording          {s['recording']}",
     ]
+    if "devices" in s:  # bench dry run
+        real = {k: v for k, v in s["devices"]["real"].items() if isinstance(v, dict) and v["real"]}
+        lines.append("real devices       " + ", ".join(
+            f"{k} on {v['port']} ({v['identity'] or 'no id'})" for k, v in real.items()))
+        lines += [f"  {note}" for note in s["devices"]["setup"]]
     if s["faulted"]:
         lines.append(f"FAULT              {s['fault_reason']}")
     for line in lines:
