@@ -445,7 +445,7 @@ def _visit(ctx: StepContext, q_list: np.ndarray, n_distances: int, settle_s: flo
            ) -> Generator[Any, Any, tuple[list[np.ndarray], str]]:
     """Visit planned poses (1 mm from the capsule model); at each, re-centre the
     tracker on the planned distance and take the median fibre distance ->
-    rows (tip_oct, axis_oct, distance). The distance interlocks are armed from
+    rows (tip_oct, axis_oct, distance, q). The distance interlocks are armed from
     the first arrival on (the transit from elsewhere is not near tissue)."""
     rows = []
     n = ctx.results.get("refractive_index", 1.0)
@@ -462,8 +462,9 @@ def _visit(ctx: StepContext, q_list: np.ndarray, n_distances: int, settle_s: flo
         if not got:
             continue
         d, _ = _median(got)
-        tip, axis = ctx.tool_in_oct(ctx.q_now())
-        rows.append(np.concatenate([tip, axis, [d]]))
+        q_meas = ctx.q_now()
+        tip, axis = ctx.tool_in_oct(q_meas)
+        rows.append(np.concatenate([tip, axis, [d], q_meas]))
     return rows, ""
 
 
@@ -486,7 +487,7 @@ def fiber_offset(ctx: StepContext) -> Script:
         return False, err, {}
     if len(rows) < 3:
         return False, f"only {len(rows)} poses gave a distance", {}
-    res = yield from ctx.fit("calibrator", "fiber_offset", np.array(rows),
+    res = yield from ctx.fit("calibrator", "fiber_offset", np.array(rows)[:, :7],
                              data2=ctx.results["pc_cloud"])
     v = json.loads(res.values_json)
     if not res.ok:
@@ -527,6 +528,8 @@ def equatorial_scan(ctx: StepContext) -> Script:
     r = np.array(rows)
     pts = tissue_points(r[:, 0:3], r[:, 3:6], r[:, 6], offset)
     ctx.results["intraocular_points"] = pts
+    ctx.results["scan_rows"] = r
+    ctx.results["scan_fiber_offset_m"] = offset
     return True, "", {"waypoints": int(wp.count), "visited": int(order.size),
                       "measured": len(rows), "tour_cost": float(tour.cost),
                       "tour_method": tour.method}
@@ -551,16 +554,24 @@ def model_update(ctx: StepContext) -> Script:
 
 def cleaning(ctx: StepContext) -> Script:
     """Sinusoidal sweep with the PI distance loop holding 1 mm (Sec. VI-D)."""
-    from capsule_actors.cleaning import CleaningConfig, plan_cleaning
+    from capsule_actors.cleaning import (
+        CORRECTED_SENSITIVITY_RATE_PER_S,
+        CleaningConfig,
+        plan_cleaning,
+    )
     from capsule_actors.waypoints import WaypointConfig
 
     capsule, pupil = _scene(ctx)
     yield ("joints",)
-    cfg = CleaningConfig(**ctx.config.get("cleaning", {}))
+    corr = _axial_correction(ctx, capsule)
+    options = dict(ctx.config.get("cleaning", {}))
+    if corr is not None and "sensitivity_rate_per_s" not in options:
+        options["sensitivity_rate_per_s"] = CORRECTED_SENSITIVITY_RATE_PER_S
+    cfg = CleaningConfig(**options)
     try:
         plan = plan_cleaning(capsule, pupil, ctx.results["oct_from_base"], ctx.params,
                              ctx.limits, WaypointConfig(alpha_rad=float(np.deg2rad(3.0))), cfg,
-                             ctx.stage_m())
+                             ctx.stage_m(), None if corr is None else corr.at)
     except ValueError as exc:
         return False, f"cleaning plan: {exc}", {}
     traj = plan.trajectory
@@ -584,7 +595,9 @@ def cleaning(ctx: StepContext) -> Script:
         return False, f"sweep: {status.state} {status.detail}", {}
     figures = {"coverage": float(plan.coverage), "planned_duration_s": float(t[-1]),
                "duration_s": (ctx.now_ns - start_ns) * 1e-9, "setpoints": int(k),
-               "truncated": bool(k < q.shape[0])}
+               "truncated": bool(k < q.shape[0]), "axial_correction": corr is not None,
+               "axial_correction_rms_m": None if corr is None
+               else float(np.sqrt(np.mean(corr.offset_m ** 2)))}
     if ctx.config.get("compare_open_loop", False):
         # The paper's comparison: the same sweep on the feed-forward alone
         # (interlocks still armed), distances recorded under detail "open_loop".
@@ -600,6 +613,25 @@ def cleaning(ctx: StepContext) -> Script:
         ctx.detail = ""
         figures["open_loop_pass"] = status.state
     return True, "", figures
+
+
+def _axial_correction(ctx: StepContext, capsule: Any) -> Any:
+    """The scan's measured-minus-modelled fibre distance per waypoint on the current
+    model (:class:`capsule_actors.mapping.AxialCorrection`), or None (no scan,
+    too few points, or ``axial_correction`` false in the config)."""
+    from capsule_actors.mapping import MIN_CORRECTION_POINTS, AxialCorrection
+
+    rows = ctx.results.get("scan_rows")
+    if rows is None or not ctx.config.get("axial_correction", True):
+        return None
+    offset = float(ctx.results.get("scan_fiber_offset_m", 0.0))
+    faces = rows[:, 0:3] + offset * rows[:, 3:6]
+    _, t = capsule.ray_intersect(faces, rows[:, 3:6])
+    off = rows[:, 6] - t
+    ok = np.isfinite(off)
+    if int(ok.sum()) < MIN_CORRECTION_POINTS:
+        return None
+    return AxialCorrection(aims_rad=rows[ok][:, 7:9].copy(), offset_m=off[ok])
 
 
 SCRIPTS: dict[str, Callable[[StepContext], Script]] = {

@@ -97,6 +97,15 @@ DEFAULT_SURFACE_SPEED_M_S = 3.5e-3
 # measured on the pig at 3.5 mm/s, 0.5 /s safe (d >= 0.81 mm), 0.75 /s not
 # (0.799 mm).
 DEFAULT_SENSITIVITY_RATE_PER_S = 0.5
+# The same cap when the feed-forward d3 carries the scan's measured-minus-
+# modelled tissue distance (plan_cleaning's ``axial_correction``): the error
+# the loop must follow is then the interpolation residual between waypoints
+# (open loop ~15-21 um mean on the lens-shaped pig instead of ~215 um), so
+# the sensitivity may change faster. Measured with the closed loop on the pig
+# at 3.5 mm/s (scenario seeds 2 and 3, docs/planning.md): 1.0 /s safe on both
+# with d >= 0.90 mm and 15 um mean error; 2.0 /s came within 11 um of the
+# 0.8 mm floor on seed 2, so 1.0 is kept.
+CORRECTED_SENSITIVITY_RATE_PER_S = 1.0
 
 
 @dataclass(frozen=True)

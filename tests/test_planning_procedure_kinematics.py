@@ -76,3 +76,28 @@ def test_calibration_can_be_disabled() -> None:
     assert _calibrate(ctx, rows, q)["kinematics"] == "nominal"
     assert np.array_equal(ctx.params.as_vector(), KinematicParams.nominal().as_vector())
     assert np.array_equal(ctx.results["oct_from_base"], before)
+
+
+def test_cleaning_step_corrects_the_feed_forward_by_the_scan() -> None:
+    from capsule_actors.actors._steps import _axial_correction
+
+    from capsule_actors.geometry import Ellipsoid
+
+    sphere = Ellipsoid(np.zeros(3), np.full(3, 4e-3), np.eye(3))
+    # fibre faces at the centre looking outwards along x, y, -x, -y, z: the
+    # model says 4 mm; the scan measured 4 mm + k * 10 um
+    axes = np.array([[1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0], [0, 0, 1.0]])
+    offset = -0.3e-3
+    tips = -offset * axes  # tip 0.3 mm ahead of the face
+    d = 4e-3 + 1e-5 * np.arange(5)
+    q = np.column_stack([np.arange(5) * 0.1, np.arange(5) * 0.05 % 0.13, np.zeros(5),
+                         np.zeros(5)])
+    ctx = StepContext({})
+    ctx.results["scan_rows"] = np.column_stack([tips, axes, d, q])
+    ctx.results["scan_fiber_offset_m"] = offset
+    corr = _axial_correction(ctx, sphere)
+    assert corr is not None
+    assert np.allclose(corr.offset_m, 1e-5 * np.arange(5))
+    assert np.array_equal(corr.aims_rad, q[:, :2])
+    ctx.config["axial_correction"] = False
+    assert _axial_correction(ctx, sphere) is None

@@ -49,7 +49,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                              "the scan's measured-minus-modelled tissue distance per aim)")
     parser.add_argument("--sensitivity-rate", type=float, metavar="PER_S",
                         help="cap |d sec(incidence)/dt| of the cleaning sweep (1/s; 0: no cap; "
-                             "default cleaning.DEFAULT_SENSITIVITY_RATE_PER_S)")
+                             "default cleaning.CORRECTED_SENSITIVITY_RATE_PER_S with the axial "
+                             "correction, else DEFAULT_SENSITIVITY_RATE_PER_S)")
     parser.add_argument("--kinematics", choices=("calibrated", "nominal"), default="calibrated",
                         help="link parameters of the planner after the simulated registration: "
                              "calibrated (joint registration + kinematic calibration, default) "
@@ -265,8 +266,13 @@ def _clean_record(scene: Any, mapped: Any, alpha_deg: float, speed_m_s: float | 
 
     model, q_scan, mapping = mapped
     corr = axial_correction(scene, q_scan, mapping, model) if correct else None
-    extra = {} if sensitivity_rate is not None and sensitivity_rate < 0 else {
-        "sensitivity_rate_per_s": sensitivity_rate}
+    from capsule_actors.cleaning import CORRECTED_SENSITIVITY_RATE_PER_S
+
+    if sensitivity_rate is not None and sensitivity_rate < 0:  # the default for the plan
+        extra = {} if corr is None else {
+            "sensitivity_rate_per_s": CORRECTED_SENSITIVITY_RATE_PER_S}
+    else:
+        extra = {"sensitivity_rate_per_s": sensitivity_rate}
     cfg = CleaningConfig(working_width_m=scene.tool_diameter_m, surface_speed_m_s=speed_m_s,
                          **extra)
     wcfg = WaypointConfig(math.radians(alpha_deg))
