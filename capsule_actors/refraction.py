@@ -131,6 +131,114 @@ def fit_sphere(points_m: ArrayLike) -> SphereFit:
     return SphereFit(True, "", c, abs(r), rms, int(keep.sum()), keep)
 
 
+# A conic of revolution (ellipsoid of revolution: the paper's "ellipse fitted
+# to the cornea edges", in 3-D) is kept instead of the sphere only where the
+# data support the two extra shape parameters and the tilt of the axis: an F
+# test of the residual sums on the sphere's inliers at this significance, and
+# a plausible shape (axial / equatorial radius within this ratio of 1).
+CONIC_F_QUANTILE = 0.999
+CONIC_MAX_ASPECT = 2.0
+# With tens of thousands of points the F test calls differences of a few
+# nanometres significant; a conic must also lower the RMS residual by this
+# much (a hundredth of the 9 um axial resolution) to count.
+CONIC_MIN_GAIN_M = 0.1e-6
+
+
+@dataclass(frozen=True)
+class ConicFit:
+    """An ellipsoid of revolution: ``center_m`` (3,), symmetry ``axis`` (3,),
+    ``equatorial_radius_m`` (perpendicular to the axis), ``axial_radius_m``;
+    ``residual_rms_m`` of the ``n_points`` points (first-order geometric
+    distance); ``f_statistic`` against the sphere on the same points."""
+
+    ok: bool
+    reason: str
+    center_m: NDArray[np.float64] = field(default_factory=lambda: np.full(3, np.nan))
+    axis: NDArray[np.float64] = field(default_factory=lambda: np.full(3, np.nan))
+    equatorial_radius_m: float = float("nan")
+    axial_radius_m: float = float("nan")
+    residual_rms_m: float = float("nan")
+    n_points: int = 0
+    f_statistic: float = float("nan")
+
+    def surface(self) -> Ellipsoid:
+        if not self.ok:
+            raise ValueError("surface: the fit failed, there is no surface")
+        return Ellipsoid(self.center_m, np.array([self.equatorial_radius_m,
+                                                  self.equatorial_radius_m,
+                                                  self.axial_radius_m]), _frame_of(self.axis))
+
+
+def _frame_of(axis: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A rotation whose third column is ``axis`` (unit)."""
+    a = axis / np.linalg.norm(axis)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(helper, a)
+    e1 /= np.linalg.norm(e1)
+    return np.column_stack([e1, np.cross(a, e1), a])
+
+
+def _spheroid_distance(x: NDArray[np.float64], p: NDArray[np.float64],
+                       frame0: NDArray[np.float64]) -> NDArray[np.float64]:
+    """First-order geometric distance of ``p`` to the spheroid of parameters ``x``:
+    centre (3), axis tilt (2, about the start frame's first two axes), log radii (2)."""
+    tilt = np.array([x[3], x[4], 0.0])
+    axis = frame0 @ np.array([np.sin(tilt[1]), -np.sin(tilt[0]) * np.cos(tilt[1]),
+                              np.cos(tilt[0]) * np.cos(tilt[1])])
+    rot = _frame_of(axis)
+    radii = np.exp(np.array([x[5], x[5], x[6]]))
+    loc = (p - x[:3]) @ rot
+    u = loc / radii
+    f = np.sum(u * u, axis=1) - 1.0
+    grad = 2.0 * loc / radii**2
+    return f / np.maximum(np.linalg.norm(grad, axis=1), 1e-12)
+
+
+def fit_conic_of_revolution(points_m: ArrayLike, sphere: SphereFit) -> ConicFit:
+    """Least-squares ellipsoid of revolution through the ``sphere``'s inliers,
+    started from it (axis from the centre towards the points); ``ok`` False with
+    the reason where the data do not support it (F test against the sphere at
+    :data:`CONIC_F_QUANTILE`, shape within :data:`CONIC_MAX_ASPECT`), so the
+    caller keeps the sphere."""
+    from scipy.stats import f as f_dist
+
+    p = _as_points("points_m", points_m)
+    if not sphere.ok or sphere.inliers.shape != (p.shape[0],):
+        return ConicFit(False, "no sphere fit of these points to start from")
+    q = p[sphere.inliers]
+    n = q.shape[0]
+    if n < 3 * MIN_SPHERE_POINTS:
+        return ConicFit(False, f"need at least {3 * MIN_SPHERE_POINTS} points, got {n}",
+                        n_points=n)
+    axis0 = q.mean(axis=0) - sphere.center_m
+    frame0 = _frame_of(axis0 / np.linalg.norm(axis0))
+    r0 = float(np.log(sphere.radius_m))
+    # A hair off the sphere, where the axis would be undetermined.
+    x0 = np.concatenate([sphere.center_m, [0.0, 0.0, r0, r0 + 1e-3]])
+    sol = least_squares(_spheroid_distance, x0, args=(q, frame0), method="lm", xtol=1e-12,
+                        ftol=1e-12, x_scale=np.array([1e-3, 1e-3, 1e-3, 0.01, 0.01, 0.01, 0.01]))
+    res = _spheroid_distance(sol.x, q, frame0)
+    rss_c = float(np.sum(res**2))
+    rss_s = float(np.sum((np.linalg.norm(q - sphere.center_m, axis=1) - sphere.radius_m) ** 2))
+    dof = n - 7
+    f_stat = ((rss_s - rss_c) / 3.0) / max(rss_c / dof, 1e-30)
+    a, c = float(np.exp(sol.x[5])), float(np.exp(sol.x[6]))
+    tilt = sol.x[3:5]
+    axis = frame0 @ np.array([np.sin(tilt[1]), -np.sin(tilt[0]) * np.cos(tilt[1]),
+                              np.cos(tilt[0]) * np.cos(tilt[1])])
+    base = {"n_points": n, "f_statistic": f_stat}
+    if not (sol.success and np.all(np.isfinite(sol.x))):
+        return ConicFit(False, f"did not converge ({sol.message})", **base)
+    if not (1.0 / CONIC_MAX_ASPECT <= c / a <= CONIC_MAX_ASPECT):
+        return ConicFit(False, f"implausible shape (axial/equatorial {c / a:.2f})", **base)
+    gain = float(np.sqrt(rss_s / n) - np.sqrt(rss_c / n))
+    if f_stat < float(f_dist.ppf(CONIC_F_QUANTILE, 3, dof)) or gain < CONIC_MIN_GAIN_M:
+        return ConicFit(False, f"not supported by the data (F = {f_stat:.2f}, RMS gain "
+                        f"{gain * 1e6:.3f} um)", **base)
+    return ConicFit(True, "", sol.x[:3].copy(), axis, a, c, float(np.sqrt(rss_c / n)), n,
+                    f_stat)
+
+
 # ---------------------------------------------------------------- ray optics
 
 
@@ -171,14 +279,27 @@ def _entry_points(surface: Ellipsoid, xy: NDArray[np.float64],
 @dataclass(frozen=True)
 class CorneaModel:
     """The fitted cornea: ``outer`` fitted to the apparent outer boundary,
-    ``inner`` fitted to the inner boundary corrected through ``outer``, and
-    the ``cornea_index`` used for that correction."""
+    ``inner`` fitted to the inner boundary corrected through the outer
+    surface, and the ``cornea_index`` used for that correction. Spheres always;
+    ``outer_conic`` / ``inner_conic`` are the conic-of-revolution fits
+    (:func:`fit_conic_of_revolution`, None where not tried), used by
+    :meth:`outer_surface` / :meth:`inner_surface` where ``ok``."""
 
     ok: bool
     reason: str
     outer: SphereFit
     inner: SphereFit
     cornea_index: float
+    outer_conic: ConicFit | None = None
+    inner_conic: ConicFit | None = None
+
+    def outer_surface(self) -> Ellipsoid:
+        return (self.outer_conic.surface() if self.outer_conic is not None
+                and self.outer_conic.ok else self.outer.surface())
+
+    def inner_surface(self) -> Ellipsoid:
+        return (self.inner_conic.surface() if self.inner_conic is not None
+                and self.inner_conic.ok else self.inner.surface())
 
 
 def _top_of(points: NDArray[np.float64], surface: Ellipsoid) -> float:
@@ -216,7 +337,7 @@ def _implausible_cornea(fit: SphereFit, points: NDArray[np.float64]) -> str:
 
 
 def fit_cornea(outer_points_m: ArrayLike, inner_points_apparent_m: ArrayLike,
-               cornea_index: float) -> CorneaModel:
+               cornea_index: float, conic: bool = True) -> CorneaModel:
     """Fit the cornea's outer and (corrected) inner surfaces (Step 2).
 
     Parameters
@@ -227,6 +348,10 @@ def fit_cornea(outer_points_m: ArrayLike, inner_points_apparent_m: ArrayLike,
         Segmented inner-boundary points as the OCT drew them.
     cornea_index : float
         Group refractive index of the cornea (paper: 1.38 human, 1.45 acrylic).
+    conic : bool
+        Also fit conics of revolution (paper: an ellipse) and use them where
+        the data support them (:func:`fit_conic_of_revolution`); the spheres
+        stay the fallback.
     """
     outer_pts = _as_points("outer_points_m", outer_points_m)
     inner_pts = _as_points("inner_points_apparent_m", inner_points_apparent_m)
@@ -235,13 +360,17 @@ def fit_cornea(outer_points_m: ArrayLike, inner_points_apparent_m: ArrayLike,
     why = outer.reason if not outer.ok else _implausible_cornea(outer, outer_pts)
     if why:
         return CorneaModel(False, f"outer surface: {why}", outer, SphereFit(False, ""), n_c)
-    corrected = correct_inner_points(inner_pts, outer.surface(), n_c)
+    outer_conic = fit_conic_of_revolution(outer_pts, outer) if conic else None
+    outer_surface = outer_conic.surface() if outer_conic is not None and outer_conic.ok \
+        else outer.surface()
+    corrected = correct_inner_points(inner_pts, outer_surface, n_c)
     good = np.all(np.isfinite(corrected), axis=1)
     inner = fit_sphere(corrected[good])
     why = inner.reason if not inner.ok else _implausible_cornea(inner, corrected[good])
     if why:
-        return CorneaModel(False, f"inner surface: {why}", outer, inner, n_c)
-    return CorneaModel(True, "", outer, inner, n_c)
+        return CorneaModel(False, f"inner surface: {why}", outer, inner, n_c, outer_conic)
+    inner_conic = fit_conic_of_revolution(corrected[good], inner) if conic else None
+    return CorneaModel(True, "", outer, inner, n_c, outer_conic, inner_conic)
 
 
 @dataclass(frozen=True)
@@ -298,7 +427,7 @@ def correct_vscan_points(points_apparent_m: ArrayLike, cornea: CorneaModel,
     if not cornea.ok:
         raise ValueError(f"cornea: the cornea fit failed ({cornea.reason})")
     n_c = cornea.cornea_index
-    outer, inner = cornea.outer.surface(), cornea.inner.surface()
+    outer, inner = cornea.outer_surface(), cornea.inner_surface()
     d0 = np.broadcast_to(BEAM_DIRECTION, p.shape)
     p1 = _entry_points(outer, p[:, :2], _top_of(p, outer))
     d1 = refract(d0, outer.normal(p1), 1.0, n_c)
@@ -430,7 +559,7 @@ def _classify_pieces(pieces: list[NDArray[np.float64]]
 def spatially_calibrate_vscan(
     volume_voxels: ArrayLike, voxel_size_m: ArrayLike, origin_m: ArrayLike,
     cornea_index: float, medium_index: float, lens_index: float = LENS_INDEX,
-    display: DisplayScale | None = None,
+    display: DisplayScale | None = None, conic_cornea: bool = True,
 ) -> SpatialCalibration:
     """Step 2 end to end: segment the V-scan, fit the cornea, correct the capsule.
 
@@ -455,6 +584,9 @@ def spatially_calibrate_vscan(
     display : DisplayScale, optional
         The volume's display scale: edges are then corrected for the dB
         display's bias (:func:`capsule_actors.segmentation.segment_vscan`).
+    conic_cornea : bool
+        Fit conics of revolution to the cornea where the data support them
+        (:func:`fit_cornea`); False: spheres only.
     """
     from capsule_actors.segmentation import segment_vscan, truncated_fraction
 
@@ -464,7 +596,8 @@ def spatially_calibrate_vscan(
     seg = segment_vscan(volume_voxels, voxel_size_m, origin_m, display=display)
     if not seg.ok:
         return SpatialCalibration(False, f"segmentation: {seg.reason}", None, empty, empty, empty)
-    cornea = fit_cornea(seg.cornea_outer.points_m, seg.cornea_inner.points_m, cornea_index)
+    cornea = fit_cornea(seg.cornea_outer.points_m, seg.cornea_inner.points_m, cornea_index,
+                        conic_cornea)
     if not cornea.ok:
         return SpatialCalibration(False, f"cornea fit: {cornea.reason}", cornea, empty, empty,
                                   empty)

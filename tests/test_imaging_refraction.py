@@ -297,3 +297,48 @@ def test_pig_gel_capsule_beyond_the_window_is_flagged_not_passed_off() -> None:
     assert sc.capsule_truncated_fraction <= 0.05
     after = _rms_to_truth(eye, sc.capsule_points_m)
     assert after < 30e-6, f"{after * 1e6:.1f} um"
+
+
+def _spheroid(center_m, equatorial_m: float, axial_m: float) -> Ellipsoid:
+    return Ellipsoid(np.asarray(center_m, dtype=np.float64),
+                     np.array([equatorial_m, equatorial_m, axial_m]))
+
+
+def test_conic_cornea_is_fitted_where_the_data_need_it_and_sphere_otherwise() -> None:
+    from capsule_actors.refraction import fit_conic_of_revolution
+
+    rng = np.random.default_rng(3)
+    n_c, n_m = 1.38, 1.0
+    # A spheroidal cornea (equatorial 7.6 mm, axial 9.2 mm: apex curvature radius
+    # 7.6^2 / 9.2 = 6.3 mm, flattening outwards) and a spheroidal inner surface.
+    outer = _spheroid([0.0, 0.0, 10e-3 + 9.2e-3], 7.6e-3, 9.2e-3)
+    inner = _spheroid([0.0, 0.0, 10.6e-3 + 8.0e-3], 6.6e-3, 8.0e-3)
+    bag = Ellipsoid(np.array([0.0, 0.0, 16e-3]), np.array([4.5e-3, 4.5e-3, 2.3e-3]))
+    xy = _grid(4e-3, 40)
+    outer_pts = _outer_points(xy, outer) + rng.normal(0, 1e-6, (xy.shape[0], 3)) * [0, 0, 1]
+    inner_app = _inner_apparent(xy, outer, inner, n_c) + rng.normal(0, 1e-6, (xy.shape[0], 3)
+                                                                     ) * [0, 0, 1]
+    cap_xy = _grid(2.4e-3, 25)
+    app = apparent_points(cap_xy, outer, inner, bag, n_c, n_m, 9.8e-3)
+    app = app[np.isfinite(app[:, 2])]
+    errs = {}
+    for conic in (False, True):
+        cornea = fit_cornea(outer_pts, inner_app, n_c, conic=conic)
+        assert cornea.ok, cornea.reason
+        out = correct_vscan_points(app, cornea, n_m)
+        errs[conic] = float(np.sqrt(np.mean(bag.signed_distance(out.points_m) ** 2)))
+    assert cornea.outer_conic is not None and cornea.outer_conic.ok, cornea.outer_conic
+    assert abs(cornea.outer_conic.equatorial_radius_m - 7.6e-3) < 20e-6
+    assert abs(cornea.outer_conic.axial_radius_m - 9.2e-3) < 40e-6
+    assert errs[True] < 2e-6, errs
+    assert errs[False] > 3 * errs[True], errs
+    # Sphere data: the conic is not supported and the sphere is kept.
+    sphere = _spheroid([0.0, 0.0, 17.8e-3], 7.8e-3, 7.8e-3)
+    pts = _outer_points(xy, sphere) + rng.normal(0, 2e-6, (xy.shape[0], 3)) * [0, 0, 1]
+    fit = fit_sphere(pts)
+    conic = fit_conic_of_revolution(pts, fit)
+    assert not conic.ok
+    assert "not supported" in conic.reason
+    cornea = fit_cornea(pts, _inner_apparent(xy, sphere, _spheroid([0, 0, 17.6e-3], 6.8e-3,
+                                                                   6.8e-3), n_c), n_c)
+    assert cornea.outer_surface().radii_m[0] == cornea.outer.radius_m
