@@ -245,13 +245,17 @@ def build_graph(scenario: Any, drivers: Any, options: RunOptions, monitor: Monit
                      "switch_request": SwitchRequest, "volume_request": VolumeRequest,
                      "fit_request_calibrator": FitRequest, "fit_request_modeler": FitRequest,
                      "procedure_status": ProcedureStatus, "step_report": StepReport},
-            config={"config": procedure_config(scenario, options)})
+            config={"config": procedure_config(scenario, options)},
+            offload=True)  # its step scripts plan tours and sweeps: ~2 s of CPU at once
+    # Fits take seconds of CPU (tooltip detection, segmentation, refraction): on the
+    # wall clock their handlers run in a worker thread so the loop keeps polling
+    # joints and checking deadlines; on the virtual clock inline (deterministic).
     g.actor("calibrator", f"{m}.calibrator:Calibrator", capacity=FIT_CAPACITY,
             inputs={"fit_request_calibrator": "block", "volume": "block"},
-            outputs={"fit_result_calibrator": FitResult})
+            outputs={"fit_result_calibrator": FitResult}, offload=True)
     g.actor("modeler", f"{m}.modeler:Modeler", capacity=FIT_CAPACITY,
             inputs={"fit_request_modeler": "block", "volume": "block"},
-            outputs={"fit_result_modeler": FitResult})
+            outputs={"fit_result_modeler": FitResult}, offload=True)
     _drivers(g, drivers, monitor)
     g.validate()
     return g

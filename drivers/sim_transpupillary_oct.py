@@ -16,20 +16,92 @@ Faults: ``serial_disconnect``, ``latency_spike``.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import tempfile
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import anyio
+import anyio.to_process
+import anyio.to_thread
 import numpy as np
 from capsule_actors.drivers.sim_truth import VolumeTruth
 
 from capsule_actors.errors import DeviceRejected
 from capsule_actors.messages import Volume
+from capsule_actors.runtime.offload import on_virtual_loop
 
 if TYPE_CHECKING:
     from capsule_actors.drivers.sim_world import SimWorld
 
 DEVICE = "transpupillary_oct"
 CHANNEL = 2
+
+
+Vec3 = tuple[float, float, float]
+
+
+def _render(eye: Any, tool: Any, config: Any, z_actuator_m: float, rng: np.random.Generator
+            ) -> tuple[tuple[int, int, int], Vec3, Vec3, bytes, np.random.Generator]:
+    """One V-scan as (shape, voxel size, origin, voxel bytes, the advanced generator).
+
+    Module-level and picklable both ways, so it can run in a worker process.
+    """
+    from capsule_actors.vscan_model import render_vscan
+
+    data = render_vscan(eye, tool, config, z_actuator_m, rng)
+    voxels = np.ascontiguousarray(data.voxels, dtype=np.uint8)
+    assert voxels.ndim == 3, voxels.shape
+    nx, ny, nz = (int(n) for n in voxels.shape)
+    vx, vy, vz = (float(v) for v in data.voxel_size_m)
+    ox, oy, oz = (float(v) for v in data.origin_m)
+    return (nx, ny, nz), (vx, vy, vz), (ox, oy, oz), voxels.tobytes(), rng
+
+
+def _render_to_file(eye: Any, tool: Any, config: Any, z_actuator_m: float,
+                    rng: np.random.Generator, path: str
+                    ) -> tuple[tuple[int, int, int], Vec3, Vec3, bytes, np.random.Generator]:
+    """:func:`_render` in a worker process; the voxels go to ``path``, not the pipe."""
+    shape, voxel_size, origin, voxels, rng = _render(eye, tool, config, z_actuator_m, rng)
+    with open(path, "wb") as out:
+        out.write(voxels)
+    return shape, voxel_size, origin, b"", rng
+
+
+async def _render_off_loop(eye: Any, tool: Any, config: Any, z_actuator_m: float,
+                           rng: np.random.Generator
+                           ) -> tuple[tuple[int, int, int], Vec3, Vec3, bytes, np.random.Generator]:
+    """:func:`_render` inline on the virtual clock, in a worker process on the wall clock.
+
+    Virtual: a blocking render costs no simulated time, and a worker would let
+    virtual time jump meanwhile (runtime.offload). Wall: ~1 s of CPU that holds
+    the GIL in 30-60 ms stretches (measured), so a thread would still stall the
+    loop; the voxels come back through a scratch file, read in a thread (the
+    read releases the GIL), because a 41 MB result through anyio's pipe is
+    copied three times on the loop (~100 ms, measured). The render reads only
+    its arguments and this device's generator, which comes back advanced: the
+    volume does not depend on where it ran.
+    """
+    if on_virtual_loop():
+        return _render(eye, tool, config, z_actuator_m, rng)
+    fd, path = tempfile.mkstemp(prefix="capsule-vscan-", suffix=".u8", dir=_scratch_dir())
+    os.close(fd)
+    try:
+        shape, voxel_size, origin, _, rng = await anyio.to_process.run_sync(
+            _render_to_file, eye, tool, config, z_actuator_m, rng, path, cancellable=False)
+        voxels = await anyio.to_thread.run_sync(Path(path).read_bytes)
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+    assert len(voxels) == shape[0] * shape[1] * shape[2], (len(voxels), shape)
+    return shape, voxel_size, origin, voxels, rng
+
+
+def _scratch_dir() -> str | None:
+    """RAM-backed /dev/shm when there is one (no disk I/O for 41 MB), else the default."""
+    return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
 
 
 class SimTranspupillaryOCT:
@@ -59,7 +131,7 @@ class SimTranspupillaryOCT:
 
     async def acquire_volume(self) -> Volume:
         """Take one V-scan over the configured field of view."""
-        from capsule_actors.vscan_model import ToolGeometry, render_vscan
+        from capsule_actors.vscan_model import ToolGeometry
 
         assert self._open, "SimTranspupillaryOCT: open() first"
         w = self._world
@@ -75,23 +147,19 @@ class SimTranspupillaryOCT:
             axis = oct_from_tool[:3, 2] / np.linalg.norm(oct_from_tool[:3, 2])
             tool = ToolGeometry(tip_m=oct_from_tool[:3, 3].copy(), axis=axis,
                                 radius_m=0.5 * w.scenario.robot.tool_diameter_m)
-            data = render_vscan(w.eye_at(t_mid), tool, self._config, self.z_actuator_m,
-                                self._rng)
+            scene = (w.eye_at(t_mid), tool)
         else:
-            data = render_vscan(None, None, self._config, self.z_actuator_m, self._rng)
-        voxels = np.ascontiguousarray(data.voxels, dtype=np.uint8)
+            scene = (None, None)
+        shape, voxel_size, origin, voxels, self._rng = await _render_off_loop(
+            *scene, self._config, self.z_actuator_m, self._rng)
         seq = self._seq
         self._seq += 1
         faults = tuple(f.kind for f in w.schedule.overlapping(DEVICE, w.t_s(t0), w.t_s(t1)))
         w.volume_truth.append(VolumeTruth(seq=seq, stamp_ns=t1, t_mid_s=t_mid,
                                           oct_from_tool=oct_from_tool, imaged=imaged,
                                           faults=faults))
-        shape = tuple(int(n) for n in voxels.shape)
-        assert len(shape) == 3, shape
-        return Volume(stamp_ns=t1, seq=seq, shape=(shape[0], shape[1], shape[2]),
-                      voxel_size_m=tuple(float(v) for v in data.voxel_size_m),
-                      origin_m=tuple(float(v) for v in data.origin_m),
-                      z_actuator_m=self.z_actuator_m, voxels=voxels.tobytes())
+        return Volume(stamp_ns=t1, seq=seq, shape=shape, voxel_size_m=voxel_size,
+                      origin_m=origin, z_actuator_m=self.z_actuator_m, voxels=voxels)
 
     async def move_z_actuator(self, z_m: float) -> None:
         """Move the scan window; ``DeviceRejected`` outside the actuator range."""

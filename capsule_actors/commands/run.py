@@ -9,6 +9,7 @@ runtime; it replays with ``capsule-actors replay FILE --verify``.
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import json
 import math
@@ -31,6 +32,8 @@ STEP_MODULES: dict[str, tuple[str, ...]] = {
 PAPER_TRACKING_WITH_CONTROL_UM = 47.0  # paper Sec. VI-D
 PAPER_TRACKING_WITHOUT_CONTROL_UM = 763.0
 DEFAULT_DURATION_S = 900.0  # virtual seconds; a full default run needs far less
+REALTIME_SWITCH_INTERVAL_S = 0.0005  # GIL hand-over for --realtime (see simulate_procedure)
+REALTIME_GC_FULL_AFTER = 1_000_000  # --realtime: young collections between full ones (~never)
 
 
 def add_parser(subparsers: Any) -> None:
@@ -216,7 +219,25 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
         if display is not None:
             display.start()
         if realtime:
-            run_wall(main)
+            # Worker threads (fits, the procedure's planning) run Python for seconds;
+            # at the default 5 ms GIL switch interval every wake-up of the loop can
+            # wait 5 ms for the interpreter, and 100 Hz of them pile up into the
+            # 100 ms joint-state deadline. 0.5 ms keeps the loop's wait short.
+            # A full (oldest-generation) garbage collection walks every object of
+            # the run (A-scan truths, monitor lists): ~100 ms late in a run, on
+            # the loop. Young generations are still collected; the setup's
+            # objects are frozen out of the scans.
+            interval_s = sys.getswitchinterval()
+            thresholds = gc.get_threshold()
+            sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
+            gc.freeze()
+            gc.set_threshold(thresholds[0], thresholds[1], REALTIME_GC_FULL_AFTER)
+            try:
+                run_wall(main)
+            finally:
+                sys.setswitchinterval(interval_s)
+                gc.set_threshold(*thresholds)
+                gc.unfreeze()
         else:
             run_virtual(main)
     finally:

@@ -13,6 +13,7 @@ summary and footer: ``capsule-actors recover`` salvages every complete chunk.
 
 from __future__ import annotations
 
+import os
 import struct
 import sys
 import zlib
@@ -38,6 +39,18 @@ from mcap.records import (
 )
 
 MAGIC = b"\x89MCAP0\r\n"
+# --- packed payloads (see pack_span / unpack_payload) -----------------------------
+# A channel whose metadata names PACKING_KEY has payloads whose large bytes field
+# (a V-scan's uint8 voxels, 64 % zeros) is stored as a bitmap of its non-zero bytes
+# plus those bytes: zstd's Huffman literals cannot code a byte in under 1 bit, this
+# gets the zeros down to their entropy (measured: 2.9 instead of 3.6 bits a voxel).
+PACKING_KEY = "capsule_actors.packing"
+PACKING_NONZERO = "bytes-nonzero-bitmap-v1"
+# 0xc1 is never used by MessagePack, so a packed payload cannot be a plain message
+# (and a plain one, e.g. copied by recover, passes through unpack_payload as is).
+PACK_MAGIC = b"\xc1CAPK1"
+_PACK_HEADER = struct.Struct("<IQI")  # bytes before the packed span, its length, bytes after
+MIN_PACK_BYTES = 64 * 1024  # smaller tails are not worth it
 FRAME = struct.Struct("<BIQ")  # kind, meta length, data length
 K_START, K_SCHEMA, K_CHANNEL, K_METADATA, K_MESSAGES, K_FLUSH, K_FINISH = range(1, 8)
 CHUNK_LIMIT_BYTES = 4 * 1024 * 1024  # close a chunk early when this large
@@ -184,6 +197,127 @@ class McapChunkWriter:
         self.out.stream.flush()
 
 
+def pack_span(data: bytes, start: int, length: int) -> bytes | None:
+    """``data`` with ``data[start:start + length]`` as (non-zero bitmap, non-zero bytes).
+
+    Returns None when that would not be smaller. Exactly inverted by
+    :func:`unpack_payload`.
+    """
+    import numpy as np
+
+    assert start >= 0 and length >= 0 and start + length <= len(data), (start, length)
+    span = np.frombuffer(data, dtype=np.uint8, count=length, offset=start)
+    nonzero = span != 0
+    values = span[nonzero]
+    suffix = data[start + length:]
+    packed_len = (len(PACK_MAGIC) + _PACK_HEADER.size + start + len(suffix) + (length + 7) // 8
+                  + values.size)
+    if packed_len >= len(data):
+        return None
+    return b"".join((PACK_MAGIC, _PACK_HEADER.pack(start, length, len(suffix)), data[:start],
+                     suffix, np.packbits(nonzero).tobytes(), values.tobytes()))
+
+
+class PackingError(ValueError):
+    """A packed payload that does not unpack (a corrupt file)."""
+
+
+def unpack_payload(data: bytes) -> bytes:
+    """The original payload of a :func:`pack_span` result; other payloads unchanged."""
+    if not data.startswith(PACK_MAGIC):
+        return data
+    import numpy as np
+
+    at = len(PACK_MAGIC)
+    if len(data) < at + _PACK_HEADER.size:
+        raise PackingError("packed payload: truncated header")
+    head_len, span_len, suffix_len = _PACK_HEADER.unpack_from(data, at)
+    at += _PACK_HEADER.size
+    bitmap_len = (span_len + 7) // 8
+    if len(data) < at + head_len + suffix_len + bitmap_len:
+        raise PackingError(f"packed payload: {len(data)} bytes, its header says more")
+    head = data[at:at + head_len]
+    suffix = data[at + head_len:at + head_len + suffix_len]
+    at += head_len + suffix_len
+    bitmap = np.frombuffer(data, dtype=np.uint8, count=bitmap_len, offset=at)
+    nonzero = np.unpackbits(bitmap, count=span_len).view(bool)
+    values = np.frombuffer(data, dtype=np.uint8, offset=at + bitmap_len)
+    count = int(np.count_nonzero(nonzero))
+    if values.size != count:
+        raise PackingError(f"packed payload: {values.size} values for {count} non-zero bytes")
+    span = np.zeros(span_len, dtype=np.uint8)
+    span[nonzero] = values
+    return b"".join((head, span.tobytes(), suffix))
+
+
+def bytes_field_span(data: bytes, field: str) -> tuple[int, int] | None:
+    """(offset, length) of the bytes value of ``field`` in the MessagePack map ``data``.
+
+    Walks the map's entries as raw spans (no copy of the values); None when
+    ``data`` is not a map or ``field`` is not a ``bin`` value in it.
+    """
+    try:
+        entries = _RAW_MAP.decode(data)
+    except msgspec.DecodeError:
+        return None
+    n = len(entries)
+    at = 1 if n < 16 else 3 if n < 65536 else 5  # fixmap / map16 / map32 header
+    for key, raw in entries.items():
+        at += len(_ENCODER.encode(key))
+        size = len(raw)
+        if key == field:
+            kind = data[at] if at < len(data) else -1
+            header = {0xC4: 2, 0xC5: 3, 0xC6: 5}.get(kind)
+            if header is None or size < header:
+                return None
+            start, length = at + header, size - header
+            if memoryview(data)[at:at + size] != memoryview(raw):
+                return None  # the walk went wrong: leave the message as it is
+            return start, length
+        at += size
+    return None
+
+
+_RAW_MAP = msgspec.msgpack.Decoder(dict[str, msgspec.Raw])
+_ENCODER = msgspec.msgpack.Encoder()
+
+
+def _pack_message(data: bytes, field: str) -> bytes:
+    """Pack the bytes ``field`` of ``data`` (a MessagePack map) when that is worth it."""
+    if len(data) < MIN_PACK_BYTES:
+        return data
+    span = bytes_field_span(data, field)
+    if span is None or span[1] < MIN_PACK_BYTES:
+        return data
+    packed = pack_span(data, *span)
+    return data if packed is None else packed
+
+
+_RECORD_HEADER = struct.Struct("<BQHIQQ")  # as the recorder packs each Message record
+
+
+def pack_records(records: bytes, fields: dict[int, str]) -> bytes:
+    """Re-frame a batch of Message records, packing those on the channels in ``fields``."""
+    out = bytearray()
+    at = 0
+    view = memoryview(records)
+    while at < len(records):
+        opcode, length, channel_id, seq, log_ns, pub_ns = _RECORD_HEADER.unpack_from(records, at)
+        start = at + _RECORD_HEADER.size
+        end = at + 1 + 8 + length
+        field = fields.get(channel_id)
+        if field is None:
+            out += view[at:end]
+        else:
+            data = _pack_message(bytes(view[start:end]), field)
+            out += _RECORD_HEADER.pack(opcode, length - (end - start) + len(data), channel_id,
+                                       seq, log_ns, pub_ns)
+            out += data
+        at = end
+    assert at == len(records), (at, len(records))
+    return bytes(out)
+
+
 def _read_exact(stream: BinaryIO, n: int) -> bytes | None:
     data = stream.read(n) if n else b""
     if data is None or len(data) < n:
@@ -195,6 +329,7 @@ def serve(inp: BinaryIO, out: BinaryIO) -> int:
     """Apply frames from ``inp`` until FINISH or EOF; always finish the file."""
     writer = McapChunkWriter(out)
     decoder = msgspec.msgpack.Decoder()
+    packed: dict[int, str] = {}  # channel id -> bytes field packed by pack_tail
     started = False
     while True:
         header = _read_exact(inp, FRAME.size)
@@ -217,9 +352,13 @@ def serve(inp: BinaryIO, out: BinaryIO) -> int:
             writer.add_channel(Channel(id=meta["id"], topic=meta["topic"],
                                        message_encoding=meta["message_encoding"],
                                        schema_id=meta["schema_id"], metadata=meta["metadata"]))
+            if meta["metadata"].get(PACKING_KEY, "").startswith(PACKING_NONZERO + ":"):
+                packed[meta["id"]] = meta["metadata"][PACKING_KEY].partition(":")[2]
         elif kind == K_METADATA:
             writer.add_metadata(meta["name"], meta["data"])
         elif kind == K_MESSAGES:
+            if packed and any(int(c) in packed for c in meta["counts"]):
+                data = pack_records(data, packed)
             writer.add_messages(meta, data)
         elif kind == K_FLUSH:
             writer.close_chunk()
@@ -233,7 +372,10 @@ def serve(inp: BinaryIO, out: BinaryIO) -> int:
 
 
 def main(argv: list[str]) -> int:
-    assert len(argv) == 1, "usage: python -P _writer.py OUT.mcap"
+    assert len(argv) in (1, 3), "usage: python -P _writer.py OUT.mcap [--nice N]"
+    if len(argv) == 3:
+        assert argv[1] == "--nice", argv
+        os.nice(int(argv[2]))  # live runs: the control loop gets the CPU first
     with open(argv[0], "xb") as out:
         return serve(sys.stdin.buffer, out)
 

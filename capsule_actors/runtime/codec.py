@@ -32,6 +32,12 @@ MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 # must already be imported (a recording must not make us import arbitrary code).
 TRUSTED_MODULE_PREFIX = "capsule_actors"
 
+# Message types with one large trailing bytes field, by "module.Type": the recorder
+# stores that field packed (runtime._writer.pack_tail; read_recording restores the
+# exact bytes) and live runs encode them off the loop. Kept here, not on the
+# message classes, so messages.py stays what the algorithms see.
+BULK_BYTES_FIELDS: dict[str, str] = {"capsule_actors.messages.Volume": "voxels"}
+
 _ENCODER = msgspec.msgpack.Encoder()
 _DECODERS: dict[type[Message], msgspec.msgpack.Decoder[Any]] = {}
 
@@ -112,6 +118,11 @@ def type_from_schema_name(name: str) -> type[Message]:
             f"schema {name!r}: recorded version {version}, code has {msg_type.schema_version}"
         )
     return msg_type
+
+
+def bulk_field(msg_type: type[Message]) -> str | None:
+    """The large trailing bytes field of ``msg_type`` (:data:`BULK_BYTES_FIELDS`), if any."""
+    return BULK_BYTES_FIELDS.get(f"{msg_type.__module__}.{msg_type.__qualname__}")
 
 
 def _check_message_type(msg_type: type[Message]) -> None:

@@ -99,6 +99,7 @@ class ActorSpec:
     inputs: Mapping[str, str]  # topic -> overflow policy
     outputs: Mapping[str, type[Message]]  # topic -> type
     supervision: Supervision
+    offload: bool = False  # live runs: the handler runs in a worker thread
 
 
 @dataclass(frozen=True)
@@ -155,11 +156,17 @@ class Graph:
               capacity: int | None = None, inputs: Mapping[str, str],
               outputs: Mapping[str, type[Message]] | None = None,
               config: Mapping[str, Any] | None = None,
-              supervision: Supervision = ESCALATE) -> None:
-        """Declare an actor built by ``factory(**config)`` (a module-level callable)."""
+              supervision: Supervision = ESCALATE, offload: bool = False) -> None:
+        """Declare an actor built by ``factory(**config)`` (a module-level callable).
+
+        ``offload``: on the wall clock its handler runs in a worker thread
+        (CPU-heavy fits), one message at a time as always; on the virtual clock
+        inline (:mod:`capsule_actors.runtime.offload`). Outputs do not depend on it.
+        """
         self._claim(name)
         self.actors[name] = ActorSpec(name, factory_ref(factory), dict(config or {}), capacity,
-                                      dict(inputs), dict(outputs or {}), supervision)
+                                      dict(inputs), dict(outputs or {}), supervision,
+                                      bool(offload))
 
     def driver(self, name: str, run: DriverFn, *,
                outputs: Mapping[str, type[Message]] | None = None,

@@ -28,9 +28,10 @@ from capsule_actors import __version__
 from capsule_actors.errors import CapsuleError, ChannelOverflow, SystemFault
 from capsule_actors.messages import Message
 from capsule_actors.runtime.clock import Clock, VirtualClock, WallClock, run_virtual, run_wall
-from capsule_actors.runtime.codec import encode
+from capsule_actors.runtime.codec import bulk_field, encode
 from capsule_actors.runtime.graph import Actor, Graph, GraphError, OverflowSpec, resolve_factory
-from capsule_actors.runtime.recorder import Recorder, RecorderStats
+from capsule_actors.runtime.offload import run_heavy
+from capsule_actors.runtime.recorder import WRITER_NICE_LIVE, Recorder, RecorderStats
 from capsule_actors.runtime.records import (
     CONSUMED_TOPIC_PREFIX,
     DROP_TOPIC,
@@ -153,6 +154,7 @@ class _Topic:
     channel_id: int = 0
     seq: int = 0
     edges: list[_Edge] = field(default_factory=list)
+    bulk: bool = False  # a type with a large bytes field (codec.BULK_BYTES_FIELDS)
 
 
 @dataclass(eq=False)
@@ -197,7 +199,10 @@ class DriverContext:
         if type(msg) is not target.msg_type:
             raise TypeError(f"driver {self.name!r}: {type(msg).__name__} on {target.name!r} "
                             f"which carries {target.msg_type.__name__}")
-        await self._kernel.publish(target, msg)
+        data = None
+        if target.bulk and not self.clock.virtual and self._kernel.recorder is not None:
+            data = await run_heavy(encode, msg, virtual=False)  # ~30 ms for a V-scan
+        await self._kernel.publish(target, msg, data)
 
     async def receive_with_topic(self) -> tuple[str, Message]:
         """The next message of any input, with its topic, in arrival order."""
@@ -252,7 +257,8 @@ class _Kernel:
         graph = self.graph
         graph.validate()
         for topic, (msg_type, producer) in sorted(graph.topic_types().items()):
-            self.topics[topic] = _Topic(topic, msg_type, producer)
+            self.topics[topic] = _Topic(topic, msg_type, producer,
+                                        bulk=bulk_field(msg_type) is not None)
         for spec in graph.actors.values():
             instance = resolve_factory(spec.factory)(**spec.config)
             graph.check_accepts(spec.name, instance)
@@ -288,16 +294,18 @@ class _Kernel:
 
     # ------------------------------------------------------------- data path
 
-    async def publish(self, topic: _Topic, msg: Message) -> None:
-        await self.deliver(topic, self.stamp(topic, msg), msg)
+    async def publish(self, topic: _Topic, msg: Message, data: bytes | None = None) -> None:
+        await self.deliver(topic, self.stamp(topic, msg, data), msg)
 
-    def stamp(self, topic: _Topic, msg: Message) -> int:
-        """Give ``msg`` its topic sequence number and record it; return the number."""
+    def stamp(self, topic: _Topic, msg: Message, data: bytes | None = None) -> int:
+        """Give ``msg`` its topic sequence number and record it (``data``: already
+        encoded); return the number."""
         seq = topic.seq
         topic.seq = seq + 1
         rec = self.recorder
         if rec is not None:
-            rec.write(topic.channel_id, self.clock.now_ns(), seq, encode(msg))
+            rec.write(topic.channel_id, self.clock.now_ns(), seq,
+                      encode(msg) if data is None else data)
         return seq
 
     async def deliver(self, topic: _Topic, seq: int, msg: Message) -> None:
@@ -394,6 +402,7 @@ class _Kernel:
         inbox = state.inbox
         clock = self.clock
         rec = self.recorder
+        offload = self.graph.actors[state.name].offload and not clock.virtual
         while True:
             if inbox.items:  # fast path: no await, no checkpoint (bounded by capacity)
                 topic, topic_seq, msg = inbox.items.popleft()
@@ -408,7 +417,12 @@ class _Kernel:
                 rec.write(state.consumed_channel, now_ns, cseq, encode(
                     Consumed(stamp_ns=now_ns, seq=cseq, topic=topic.name, topic_seq=topic_seq)))
             try:
-                outputs = collect_outputs(state.name, state.instance, state.outputs, msg, now_ns)
+                if offload:  # live only: a worker thread; same outputs, the loop keeps running
+                    outputs = await run_heavy(collect_outputs, state.name, state.instance,
+                                              state.outputs, msg, now_ns, virtual=False)
+                else:
+                    outputs = collect_outputs(state.name, state.instance, state.outputs, msg,
+                                              now_ns)
             except Exception as exc:  # the handler failed: supervision decides
                 await self._supervise(state, exc, cseq)
                 continue
@@ -548,7 +562,8 @@ async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Pat
     recorder = None
     if record is not None:
         policy = recorder_full_policy or ("block" if clock.virtual else "drop")
-        recorder = Recorder(record, full_policy=policy, flush_interval_s=flush_interval_s)
+        recorder = Recorder(record, full_policy=policy, flush_interval_s=flush_interval_s,
+                            writer_nice=0 if clock.virtual else WRITER_NICE_LIVE)
     try:
         if recorder is not None:
             kernel.attach_recorder(recorder)
@@ -584,6 +599,8 @@ async def _run_tasks(kernel: _Kernel, duration_s: float | None, stop: anyio.Even
                     tg.start_soon(kernel.run_driver, drv.name, name=f"driver:{drv.name}")
             if kernel.recorder is not None:
                 tg.start_soon(kernel.recorder.run_flusher, kernel.clock, name="recorder")
+                if not kernel.clock.virtual:  # virtual: the writer is waited for ("block")
+                    tg.start_soon(kernel.recorder.run_drainer, name="recorder-drain")
             if stop is not None:
                 tg.start_soon(_stop_on, stop, tg.cancel_scope, name="stop")
             if duration_s is not None:

@@ -24,6 +24,12 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from capsule_actors.errors import RecordingError
+from capsule_actors.runtime._writer import (
+    PACKING_KEY,
+    PACKING_NONZERO,
+    PackingError,
+    unpack_payload,
+)
 
 # A single record larger than this is corruption (our chunks are <= ~4 MiB).
 RECORD_SIZE_LIMIT_BYTES = 256 * 1024 * 1024
@@ -101,6 +107,18 @@ class _Collector:
     def __init__(self, rec: Recording) -> None:
         self.rec = rec
 
+    def _unpacked(self, channel: Channel, record: McapMessage) -> bytes:
+        """The message's original bytes on a channel the writer packs (V-scans)."""
+        packing = channel.metadata[PACKING_KEY]
+        if packing.partition(":")[0] != PACKING_NONZERO:
+            raise RecordingError(f"{self.rec.path}: channel {channel.topic!r}: unknown packing "
+                                 f"{packing!r} (a newer capsule-actors wrote it)")
+        try:
+            return unpack_payload(record.data)
+        except PackingError as exc:
+            raise RecordingError(f"{self.rec.path}: channel {channel.topic!r} sequence "
+                                 f"{record.sequence}: {exc}") from exc
+
     def add(self, record: Any) -> None:
         rec = self.rec
         if isinstance(record, Schema):
@@ -114,8 +132,11 @@ class _Collector:
             channel = rec.channels.get(record.channel_id)
             if channel is None:
                 raise RecordingError(f"{rec.path}: message on unknown channel {record.channel_id}")
+            data = record.data
+            if PACKING_KEY in channel.metadata:
+                data = self._unpacked(channel, record)
             rec.messages.append(RecordedMessage(channel.topic, record.channel_id,
-                                                record.sequence, record.log_time, record.data))
+                                                record.sequence, record.log_time, data))
         elif isinstance(record, Metadata):
             rec.metadata[record.name] = dict(record.metadata)
         elif isinstance(record, Footer):

@@ -39,6 +39,7 @@ from capsule_actors.runtime import _writer
 from capsule_actors.runtime.codec import (
     MESSAGE_ENCODING,
     SCHEMA_ENCODING,
+    bulk_field,
     json_schema,
     schema_name,
 )
@@ -52,7 +53,14 @@ _MESSAGE_FIXED_BYTES = 2 + 4 + 8 + 8
 _OPCODE_MESSAGE = 0x05
 FLUSH_INTERVAL_S = 0.1  # the crash-loss bound the issue asks for
 BATCH_BYTES = 256 * 1024  # hand-off size between ticks: ~2k A-scans, ~4 ms of pipe time
-BUFFER_LIMIT_BYTES = 32 * 1024 * 1024  # ~1.5 s of the 5-stage bench at full rate
+# A full V-scan (201 x 201 x 1024 uint8) is one 41.4 MB message: room for three, so
+# a live run never drops one (or the small messages behind it) while the previous
+# drains; ~6 s of the 5-stage bench at full rate.
+BUFFER_LIMIT_BYTES = 128 * 1024 * 1024
+LARGE_MESSAGE_BYTES = 1024 * 1024  # sent by reference, in a batch of its own
+COALESCE_BYTES = 1024 * 1024  # small parts are joined up to this before a pipe write
+WRITER_NICE_LIVE = 10
+DRAIN_POLL_S = 0.002  # live: pump the pending buffer this often while it is not empty
 PIPE_BYTES = 1024 * 1024  # Linux default max for F_SETPIPE_SZ without privileges
 WRITER_EXIT_TIMEOUT_S = 60.0
 STALL_POLL_S = 0.1
@@ -82,12 +90,64 @@ class RecorderStats:
     writer_exit_code: int | None = None
 
 
+class _Pending:
+    """Bytes waiting for the pipe: small parts coalesced, large ones kept by reference.
+
+    Appending never copies a part of :data:`LARGE_MESSAGE_BYTES` or more (a
+    41 MB V-scan copied three times on the loop stalled it ~100 ms, measured).
+    """
+
+    __slots__ = ("_chunks", "_head_at", "_len")
+
+    def __init__(self) -> None:
+        self._chunks: deque[bytes | bytearray] = deque()
+        self._head_at = 0  # bytes of the first chunk already written
+        self._len = 0
+
+    def __len__(self) -> int:
+        return self._len
+
+    def append(self, part: bytes | bytearray) -> None:
+        if not part:
+            return
+        self._len += len(part)
+        tail = self._chunks[-1] if self._chunks else None
+        if (len(part) < LARGE_MESSAGE_BYTES and isinstance(tail, bytearray)
+                and len(tail) < COALESCE_BYTES):
+            tail += part
+        elif len(part) < LARGE_MESSAGE_BYTES:
+            self._chunks.append(bytearray(part))
+        else:
+            self._chunks.append(part)
+
+    def write_to(self, fd: int) -> int:
+        """One non-blocking ``os.write`` of the first chunk; returns bytes written."""
+        head = self._chunks[0]
+        with memoryview(head) as view:
+            written = os.write(fd, view[self._head_at:])
+        self._head_at += written
+        self._len -= written
+        if self._head_at == len(head):
+            self._chunks.popleft()
+            self._head_at = 0
+        return written
+
+    def clear(self) -> None:
+        self._chunks.clear()
+        self._head_at = 0
+        self._len = 0
+
+
 class Recorder:
-    """Records to ``path`` (which must not exist) through a writer process."""
+    """Records to ``path`` (which must not exist) through a writer process.
+
+    ``writer_nice`` lowers the writer's CPU priority (live runs: compressing a
+    V-scan takes ~0.7 s of CPU that the control loop should win on 2 cores).
+    """
 
     def __init__(self, path: str | Path, *, full_policy: str = "block",
                  flush_interval_s: float = FLUSH_INTERVAL_S, batch_bytes: int = BATCH_BYTES,
-                 buffer_limit_bytes: int = BUFFER_LIMIT_BYTES) -> None:
+                 buffer_limit_bytes: int = BUFFER_LIMIT_BYTES, writer_nice: int = 0) -> None:
         if full_policy not in ("block", "drop"):
             raise ValueError(f"full_policy {full_policy!r} is not 'block' or 'drop'")
         assert 0 < flush_interval_s <= 10.0, flush_interval_s
@@ -110,15 +170,17 @@ class Recorder:
         self._start_ns = 0
         self._end_ns = 0
         self._counts: list[int] = [0]
-        self._pending = bytearray()
+        self._pending = _Pending()
         self._queued_bytes = 0  # total bytes ever appended to _pending
         # (end of frame in queued bytes, messages in it) for frames not fully sent yet
         self._unsent: deque[tuple[int, int]] = deque()
         self._closed = False
         # Run the writer as a script (-P: no script dir on sys.path): it then
         # imports only mcap/zstandard/msgspec, not this package, and starts fast.
+        assert 0 <= writer_nice <= 19, writer_nice
+        nice = ["--nice", str(writer_nice)] if writer_nice else []
         self._proc = subprocess.Popen(
-            [sys.executable, "-P", _writer.__file__, str(self.path)],
+            [sys.executable, "-P", _writer.__file__, str(self.path), *nice],
             stdin=subprocess.PIPE, bufsize=0)
         assert self._proc.stdin is not None
         self._fd = self._proc.stdin.fileno()
@@ -145,9 +207,13 @@ class Recorder:
         channel_id = len(self._channels) + 1
         self._channels[topic] = channel_id
         self._counts.append(0)
+        metadata = dict(metadata or {})
+        field = bulk_field(msg_type)
+        if field is not None:  # the writer packs this field (read_recording restores it)
+            metadata[_writer.PACKING_KEY] = f"{_writer.PACKING_NONZERO}:{field}"
         self._frame(_writer.K_CHANNEL, {"id": channel_id, "topic": topic,
                                         "message_encoding": MESSAGE_ENCODING,
-                                        "schema_id": schema_id, "metadata": metadata or {}})
+                                        "schema_id": schema_id, "metadata": metadata})
         return channel_id
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
@@ -159,9 +225,13 @@ class Recorder:
 
     def write(self, channel_id: int, log_time_ns: int, sequence: int, data: bytes) -> None:
         """Queue one message (already encoded). Never blocks except to hand off a full batch."""
+        header = _MESSAGE_HEADER.pack(_OPCODE_MESSAGE, _MESSAGE_FIXED_BYTES + len(data),
+                                      channel_id, sequence & 0xFFFFFFFF, log_time_ns, log_time_ns)
+        if len(data) >= LARGE_MESSAGE_BYTES:
+            self._write_large(channel_id, log_time_ns, header, data)
+            return
         buf = self._buf
-        buf += _MESSAGE_HEADER.pack(_OPCODE_MESSAGE, _MESSAGE_FIXED_BYTES + len(data),
-                                    channel_id, sequence & 0xFFFFFFFF, log_time_ns, log_time_ns)
+        buf += header
         buf += data
         if self._n == 0:
             self._start_ns = log_time_ns
@@ -170,6 +240,21 @@ class Recorder:
         self._counts[channel_id] += 1
         if len(buf) >= self._batch_bytes:
             self._send_batch()
+
+    def _write_large(self, channel_id: int, log_time_ns: int, header: bytes,
+                     data: bytes) -> None:
+        """A large message (a V-scan) goes out as its own batch, never copied on the loop."""
+        if self._n:
+            self._send_batch()
+        meta = {"n": 1, "start": log_time_ns, "end": log_time_ns, "counts": {channel_id: 1}}
+        self.stats.batches += 1
+        if self._room_for(len(header) + len(data)):
+            self.stats.messages += 1
+            self._frame(_writer.K_MESSAGES, meta, header, data)
+            self._unsent.append((self._queued_bytes, 1))
+        else:
+            self.stats.dropped_messages += 1
+            self.stats.dropped_batches += 1
 
     def flush(self, close_chunk: bool = True) -> None:
         """Hand the batch to the writer; with ``close_chunk`` the writer also ends its chunk."""
@@ -187,6 +272,22 @@ class Recorder:
             await clock.sleep_until(next_ns)
             self.flush()
             next_ns += interval_ns
+
+    async def run_drainer(self) -> None:
+        """Task body (wall clock): keep the pipe fed between flush ticks until cancelled.
+
+        Without it the pending buffer drains only when the next batch or flush
+        comes (~1 MiB, the pipe's size, each time): a V-scan of 41 MB would sit
+        there for seconds and push the small messages behind it over the limit.
+        """
+        import anyio
+
+        while True:
+            if self._pending and not self.stats.writer_failed:
+                await anyio.wait_writable(self._fd)
+                self._pump()
+            else:
+                await anyio.sleep(DRAIN_POLL_S)
 
     def close(self) -> RecorderStats:
         """Send everything, tell the writer to finish, wait for it; idempotent."""
@@ -252,14 +353,16 @@ class Recorder:
         self._drain_blocking()
         return not self.stats.writer_failed
 
-    def _frame(self, kind: int, meta: dict | None, data: bytes | bytearray = b"") -> None:
+    def _frame(self, kind: int, meta: dict | None, *parts: bytes | bytearray) -> None:
         raw_meta = self._encoder.encode(meta) if meta is not None else b""
         if self.stats.writer_failed:
             return
-        self._pending += _writer.FRAME.pack(kind, len(raw_meta), len(data))
-        self._pending += raw_meta
-        self._pending += data
-        self._queued_bytes += _writer.FRAME.size + len(raw_meta) + len(data)
+        size = sum(len(p) for p in parts)
+        self._pending.append(_writer.FRAME.pack(kind, len(raw_meta), size))
+        self._pending.append(raw_meta)
+        for part in parts:
+            self._pending.append(part)
+        self._queued_bytes += _writer.FRAME.size + len(raw_meta) + size
         self.stats.max_pending_bytes = max(self.stats.max_pending_bytes, len(self._pending))
         if len(self._pending) >= self._batch_bytes:
             self._pump()
@@ -268,14 +371,13 @@ class Recorder:
         """Write what the pipe takes now, without blocking."""
         while self._pending and not self.stats.writer_failed:
             try:
-                written = os.write(self._fd, self._pending)
+                written = self._pending.write_to(self._fd)
             except BlockingIOError:
                 return
             except OSError:  # BrokenPipeError and kin: the writer died
                 self._writer_died()
                 return
             self.stats.bytes_sent += written
-            del self._pending[:written]
             while self._unsent and self._unsent[0][0] <= self.stats.bytes_sent:
                 self._unsent.popleft()
 
