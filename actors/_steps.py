@@ -556,6 +556,7 @@ def cleaning(ctx: StepContext) -> Script:
     """Sinusoidal sweep with the PI distance loop holding 1 mm (Sec. VI-D)."""
     from capsule_actors.cleaning import (
         CORRECTED_SENSITIVITY_RATE_PER_S,
+        CORRECTED_SURFACE_SPEED_M_S,
         CleaningConfig,
         plan_cleaning,
     )
@@ -565,8 +566,9 @@ def cleaning(ctx: StepContext) -> Script:
     yield ("joints",)
     corr = _axial_correction(ctx, capsule)
     options = dict(ctx.config.get("cleaning", {}))
-    if corr is not None and "sensitivity_rate_per_s" not in options:
-        options["sensitivity_rate_per_s"] = CORRECTED_SENSITIVITY_RATE_PER_S
+    if corr is not None:  # measured safe with the corrected feed-forward (cleaning.py)
+        options.setdefault("sensitivity_rate_per_s", CORRECTED_SENSITIVITY_RATE_PER_S)
+        options.setdefault("surface_speed_m_s", CORRECTED_SURFACE_SPEED_M_S)
     cfg = CleaningConfig(**options)
     try:
         plan = plan_cleaning(capsule, pupil, ctx.results["oct_from_base"], ctx.params,

@@ -101,11 +101,16 @@ DEFAULT_SENSITIVITY_RATE_PER_S = 0.5
 # modelled tissue distance (plan_cleaning's ``axial_correction``): the error
 # the loop must follow is then the interpolation residual between waypoints
 # (open loop ~15-21 um mean on the lens-shaped pig instead of ~215 um), so
-# the sensitivity may change faster. Measured with the closed loop on the pig
-# at 3.5 mm/s (scenario seeds 2 and 3, docs/planning.md): 1.0 /s safe on both
-# with d >= 0.90 mm and 15 um mean error; 2.0 /s came within 11 um of the
-# 0.8 mm floor on seed 2, so 1.0 is kept.
+# the sensitivity may change faster, and the surface speed be higher.
+# Measured with the closed loop on the pig (scenario seeds 2 and 3) and the
+# phantom (docs/planning.md): at 3.5 mm/s, 1.0 /s safe on both pig seeds
+# (d >= 0.90 mm, 15 um mean error), 2.0 /s within 11 um of the 0.8 mm floor;
+# at 1.0 /s, 3.5, 4, 4.5, 5 and 6 mm/s all safe on both pig seeds and the
+# phantom (5 mm/s: pig d >= 0.90 mm, mean 15-18 um; phantom 0.96 mm, 10 um),
+# and 0.75 / 1.25 /s safe at 5 mm/s. 5 mm/s and 1.0 /s have safe neighbours
+# on every side.
 CORRECTED_SENSITIVITY_RATE_PER_S = 1.0
+CORRECTED_SURFACE_SPEED_M_S = 5.0e-3
 
 
 @dataclass(frozen=True)

@@ -57,7 +57,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                              "or nominal (registration with the design links)")
     parser.add_argument("--clean-speed", type=float, metavar="MM_S",
                         help="cleaning surface speed in mm/s (default: the measured safe "
-                             "speed, cleaning.DEFAULT_SURFACE_SPEED_M_S)")
+                             "speed, cleaning.CORRECTED_SURFACE_SPEED_M_S with the axial "
+                             "correction, else DEFAULT_SURFACE_SPEED_M_S)")
     parser.add_argument("--speed-curve", metavar="LIST",
                         help="comma-separated surface speeds in mm/s: simulate the closed "
                              "distance loop over the whole sweep at each (slow: ~10-50 s of "
@@ -266,13 +267,18 @@ def _clean_record(scene: Any, mapped: Any, alpha_deg: float, speed_m_s: float | 
 
     model, q_scan, mapping = mapped
     corr = axial_correction(scene, q_scan, mapping, model) if correct else None
-    from capsule_actors.cleaning import CORRECTED_SENSITIVITY_RATE_PER_S
+    from capsule_actors.cleaning import (
+        CORRECTED_SENSITIVITY_RATE_PER_S,
+        CORRECTED_SURFACE_SPEED_M_S,
+    )
 
     if sensitivity_rate is not None and sensitivity_rate < 0:  # the default for the plan
         extra = {} if corr is None else {
             "sensitivity_rate_per_s": CORRECTED_SENSITIVITY_RATE_PER_S}
     else:
         extra = {"sensitivity_rate_per_s": sensitivity_rate}
+    if speed_m_s is None and corr is not None:
+        speed_m_s = CORRECTED_SURFACE_SPEED_M_S
     cfg = CleaningConfig(working_width_m=scene.tool_diameter_m, surface_speed_m_s=speed_m_s,
                          **extra)
     wcfg = WaypointConfig(math.radians(alpha_deg))
