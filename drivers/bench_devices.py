@@ -164,6 +164,7 @@ class BenchDrivers:
             out[name].update(baud=baud, timeout_s=timeout_s,
                              identity=self.identities.get(name, ""))
         out["devices_file"] = self.devices.path
+        out["setup"] = list(self.notes)  # what prepare_bench did before the recording began
         return out
 
     def report(self) -> dict[str, Any]:
