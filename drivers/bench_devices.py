@@ -251,7 +251,7 @@ async def _prepare_robot(bench: BenchDrivers, scenario: Any) -> None:
         if not cfg.move_to_start:
             raise BadInput(f"robot on {cfg.port} is at {_pose_text(state)}, not the scenario's "
                            f"start pose {_start_text(q0, stage0)}; move it there (capsule-actors "
-                           f"device robot --port {cfg.port} move ... / stage ...) or set "
+                           f"device robot --port {cfg.port} {_move_args(q0, stage0)}) or set "
                            "move_to_start = true in [robot] of the devices file")
         await _move_to_start(robot, q0, stage0)
         bench.notes.append(f"robot driven to the start pose {_start_text(q0, stage0)}")
@@ -269,6 +269,13 @@ def _at_start(state: JointState, q0: np.ndarray, stage0: np.ndarray) -> bool:
     linear = np.array([False, False, True, False, True, True, True])
     return bool(np.all(err[~linear] <= START_TOLERANCE_RAD)
                 and np.all(err[linear] <= START_TOLERANCE_M))
+
+
+def _move_args(q: np.ndarray, stage: np.ndarray) -> str:
+    """The ``device robot`` arguments that reach ``q`` and ``stage`` (deg, mm)."""
+    deg = [math.degrees(float(q[i])) for i in (0, 1, 3)]
+    return (f"move {deg[0]:.6g} {deg[1]:.6g} {q[2] * 1e3:.6g} {deg[2]:.6g}; ... stage "
+            f"{stage[0] * 1e3:.6g} {stage[1] * 1e3:.6g} {stage[2] * 1e3:.6g}")
 
 
 def _pose_text(state: JointState) -> str:

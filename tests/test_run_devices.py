@@ -140,9 +140,10 @@ def _xfail_if_starved(summary: dict, out: Path, err: str) -> None:
     job, not a bench-path failure: reported as xfail with the measured stalls
     (docs/lab.md, "Wall clock"); anything else fails the test."""
     joint_ms, silent_ms, at_s = _stalls_ms(out)
+    robot_errors = sum(v for k, v in summary.get("device_errors", {}).items()
+                       if k.startswith("robot"))
     if summary.get("faulted") and summary["fault_reason"].startswith("joint_stale") \
-            and summary["device_errors"].get("robot.read", 0) == 0 \
-            and summary["devices"]["links"]["robot"]["disconnects"] == 0:
+            and robot_errors == 0 and summary["devices"]["links"]["robot"]["disconnects"] == 0:
         pytest.xfail(f"no joint state for {joint_ms:.0f} ms at {at_s:.1f} s (longest span "
                      f"with nothing recorded in the second before: {silent_ms:.0f} ms) "
                      "although the robot answered "
@@ -190,13 +191,17 @@ def test_run_devices_robot_lost_faults_and_halts_through_the_driver(
     assert code == 1, (summary, err)
     assert summary["faulted"]
     assert "joint_stale" in summary["fault_reason"]
-    if summary["device_errors"].get("robot.read", 0) == 0:  # faulted before the trigger
-        _xfail_if_starved(summary, out, err)
+    stats = bench["robot"].stats
+    if (stats.unplugs if how == "unplug" else stats.dropped_replies) == 0:
+        _xfail_if_starved(summary, out, err)  # the run faulted before the trigger
+    # The loss surfaces on whichever request meets it first: a poll or a set-point.
+    robot_errors = {k: v for k, v in summary["device_errors"].items() if k.startswith("robot")}
+    assert sum(robot_errors.values()) >= 1, summary["device_errors"]
     if how == "unplug":
-        assert bench["robot"].stats.unplugs == 1
+        assert stats.unplugs == 1
         assert summary["devices"]["links"]["robot"]["disconnects"] >= 1
     else:
-        assert bench["robot"].stats.dropped_replies == 3
+        assert stats.dropped_replies == 3
     assert err.strip().splitlines()[-1].startswith("capsule-actors run: error: supervisor fault")
     # The final halt reached the replugged emulator through the serial driver.
     server = bench["robot"].server

@@ -4,6 +4,11 @@ Exit codes: 0 the procedure completed; 1 the supervisor faulted (unsafe run)
 or the procedure aborted; 2 bad input (scenario, fault spec, output path).
 The recording is closed on every path (errors, faults, Ctrl-C) by the
 runtime; it replays with ``capsule-actors replay FILE --verify``.
+
+``--devices FILE.toml``: a bench dry run (docs/lab.md) with the serial robot,
+switch and IOP the file names, the OCTs simulated against the virtual eye,
+on the wall clock (implies ``--realtime``); an absent or refusing device
+exits 1 before anything is recorded, a bad devices file exits 2.
 """
 
 from __future__ import annotations
