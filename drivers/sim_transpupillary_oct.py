@@ -38,6 +38,8 @@ if TYPE_CHECKING:
 
 DEVICE = "transpupillary_oct"
 CHANNEL = 2
+WORKER_NICE = 10  # the render worker process's priority (wall clock only)
+_WORKER_NICED = False  # set in the worker process after its first render
 
 
 Vec3 = tuple[float, float, float]
@@ -63,7 +65,15 @@ def _render(eye: Any, tool: Any, config: Any, z_actuator_m: float, rng: np.rando
 def _render_to_file(eye: Any, tool: Any, config: Any, z_actuator_m: float,
                     rng: np.random.Generator, path: str
                     ) -> tuple[tuple[int, int, int], Vec3, Vec3, bytes, np.random.Generator]:
-    """:func:`_render` in a worker process; the voxels go to ``path``, not the pipe."""
+    """:func:`_render` in a worker process; the voxels go to ``path``, not the pipe.
+
+    The worker lowers its own CPU priority once (nice 10): on 2 cores the
+    control loop must win over the ~1 s render.
+    """
+    global _WORKER_NICED
+    if not _WORKER_NICED:
+        os.nice(WORKER_NICE)
+        _WORKER_NICED = True
     shape, voxel_size, origin, voxels, rng = _render(eye, tool, config, z_actuator_m, rng)
     with open(path, "wb") as out:
         out.write(voxels)

@@ -94,6 +94,32 @@ def test_fault_policy_drop_is_heard_instead_of_ending_the_run(tmp_path: Path) ->
     verify_recording(path)  # the taker's consumption of overflow events replays
 
 
+async def mixed_source(ctx: SourceContext) -> None:
+    """Fill the inbox with latest-value samples, overflow the fault edge, then one more
+    latest-value sample: it replaces the oldest while an overflow event sits in the
+    reserved room (the inbox holds capacity + 1)."""
+    await ctx.clock.sleep_until(MS)
+    for seq in range(CAPACITY):
+        await ctx.publish(Sample(stamp_ns=ctx.now_ns(), seq=seq, value_m=0.0), topic="latest")
+    await ctx.publish(Sample(stamp_ns=ctx.now_ns(), seq=99, value_m=0.0), topic="sample")
+    await ctx.publish(Sample(stamp_ns=ctx.now_ns(), seq=CAPACITY, value_m=0.0), topic="latest")
+
+
+def test_drop_oldest_while_an_overflow_event_is_queued(tmp_path: Path) -> None:
+    g = Graph(name="mixed")
+    g.driver("src", mixed_source, outputs={"sample": Sample, "latest": Sample})
+    g.overflow_topic("overflow")
+    g.actor("taker", make_taker, capacity=CAPACITY,
+            inputs={"sample": "fault", "latest": "drop_oldest", "overflow": "fault"},
+            outputs={"seen": Scaled, "heard": Scaled})
+    path = tmp_path / "m.mcap"
+    result = simulate(g, duration_s=0.1, record=path)
+    assert result.drops == {"sample->taker": 1, "latest->taker": 1, "overflow->taker": 0}
+    assert [s.seq for s in _topic(path, "seen", Scaled)] == list(range(1, CAPACITY + 1))
+    assert len(_topic(path, "heard", Scaled)) == 2  # both drops heard
+    verify_recording(path)
+
+
 def test_without_an_overflow_topic_fault_still_raises(tmp_path: Path) -> None:
     with pytest.raises(ChannelOverflow, match="'sample' -> 'taker'"):
         simulate(_graph("fault", overflow=False), duration_s=0.1, record=tmp_path / "r.mcap")

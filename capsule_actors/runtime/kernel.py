@@ -328,7 +328,9 @@ class _Kernel:
                 if queued[0] is topic:
                     lost_seq = queued[1]
                     del edge.inbox.items[i]
-                    edge.inbox.put_nowait((topic, seq, msg))
+                    # One out, one in: the count stays (it may exceed the capacity
+                    # by queued overflow events, so not put_nowait's check).
+                    edge.inbox._append((topic, seq, msg))
                     break
         drop = self._record_drop(edge, topic, lost_seq)
         heard = self._publish_overflow(edge, topic, drop)
