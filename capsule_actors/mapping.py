@@ -47,6 +47,7 @@ What is simulated and what is assumed (see docs/planning.md):
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -286,6 +287,21 @@ def scene_from_scenario(scenario: Any, kinematics: str = "calibrated"
     return scene, world
 
 
+def eye_motion(scenario: Any, eye: EyeModel, rng: np.random.Generator
+               ) -> Callable[[float], NDArray[np.float64]] | None:
+    """The scenario's tissue motion as the eye's displacement (OCT frame) at a time;
+    None when the eye is still."""
+    from capsule_actors.tissue_motion import TissueMotion
+
+    m = scenario.motion
+    motion = TissueMotion(float(m.amplitude_m), float(m.frequency_hz),
+                          tuple(float(v) for v in m.direction), float(m.drift_m),
+                          float(m.drift_time_constant_s), rng)
+    if motion.still:
+        return None
+    return lambda t: apply_rotation(eye.oct_from_eye, motion.offset_m(t))
+
+
 def _fiber_rays(q: NDArray[np.float64], params: KinematicParams, oct_from_base: NDArray,
                 stage_m: NDArray, fiber_offset_m: float) -> tuple[NDArray, NDArray]:
     poses = forward_kinematics(q, params, stage_m)
@@ -299,6 +315,7 @@ def _fiber_rays(q: NDArray[np.float64], params: KinematicParams, oct_from_base: 
 # +-0.5 mm window, A-scans until ``FOUND_PER_WAYPOINT`` found the tissue or
 # ``MAX_ASCANS_PER_WAYPOINT`` (2 s at 20 Hz) passed; the median is used.
 PLANNED_WINDOW_M = 0.5e-3
+ASCAN_PERIOD_S = 0.05  # 100 lines at 2 kHz
 FOUND_PER_WAYPOINT = 3
 MAX_ASCANS_PER_WAYPOINT = 40
 # Layers of one structure along an A-scan (residual lens material lining the
@@ -400,6 +417,8 @@ def simulate_mapping(
     max_ascans_per_waypoint: int = MAX_ASCANS_PER_WAYPOINT,
     window_m: float = PLANNED_WINDOW_M,
     edge: str = "capsule",
+    arrival_s: ArrayLike | None = None,
+    eye_offset_m: Callable[[float], NDArray[np.float64]] | None = None,
 ) -> MappingResult:
     """Visit the waypoints ``q`` (n, 4) in order and localise the capsule at each.
 
@@ -424,6 +443,10 @@ def simulate_mapping(
         found (the capsule behind residual lens, :func:`layer_edges`; the
         lens layer walked at ``refraction.LENS_INDEX``), or the tracker's
         first surface (the old behaviour).
+    arrival_s, eye_offset_m : optional
+        Tissue motion during the scan: the time (s) the arm reaches each
+        waypoint, and the eye's displacement (OCT frame, m) at a time; A-scan
+        ``k`` at waypoint ``i`` is taken at ``arrival_s[i] + k * ASCAN_PERIOD_S``.
     """
     qa = np.asarray(q, dtype=np.float64)
     reg = np.asarray(region, dtype=np.int64)
@@ -442,6 +465,12 @@ def simulate_mapping(
         raise ValueError(f"window_m: expected 10 um..5 mm, got {window_m}")
     if edge not in EDGE_MODES:
         raise ValueError(f"edge: expected one of {EDGE_MODES}, got {edge!r}")
+    arr = None
+    if eye_offset_m is not None:
+        arr = np.asarray(arrival_s, dtype=np.float64)
+        if arr.shape != (qa.shape[0],) or not np.all(np.isfinite(arr) & (arr >= 0)):
+            raise ValueError(f"arrival_s: expected ({qa.shape[0]},) finite times >= 0 with "
+                             "eye_offset_m")
     n_med = world.tracker.refractive_index
     tcfg = replace(world.tracker, initial_window_half_width_m=window_m * n_med)
     true_face, true_axis = _fiber_rays(qa, world.params, world.oct_from_base, scene.stage_m,
@@ -462,8 +491,12 @@ def simulate_mapping(
         dist: list[float] = []
         fronts: list[float] = []
         led = 0
-        for _ in range(max_ascans_per_waypoint):
-            scan = synthesize_ascan(world.eye, true_face[i], true_axis[i], world.ascan, rng)
+        for k in range(max_ascans_per_waypoint):
+            face = true_face[i]
+            if eye_offset_m is not None:
+                assert arr is not None
+                face = face - eye_offset_m(float(arr[i]) + k * ASCAN_PERIOD_S)
+            scan = synthesize_ascan(world.eye, face, true_axis[i], world.ascan, rng)
             n_ascans[i] += 1
             state, last = track(state, scan.samples, scan.sample_spacing_m, tcfg)
             if not last.found:
@@ -639,6 +672,7 @@ __all__ = [
     "PlanningScene",
     "SimulatedRegistration",
     "axial_correction",
+    "eye_motion",
     "layer_edges",
     "refit_with_mapping",
     "scene_from_scenario",

@@ -89,3 +89,18 @@ def test_calibrated_kinematics_localise_better_than_nominal() -> None:
 def test_unknown_kinematics_mode_is_refused() -> None:
     with pytest.raises(ValueError, match="kinematics"):
         scene_from_scenario(load_scenario(), "true")
+
+
+def test_eye_motion_during_the_scan_moves_the_points(phantom) -> None:
+    s, scene, world, q, region = phantom
+    q, region = q[:20], region[:20]
+    still = simulate_mapping(scene, world, q, region, s.rng("test.ascan"))
+    shift = np.array([0.0, 0.0, 100e-6])  # the eye 100 um deeper, whenever asked
+    moved = simulate_mapping(scene, world, q, region, s.rng("test.ascan"),
+                             arrival_s=np.arange(20.0), eye_offset_m=lambda t: shift)
+    assert still.found.all()
+    assert moved.found.all()
+    assert still.rms_m() < 30e-6
+    assert 50e-6 < moved.rms_m() < 150e-6
+    with pytest.raises(ValueError, match="arrival_s"):
+        simulate_mapping(scene, world, q, region, s.rng("x"), eye_offset_m=lambda t: shift)

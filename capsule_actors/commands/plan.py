@@ -143,16 +143,16 @@ def travel(start_q: Any, q: Any, stage: Any, params: Any, oct_from_base: Any) ->
 
 
 def _alpha_record(scene: Any, world: Any, res: dict[str, Any], do_map: bool,
-                  bound: bool, rng_factory: Any) -> tuple[dict[str, Any], Any]:
+                  bound: bool, rng_factory: Any, scenario: Any) -> tuple[dict[str, Any], Any]:
     import numpy as np
 
     from capsule_actors import tour as tour_mod
-    from capsule_actors.mapping import refit_with_mapping, simulate_mapping
+    from capsule_actors.mapping import eye_motion, refit_with_mapping, simulate_mapping
     from capsule_actors.trajectory import point_to_point
     from capsule_actors.waypoints import REGION_EQUATORIAL, REGION_PUPILLARY
 
     wp, tour = res["waypoints"], res["tour"]
-    scan, _ = point_to_point(scene.start_q, res["q"], scene.limits, dwell_s=SCAN_DWELL_S)
+    scan, arrival = point_to_point(scene.start_q, res["q"], scene.limits, dwell_s=SCAN_DWELL_S)
     rec: dict[str, Any] = {
         "alpha_deg": res["alpha_deg"],
         "waypoints": res["n"],
@@ -177,7 +177,9 @@ def _alpha_record(scene: Any, world: Any, res: dict[str, Any], do_map: bool,
         rec["tour_gap_to_bound"] = tour.cost / lb - 1.0 if lb > 0 else None
     model = None
     if do_map:
-        m = simulate_mapping(scene, world, res["q"], res["region"], rng_factory())
+        motion = eye_motion(scenario, world.eye, scenario.rng("planning.motion"))
+        m = simulate_mapping(scene, world, res["q"], res["region"], rng_factory(),
+                             arrival_s=arrival, eye_offset_m=motion)
         me = refit_with_mapping(scene, world, m)
         model = (me.refit.ellipsoid, res["q"], m)
         rec["localisation"] = {
@@ -375,7 +377,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             res = plan_alpha(scene, a, args.time_limit)
             rec, model = _alpha_record(scene, world, res, not args.no_map, args.bound,
-                                       lambda: scenario.rng("planning.ascan"))
+                                       lambda: scenario.rng("planning.ascan"), scenario)
         except ValueError as exc:
             raise BadInput(f"alpha {a:g} deg: {exc}") from None
         records.append(rec)
