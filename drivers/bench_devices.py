@@ -205,8 +205,11 @@ def bench_drivers(world: SimWorld, devices: DevicesConfig,
         baud, timeout_s = _line(devices.devices["iop"])
         iop = SerialIOP(devices.devices["iop"].port, now_ns, baud=baud, timeout_s=timeout_s)
     # The A-scan synthesis must not hold the event loop on the wall clock (see
-    # SimIntraocularOCT.offload_synthesis); the world is read off-loop from snapshots.
-    world.intraocular_oct.offload_synthesis = True
+    # SimIntraocularOCT.offload_synthesis). Only while the world follows the real
+    # robot: then nothing on the loop steps the world's models, which the worker
+    # thread reads from snapshots; with the simulated robot the thread would step the
+    # arm model concurrently with the joint polls, so it stays inline.
+    world.intraocular_oct.offload_synthesis = world.follows_measured_joints
     return BenchDrivers(robot=robot, intraocular_oct=world.intraocular_oct,
                         transpupillary_oct=world.transpupillary_oct, switch=switch, iop=iop,
                         devices=devices)

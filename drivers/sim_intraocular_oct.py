@@ -65,7 +65,9 @@ class SimIntraocularOCT:
     # Wall clock only (a bench dry run sets it, drivers/bench_devices.py): synthesise
     # each block in a worker thread. Inline, one block holds the event loop for 15 ms,
     # 30-80 ms on a loaded 2-core machine (measured), which can starve the 100 Hz joint
-    # polls past the supervisor's 100 ms deadline. Never on the virtual clock.
+    # polls past the supervisor's 100 ms deadline. Never on the virtual clock, and only
+    # while the world follows a real robot's joints (SimWorld.follow_measured_joints):
+    # with the simulated arm the thread would step its model concurrently with the loop.
     offload_synthesis = False
 
     def __init__(self, world: SimWorld) -> None:

@@ -308,3 +308,30 @@ def test_example_devices_file_is_valid() -> None:
     assert cfg.devices["robot"].move_to_start
     with pytest.raises(BadInput, match="no such file"):
         load_devices(root / "capsule_actors" / "data" / "missing.toml")
+
+
+def test_bench_drivers_replace_only_the_named_devices(tmp_path: Path) -> None:
+    from capsule_actors.drivers.bench_devices import BenchRobot, bench_drivers
+    from capsule_actors.drivers.serial_iop import SerialIOP
+    from capsule_actors.drivers.sim_world import SimWorld
+
+    from capsule_actors.scenario import load_scenario
+
+    path = tmp_path / "devices.toml"
+    path.write_text('[iop]\nport = "/dev/ttyUSB7"\nbaud = 38400\n', encoding="utf-8")
+    world = SimWorld.from_scenario(load_scenario(None), lambda: 0)
+    bench = bench_drivers(world, load_devices(path), lambda: 0)
+    assert isinstance(bench.iop, SerialIOP)
+    assert bench.robot is world.robot and bench.switch is world.switch
+    assert bench.intraocular_oct is world.intraocular_oct
+    # The simulated arm is stepped on the loop: its A-scans stay inline (no thread).
+    assert not world.follows_measured_joints
+    assert not world.intraocular_oct.offload_synthesis
+    assert bench.describe()["iop"] == {"real": True, "port": "/dev/ttyUSB7", "baud": 38400,
+                                       "timeout_s": 0.25, "identity": ""}
+    path.write_text('[robot]\nport = "/dev/ttyUSB8"\n', encoding="utf-8")
+    world = SimWorld.from_scenario(load_scenario(None), lambda: 0)
+    bench = bench_drivers(world, load_devices(path), lambda: 0)
+    assert isinstance(bench.robot, BenchRobot)
+    assert world.follows_measured_joints
+    assert world.intraocular_oct.offload_synthesis
