@@ -29,7 +29,7 @@ import anyio.to_thread
 import numpy as np
 from capsule_actors.drivers.sim_truth import VolumeTruth
 
-from capsule_actors.errors import DeviceRejected
+from capsule_actors.errors import DeviceError, DeviceRejected
 from capsule_actors.messages import Volume
 from capsule_actors.runtime.offload import on_virtual_loop
 
@@ -96,12 +96,17 @@ async def _render_off_loop(eye: Any, tool: Any, config: Any, z_actuator_m: float
     """
     if on_virtual_loop():
         return _render(eye, tool, config, z_actuator_m, rng)
-    fd, path = tempfile.mkstemp(prefix="capsule-vscan-", suffix=".u8", dir=_scratch_dir())
-    os.close(fd)
+    try:
+        fd, path = tempfile.mkstemp(prefix="capsule-vscan-", suffix=".u8", dir=_scratch_dir())
+        os.close(fd)
+    except OSError as exc:  # a full or read-only scratch dir: this V-scan fails, not the run
+        raise DeviceError(f"sim transpupillary OCT: no scratch file: {exc}") from exc
     try:
         shape, voxel_size, origin, _, rng = await anyio.to_process.run_sync(
             _render_to_file, eye, tool, config, z_actuator_m, rng, path, cancellable=False)
         voxels = await anyio.to_thread.run_sync(Path(path).read_bytes)
+    except OSError as exc:
+        raise DeviceError(f"sim transpupillary OCT: scratch file {path}: {exc}") from exc
     finally:
         with contextlib.suppress(OSError):
             os.unlink(path)

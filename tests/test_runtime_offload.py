@@ -121,3 +121,23 @@ def test_vscan_render_in_a_worker_process_gives_the_inline_bytes() -> None:
     assert len(worker[3]) == cfg.n_x * cfg.n_y * cfg.n_z
     # The generator came back advanced exactly as the inline render left it.
     assert worker[4].bit_generator.state == inline[4].bit_generator.state
+
+
+def test_no_scratch_file_fails_that_vscan_as_a_device_error(monkeypatch) -> None:
+    import tempfile
+
+    import pytest
+
+    from capsule_actors.errors import DeviceError
+
+    def full(*_a: object, **_k: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(tempfile, "mkstemp", full)
+    cfg = VScanConfig(field_of_view_m=(1e-3, 1e-3), lateral_step_m=500e-6)
+
+    async def live() -> tuple:
+        return await _render_off_loop(None, None, cfg, 0.0, np.random.default_rng(0))
+
+    with pytest.raises(DeviceError, match="no scratch file"):
+        run_wall(live)
