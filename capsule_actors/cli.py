@@ -11,7 +11,9 @@ traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 from types import ModuleType
@@ -19,6 +21,9 @@ from typing import NoReturn
 
 from capsule_actors import __version__
 from capsule_actors.errors import CapsuleError
+
+# Exit status when stdout's reader closed the pipe (the shell's 128 + SIGPIPE).
+EXIT_BROKEN_PIPE = 141
 
 # Order is the order shown in --help. A module that does not exist yet is
 # skipped so partially built trees still run.
@@ -84,6 +89,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         code = args.func(args)
+        sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit
+    except BrokenPipeError:
+        # The reader went away (``capsule-actors info F | head``): not an error
+        # of ours. Point stdout at /dev/null so the exit flush stays quiet.
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
     except CapsuleError as exc:
         print(f"capsule-actors {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code

@@ -138,3 +138,19 @@ def test_golden_timeline_has_the_restart(runtime_golden):
     assert code == 0
     kinds = [e["kind"] for e in json.loads(text)]
     assert kinds == ["supervision:restart"]
+
+
+@pytest.mark.parametrize("argv", [["faults"], ["export", "{golden}", "--topic", "sample"]])
+def test_a_closed_stdout_is_not_a_traceback(runtime_golden, argv):
+    """``capsule-actors ... | head``: the reader going away ends the run quietly."""
+    import subprocess
+    import sys
+
+    argv = [a.replace("{golden}", str(runtime_golden)) for a in argv]
+    proc = subprocess.Popen([sys.executable, "-m", "capsule_actors.cli", *argv],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # before the child writes anything: every write fails
+    err = proc.stderr.read()
+    assert proc.wait(timeout=60) == 141
+    assert b"Traceback" not in err and b"Exception ignored" not in err
