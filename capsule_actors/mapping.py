@@ -575,6 +575,9 @@ def axial_correction(scene: PlanningScene, q: ArrayLike, mapping: MappingResult,
                      model: Ellipsoid) -> AxialCorrection:
     """The :class:`AxialCorrection` of the scanned waypoints ``q`` (visiting order) on ``model``.
 
+    Uses the waypoints whose find was accepted (``mapping.found``; the
+    unresolved ones are left out).
+
     Raises
     ------
     ValueError
@@ -587,7 +590,10 @@ def axial_correction(scene: PlanningScene, q: ArrayLike, mapping: MappingResult,
                              scene.fiber_offset_m)
     _, t = model.ray_intersect(face, axis)
     off = mapping.front_distance_m - t
-    ok = np.isfinite(off)
+    # Only waypoints whose find was accepted as a structure (front and capsule
+    # seen; not the unresolved ones): measured on a user pig (250 um lens), an
+    # unresolved grazing find (88 deg) read 1.69 mm where the tissue was 0.36 mm.
+    ok = np.isfinite(off) & mapping.found
     if int(ok.sum()) < MIN_CORRECTION_POINTS:
         raise ValueError(f"mapping: only {int(ok.sum())} waypoints measured the tissue")
     return AxialCorrection(aims_rad=qa[ok][:, :2].copy(), offset_m=off[ok])
