@@ -76,3 +76,22 @@ def test_constant_correction_shifts_d3_only(biased) -> None:
     assert np.array_equal(shifted.path_q[:, [0, 1, 3]], plain.path_q[:, [0, 1, 3]])
     with pytest.raises(ValueError, match="axial_correction"):
         plan_cleaning(*args, axial_correction=lambda a: np.full(len(a), np.nan))
+
+
+def test_unresolved_finds_do_not_enter_the_correction(biased) -> None:
+    s, scene, world, model, _ = biased
+    wp = generate_waypoints(model, scene.pupil, scene.oct_from_base, scene.params, scene.limits,
+                            WaypointConfig(math.radians(8.0)), scene.stage_m)
+    m = simulate_mapping(scene, world, wp.q, wp.region, s.rng("test.ascan"))
+    good = axial_correction(scene, wp.q, m, model)
+    # one find marked unresolved, its front distance wrong by a millimetre
+    front = m.front_distance_m.copy()
+    front[0] += 1e-3
+    found = m.found.copy()
+    found[0] = False
+    unresolved = np.zeros_like(found)
+    unresolved[0] = True
+    bad = replace(m, front_distance_m=front, found=found, unresolved=unresolved)
+    corr = axial_correction(scene, wp.q, bad, model)
+    assert len(corr.offset_m) == len(good.offset_m) - 1
+    assert np.allclose(corr.offset_m, good.offset_m[1:])
