@@ -57,6 +57,7 @@ SETTLE_TICKS = 10  # 100 ms inside the tolerance
 MOVE_TIMEOUT_MARGIN_S = 3.0
 FOLLOW_PAUSE_BUDGET_S = 30.0  # total hold time a trajectory may accumulate
 RESYNC_LAG_S = 0.2  # commanded pose this far ahead of the arm (at full speed): start over
+REFUSAL_PREFIX = "command_"  # safety.check_command's findings: a refused set-point, no hold
 assert PI_EVERY_TICKS * TICK_PERIOD_S == 0.1
 
 
@@ -107,6 +108,13 @@ class Controller:
                                               state=state, detail=detail))
 
     def _on_safety(self, msg: SafetyEvent, now_ns: int) -> list[tuple[str, Message]]:
+        if msg.level == "warn" and msg.reason.startswith(REFUSAL_PREFIX):
+            # One set-point refused (too fast or outside the limits): the supervisor
+            # does not hold for it and will send no "clear", so pausing here would
+            # stop the motion for good (seen on the wall clock, where a late tick
+            # makes a set-point look fast). Carry on from the measured position.
+            self.q_cmd = None
+            return []
         if msg.level == "warn":
             self.paused = True
             return []

@@ -62,12 +62,12 @@ class SimIntraocularOCT:
     """IntraocularOCTDriver over :class:`SimWorld`; create it through the world."""
 
     name = "sim_intraocular_oct"
-    # Wall clock only (a bench dry run sets it, drivers/bench_devices.py): synthesise
-    # each block in a worker thread. Inline, one block holds the event loop for 15 ms,
+    # Wall clock only (a bench dry run and `run --realtime` set it): synthesise each
+    # block in a worker thread. Inline, one block holds the event loop for 15 ms,
     # 30-80 ms on a loaded 2-core machine (measured), which can starve the 100 Hz joint
-    # polls past the supervisor's 100 ms deadline. Never on the virtual clock, and only
-    # while the world follows a real robot's joints (SimWorld.follow_measured_joints):
-    # with the simulated arm the thread would step its model concurrently with the loop.
+    # polls past the supervisor's 100 ms deadline. Never on the virtual clock. What the
+    # thread shares with the robot and switch drivers (arm model, pose and switch
+    # history, tissue motion) is guarded by SimWorld.lock.
     offload_synthesis = False
 
     def __init__(self, world: SimWorld) -> None:

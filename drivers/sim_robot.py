@@ -57,11 +57,12 @@ class SimRobot:
         self._check_open()
         await self._world.fault_gate(DEVICE)
         w = self._world
-        w.advance_robot()
-        if w.frozen_snapshot is not None:
-            reading, ferr = w.frozen_snapshot
-        else:
-            reading, ferr = w.arm.encoder(), w.arm.following_error()
+        with w.lock:  # the A-scan synthesis may read the arm from a thread (wall clock)
+            w.advance_robot()
+            if w.frozen_snapshot is not None:
+                reading, ferr = w.frozen_snapshot
+            else:
+                reading, ferr = w.arm.encoder(), w.arm.following_error()
         return JointState(
             stamp_ns=int(w.now_ns()),
             theta1_rad=float(reading[0]), theta2_rad=float(reading[1]),
@@ -91,8 +92,9 @@ class SimRobot:
                 raise DeviceRejected(f"sim robot: ERR 4 LIMIT {name}={q[i]:.6g} outside "
                                      f"{w.limits.lower[i]:.6g}..{w.limits.upper[i]:.6g}")
         await w.fault_gate(DEVICE)
-        w.advance_robot()
-        w.arm.set_target(q, slice(0, 4))
+        with w.lock:
+            w.advance_robot()
+            w.arm.set_target(q, slice(0, 4))
         self.commands += 1
 
     async def move_stage(self, x_m: float, y_m: float, z_m: float) -> None:
@@ -104,13 +106,15 @@ class SimRobot:
                                  f"+-{STAGE_TRAVEL_M:g} m")
         w = self._world
         await w.fault_gate(DEVICE)
-        w.advance_robot()
-        w.arm.set_target(xyz, slice(4, 7))
+        with w.lock:
+            w.advance_robot()
+            w.arm.set_target(xyz, slice(4, 7))
 
     async def halt(self) -> None:
         """Hold position at once (target and profile := current reading)."""
         self._check_open()
         w = self._world
         await w.fault_gate(DEVICE)
-        w.advance_robot()
-        w.arm.hold()
+        with w.lock:
+            w.advance_robot()
+            w.arm.hold()

@@ -54,9 +54,10 @@ class SimSwitch:
             raise DeviceTimeout(f"sim switch: no echo within {cfg.echo_timeout_s * 1e3:g} ms")
         t0 = max(int(w.now_ns()), self._settled_ns)
         t1 = t0 + round(cfg.latency_s * 1e9)
-        if channel != w.switch_channel:
-            w.record_switch(t0, t1, channel)
-            w.switch_channel = channel
+        with w.lock:  # read by the A-scan synthesis from a thread (wall clock)
+            if channel != w.switch_channel:
+                w.record_switch(t0, t1, channel)
+                w.switch_channel = channel
         self._settled_ns = t1
         await w.sleep_until_ns(t1)
         w.check_link(DEVICE)

@@ -25,9 +25,12 @@ tests and evaluation only; actors and algorithms never see the world.
 
 from __future__ import annotations
 
+import functools
 import math
+import threading
 from collections import deque
 from collections.abc import Callable
+from typing import Any, TypeVar
 
 import anyio
 import numpy as np
@@ -65,6 +68,18 @@ _JOINT_INDEX = {"theta1": 0, "theta2": 1, "d3": 2, "theta4": 3}
 EYE_OUT_OF_VIEW_M = (0.0, 0.0, 0.05)
 
 
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _locked(method: F) -> F:
+    """Run ``method`` holding the world's lock (see :attr:`SimWorld.lock`)."""
+    @functools.wraps(method)
+    def wrapper(self: SimWorld, *args: Any, **kwargs: Any) -> Any:
+        with self.lock:
+            return method(self, *args, **kwargs)
+    return wrapper  # type: ignore[return-value]
+
+
 class SimWorld:
     """The true world of a simulated run (see the module docstring).
 
@@ -83,6 +98,12 @@ class SimWorld:
         self.scenario = scenario
         self.now_ns = now_ns
         self.start_ns = int(now_ns())
+        # Guards the robot model, its pose history, the measured joints, the switch
+        # history and the tissue motion's lazy drift: on the wall clock the A-scan
+        # synthesis reads them from a worker thread while the robot and switch
+        # drivers change them on the loop. Held only for those short reads and
+        # updates, never around a ray trace.
+        self.lock = threading.RLock()
         self.schedule = FaultSchedule(scenario.faults)
         r = scenario.robot
         self.limits = JointLimits()
@@ -186,6 +207,7 @@ class SimWorld:
                 scale[j] *= float(f.get("drive_factor"))
         return scale, jammed
 
+    @_locked
     def advance_robot(self) -> None:
         """Step the inner loop up to now (whole loop periods), honouring robot faults."""
         if self._measured is not None:
@@ -213,6 +235,7 @@ class SimWorld:
         elif self.frozen_snapshot is None:
             self.frozen_snapshot = (self.arm.encoder(), self.arm.following_error())
 
+    @_locked
     def true_axes_at(self, t_s: float) -> NDArray[np.float64]:
         """True positions of the 7 axes at ``t_s`` (interpolated from the recent history)."""
         if self._measured is not None:
@@ -285,6 +308,7 @@ class SimWorld:
     def follows_measured_joints(self) -> bool:
         return self._measured is not None
 
+    @_locked
     def observe_joint_state(self, state: JointState) -> None:
         """A joint state read from the real robot (ignored unless following measured joints).
 
@@ -353,6 +377,7 @@ class SimWorld:
         """False between :meth:`move_eye_out_of_view` and :meth:`restore_eye`."""
         return self._eye_in_place is None
 
+    @_locked  # tissue motion draws its drift lazily from a generator
     def eye_at(self, t_s: float) -> EyeModel:
         """The true eye at ``t_s``, displaced by the tissue motion."""
         if self.motion.still:
@@ -362,6 +387,7 @@ class SimWorld:
 
     # ------------------------------------------------------------------ switch
 
+    @_locked
     def record_switch(self, t0_ns: int, t1_ns: int, channel: int) -> None:
         """The switch moves to ``channel`` during ``[t0_ns, t1_ns)``."""
         if len(self._switch_events) == self._switch_events.maxlen:
@@ -369,6 +395,7 @@ class SimWorld:
             self._switch_base_channel = self._switch_events[0][2]
         self._switch_events.append((t0_ns, t1_ns, channel))
 
+    @_locked
     def channel_over(self, t0_ns: int, t1_ns: int) -> int | None:
         """The channel selected throughout ``[t0_ns, t1_ns)``; None if it switched meanwhile.
 

@@ -123,3 +123,21 @@ def test_controller_follow_applies_pi_correction_and_pauses_on_hold():
     out = list(c.handle(SafetyEvent(stamp_ns=0, level="retract", reason="distance_min"),
                         1520 * MS))
     assert [m.state for _, m in out] == ["aborted"]
+
+
+def test_controller_follow_carries_on_after_a_refused_setpoint():
+    """A refused set-point (command_*) is not a hold: no "clear" will come, so the
+    follow must not pause (it did, and the run hung until --duration)."""
+    c = Controller()
+    q0 = np.array([-0.8, 0.1, 5e-3, 0.0])
+    c.handle(_js(0, q0), 0)
+    traj = np.array([[0.0, *q0], [10.0, *q0]])
+    c.handle(MotionRequest(stamp_ns=0, request_id=4, mode="follow", distance_control=False,
+                           setpoint_m=1e-3, trajectory=f8_bytes(traj)), 0)
+    assert [t for t, _ in c.handle(Tick(stamp_ns=10 * MS, seq=1, period_ns=10 * MS),
+                                   10 * MS)] == ["motion_command"]
+    c.handle(SafetyEvent(stamp_ns=0, level="warn", reason="command_velocity"), 15 * MS)
+    out = list(c.handle(Tick(stamp_ns=20 * MS, seq=2, period_ns=10 * MS), 20 * MS))
+    assert [t for t, _ in out] == ["motion_command"]
+    c.handle(SafetyEvent(stamp_ns=0, level="warn", reason="ascan_stale"), 25 * MS)
+    assert list(c.handle(Tick(stamp_ns=30 * MS, seq=3, period_ns=10 * MS), 30 * MS)) == []

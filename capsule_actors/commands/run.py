@@ -202,6 +202,9 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
             preop_world(world, monitor)
         monitor.truth_probe = lambda: world.ascan_truth[-1] if world.ascan_truth else None
         drivers: Any = world
+        # Wall clock: each A-scan block (15 ms, 30-80 ms under load) is synthesised
+        # in a worker thread; SimWorld.lock guards what it shares with the drivers.
+        world.intraocular_oct.offload_synthesis = realtime
         if devices is not None:
             drivers = await _bench(world, scenario, devices, clock)
             box["bench"] = drivers
