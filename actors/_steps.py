@@ -621,7 +621,11 @@ def _axial_correction(ctx: StepContext, capsule: Any) -> Any:
     """The scan's measured-minus-modelled fibre distance per waypoint on the current
     model (:class:`capsule_actors.mapping.AxialCorrection`), or None (no scan,
     too few points, or ``axial_correction`` false in the config)."""
-    from capsule_actors.mapping import MIN_CORRECTION_POINTS, AxialCorrection
+    from capsule_actors.mapping import (
+        MIN_CORRECTION_POINTS,
+        AxialCorrection,
+        consistent_offsets,
+    )
 
     rows = ctx.results.get("scan_rows")
     if rows is None or not ctx.config.get("axial_correction", True):
@@ -633,7 +637,11 @@ def _axial_correction(ctx: StepContext, capsule: Any) -> Any:
     ok = np.isfinite(off)
     if int(ok.sum()) < MIN_CORRECTION_POINTS:
         return None
-    return AxialCorrection(aims_rad=rows[ok][:, 7:9].copy(), offset_m=off[ok])
+    aims, off = rows[ok][:, 7:9].copy(), off[ok]
+    keep = consistent_offsets(aims, off)  # no A-scans here: misreads by their neighbours
+    if int(keep.sum()) < MIN_CORRECTION_POINTS:
+        return None
+    return AxialCorrection(aims_rad=aims[keep], offset_m=off[keep])
 
 
 SCRIPTS: dict[str, Callable[[StepContext], Script]] = {

@@ -569,6 +569,31 @@ class AxialCorrection:
 
 
 MIN_CORRECTION_POINTS = 4
+# A measured offset is an outlier when it differs from the median of its
+# nearest waypoints (in joint angles) by more than _OUTLIER_MADS robust
+# sigmas of those differences and by more than _OUTLIER_FLOOR_M (neighbours
+# 3 deg apart at 60-75 deg incidence differ by ~0.1-0.2 mm along the beam;
+# the misread that motivated this was 1.3 mm, see docs/planning.md).
+_NEIGHBOURS = 6
+_OUTLIER_MADS = 5.0
+_OUTLIER_FLOOR_M = 0.25e-3
+
+
+def consistent_offsets(aims_rad: ArrayLike, offset_m: ArrayLike) -> NDArray[np.bool_]:
+    """Which offsets agree with their neighbours (for scans that cannot mark a
+    find unresolved, e.g. the procedure's distances without A-scans)."""
+    from scipy.spatial import cKDTree
+
+    a = np.asarray(aims_rad, dtype=np.float64)
+    o = np.asarray(offset_m, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 2 or o.shape != (a.shape[0],):
+        raise ValueError(f"aims_rad, offset_m: expected (k, 2), (k,); got {a.shape}, {o.shape}")
+    if len(o) <= _NEIGHBOURS:
+        return np.ones(len(o), dtype=bool)
+    _, idx = cKDTree(a).query(a, k=_NEIGHBOURS + 1)
+    r = o - np.median(o[idx[:, 1:]], axis=1)
+    scale = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+    return np.abs(r) <= max(_OUTLIER_MADS * scale, _OUTLIER_FLOOR_M)
 
 
 def axial_correction(scene: PlanningScene, q: ArrayLike, mapping: MappingResult,
@@ -678,6 +703,7 @@ __all__ = [
     "PlanningScene",
     "SimulatedRegistration",
     "axial_correction",
+    "consistent_offsets",
     "eye_motion",
     "layer_edges",
     "refit_with_mapping",

@@ -95,3 +95,16 @@ def test_unresolved_finds_do_not_enter_the_correction(biased) -> None:
     corr = axial_correction(scene, wp.q, bad, model)
     assert len(corr.offset_m) == len(good.offset_m) - 1
     assert np.allclose(corr.offset_m, good.offset_m[1:])
+
+
+def test_a_misread_offset_is_found_by_its_neighbours() -> None:
+    from capsule_actors.mapping import consistent_offsets
+
+    g = np.array([[a, b] for a in np.linspace(0, 0.5, 9) for b in np.linspace(0, 0.5, 9)])
+    rng = np.random.default_rng(1)
+    off = 0.4e-3 * g[:, 0] + rng.normal(0.0, 10e-6, len(g))  # smooth, 10 um noise
+    assert consistent_offsets(g, off).all()
+    off[40] += 1.3e-3  # the grazing misread of the user pig
+    keep = consistent_offsets(g, off)
+    assert not keep[40]
+    assert keep.sum() == len(g) - 1
