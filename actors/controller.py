@@ -238,7 +238,12 @@ class Controller:
         q = ff.copy()
         q[2] = min(max(q[2] + self.correction_m, self.pi_config.d3_min_m),
                    self.pi_config.d3_max_m)
-        out = [self._command(q, now_ns, "controller:follow")]
+        # Stamped with the tick's scheduled time, which the path time advances with
+        # (one period per tick): the supervisor checks speed from the stamps, and on
+        # the wall clock a late tick handled right before the next made set-points
+        # look up to 10x too fast (77 refusals in one --realtime sweep, measured).
+        # On the virtual clock the two times are equal.
+        out = [self._command(q, tick.stamp_ns, "controller:follow")]
         if self.t_s >= traj[-1, 0]:
             self.mode = "idle"
             out.append(self._status("finished", now_ns))
