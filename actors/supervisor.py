@@ -95,6 +95,8 @@ class Supervisor:
         self.distance_m: float | None = None
         self.gated = 0
         self.iop_pa: float | None = None
+        self.iop_ns: int | None = None  # stamp of the last pressure reading
+        self.eye_in_place_ns: int | None = None  # when the eye was (last) put in place
         self.switch_requested: int | None = None
         self.switch_requested_ns: int | None = None
         self.switch_echo: int | None = None
@@ -145,6 +147,7 @@ class Supervisor:
             self.gated = self.gated + 1 if msg.innovation_gated else 0
         elif isinstance(msg, Pressure):
             self.iop_pa = msg.iop_pa
+            self.iop_ns = msg.stamp_ns
         elif isinstance(msg, SwitchCommand):
             self.switch_requested = msg.channel
             self.switch_requested_ns = now_ns
@@ -157,6 +160,8 @@ class Supervisor:
             if msg.distance_guarded and not self.guarded:
                 self.gated = 0
             self.guarded = msg.distance_guarded
+            if msg.eye_in_place and not self.eye_in_place:
+                self.eye_in_place_ns = now_ns
             self.eye_in_place = msg.eye_in_place
             return []
         return self._evaluate(now_ns)
@@ -188,12 +193,22 @@ class Supervisor:
         if self.js is not None or now_ns - (self.first_ns or now_ns) > JOINT_STATE_GRACE_NS:
             out += check_joint_state(self.js, now_ns, lim, self.frozen_since_ns)
         if self.eye_in_place:
-            out += check_iop(self.iop_pa, lim)
+            out += check_iop(self.iop_pa, lim, self._iop_age_s(now_ns))
         out += check_switch(self.switch_requested, self.switch_echo, self.switch_requested_ns,
                             now_ns, lim)
         if self.guarded:
             out += check_distance(self.distance_m, self.gated, self.ascan_ns, now_ns, lim)
         return out
+
+    def _iop_age_s(self, now_ns: int) -> float:
+        """Seconds since the last pressure reading. The IOP controller gets the
+        robot's 1 s grace for its first reading and after the eye is put in
+        place (in air nobody watches it): a reading is due by then."""
+        first = self.first_ns if self.iop_ns is None else None
+        due_ns = [self.iop_ns] if self.iop_ns is not None else []
+        due_ns += [start + JOINT_STATE_GRACE_NS for start in (first, self.eye_in_place_ns)
+                   if start is not None]
+        return max(0.0, (now_ns - max(due_ns, default=now_ns)) * 1e-9)
 
     def _event(self, f: Finding, now_ns: int) -> tuple[str, Message]:
         return ("safety_event", SafetyEvent(stamp_ns=now_ns, level=f.level, reason=f.reason,

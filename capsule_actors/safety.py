@@ -36,6 +36,7 @@ LEVELS: tuple[str, ...] = ("info", "warn", "retract", "fault")
 _RANK = {name: i for i, name in enumerate(LEVELS)}
 ASCAN_PERIOD_S = 0.05  # ~20 Hz A-scans (paper Sec. VI-D)
 JOINT_PERIOD_S = 0.01  # joint states are polled at 100 Hz
+IOP_PERIOD_S = 0.1  # pressure is polled at 10 Hz
 
 
 def rank(level: str) -> int:
@@ -90,6 +91,12 @@ class SafetyLimits:
     iop_target_pa: float = 15.0 * PA_PER_MMHG
     iop_hold_band_pa: float = 5.0 * PA_PER_MMHG
     iop_retract_band_pa: float = 8.0 * PA_PER_MMHG
+    # Pressure every 100 ms: 5 missing readings -> hold, 20 -> retract. The
+    # IOP loop's time constant is seconds, so 0.5 s without a reading is not
+    # yet danger, but the tool must not keep working in an eye whose
+    # pressure nobody watches (a collapsing chamber moves the capsule).
+    iop_stale_hold_s: float = 5 * IOP_PERIOD_S
+    iop_stale_retract_s: float = 20 * IOP_PERIOD_S
     switch_echo_timeout_s: float = 0.1
     retract_distance_m: float = 2.0e-3
     retract_hold_s: float = 1.0
@@ -110,6 +117,8 @@ class SafetyLimits:
             raise ValueError("need 0 < ascan_hold_s < ascan_retract_s")
         if not 0 < self.iop_hold_band_pa < self.iop_retract_band_pa:
             raise ValueError("need 0 < iop_hold_band_pa < iop_retract_band_pa")
+        if not 0 < self.iop_stale_hold_s < self.iop_stale_retract_s:
+            raise ValueError("need 0 < iop_stale_hold_s < iop_stale_retract_s")
         for name in ("joint_stale_s", "following_error_max_m", "switch_echo_timeout_s",
                      "retract_distance_m", "retract_hold_s", "frozen_encoder_s"):
             v = getattr(self, name)
@@ -220,7 +229,16 @@ def check_command(cmd: JointCommand, previous: JointCommand | None, limits: Safe
     return out
 
 
-def check_iop(iop_pa: float | None, limits: SafetyLimits) -> list[Finding]:
+def check_iop(iop_pa: float | None, limits: SafetyLimits, age_s: float = 0.0) -> list[Finding]:
+    """Pressure inside the band around the target, and fresh.
+
+    ``age_s``: time since the last reading (or, before the first one, since
+    the supervisor started: the caller gives the IOP controller a grace).
+    """
+    if age_s > limits.iop_stale_retract_s:
+        return [Finding("retract", "iop_stale", f"last pressure reading {age_s:.3g} s ago")]
+    if age_s > limits.iop_stale_hold_s:
+        return [Finding("warn", "iop_stale", f"last pressure reading {age_s:.3g} s ago")]
     if iop_pa is None:
         return []
     if not math.isfinite(iop_pa):

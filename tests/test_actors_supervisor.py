@@ -109,6 +109,8 @@ def test_stale_ascan_holds_then_retracts_then_clears():
     for k in range(1, 200):
         tk = t + k * 10 * MS
         sup.handle(_js(tk, d3=3e-3), tk)
+        if k % 10 == 0:  # the IOP controller reports at 10 Hz
+            sup.handle(Pressure(stamp_ns=tk, iop_pa=15 * PA_PER_MMHG), tk)
         sup.handle(Distance(stamp_ns=tk, seq=k, distance_m=3e-3, found=True, window_m=1e-4), tk)
         sup.handle(DistanceEstimate(stamp_ns=tk, distance_m=3e-3, velocity_m_s=0,
                                     sigma_m=5e-6), tk)
@@ -165,3 +167,49 @@ def test_distance_interlocks_only_when_guarded():
     sup.handle(Distance(stamp_ns=20 * MS, seq=1, distance_m=0.1e-3, found=True, window_m=1e-4),
                20 * MS)
     assert ("retract", "distance_min") in _events(_tick(sup, 20 * MS))
+
+
+def _run_without_pressure(sup, t0, t1, step=10 * MS):
+    """Joint states and ticks from t0 to t1 with no pressure reading; the events seen."""
+    seen = []
+    for t in range(t0, t1 + 1, step):
+        sup.handle(_js(t), t)
+        seen += [(t, e) for e in _events(_tick(sup, t))]
+    return seen
+
+
+def test_silent_iop_controller_holds_then_retracts():
+    sup = _ready()  # one reading at t = 0, then nothing
+    seen = _run_without_pressure(sup, 10 * MS, 2500 * MS)
+    first = {e: t for t, e in reversed(seen)}
+    assert ("warn", "iop_stale") in first and ("retract", "iop_stale") in first
+    assert 0.5 < first[("warn", "iop_stale")] * 1e-9 <= 0.52
+    assert 2.0 < first[("retract", "iop_stale")] * 1e-9 <= 2.02
+
+
+def test_iop_readings_keep_it_quiet_and_no_reading_ever_gets_a_grace():
+    sup = _ready()
+    for k in range(1, 300):
+        t = k * 10 * MS
+        sup.handle(_js(t), t)
+        if k % 10 == 0:
+            sup.handle(Pressure(stamp_ns=t, iop_pa=15 * PA_PER_MMHG), t)
+        assert _events(_tick(sup, t)) == [], t
+    # a controller that never reported: quiet for the 1 s grace, then stale
+    sup = _Recording()
+    seen = _run_without_pressure(sup, 0, 1600 * MS)
+    assert next(t for t, e in seen if e == ("warn", "iop_stale")) * 1e-9 > 1.5
+
+
+def test_no_iop_interlock_in_air_and_a_grace_when_the_eye_arrives():
+    sup = _ready()
+    sup.handle(ProcedureStatus(stamp_ns=0, phase="running", step="registration",
+                               step_states=("running",) * 7, distance_guarded=False,
+                               eye_in_place=False), 0)
+    assert not any(e[1] == "iop_stale" for _, e in _run_without_pressure(sup, 10 * MS, 3000 * MS))
+    t = 3000 * MS
+    sup.handle(_status(False), t)  # the eye is in place now
+    seen = _run_without_pressure(sup, t + 10 * MS, t + 1400 * MS)
+    assert [e for _, e in seen if e[1] == "iop_stale"] == []
+    seen = _run_without_pressure(sup, t + 1410 * MS, t + 1600 * MS)
+    assert ("warn", "iop_stale") in [e for _, e in seen]

@@ -89,6 +89,7 @@ def test_same_seed_same_messages(clean_run, tmp_path):
     ("ascan_dropout@8:1", {"warn:ascan_stale", "retract:ascan_stale"}, 0, False),
     ("second_tissue@8:2,offset_mm=-0.4", {"warn:distance_gated"}, 1, False),
     ("iop_excursion@7:3", {"retract:iop_band"}, 0, False),
+    ("serial_disconnect@8:3,device=iop", {"warn:iop_stale", "retract:iop_stale"}, 0, False),
     ("encoder_freeze@8:1", {"fault:encoder_frozen"}, 1, True),
     ("switch_no_echo@0.1:5", {"fault:switch_echo"}, 1, True),
 ])

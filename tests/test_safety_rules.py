@@ -112,6 +112,10 @@ def test_iop_band():
     assert _levels(check_iop(target - 8.1 * PA_PER_MMHG, L)) == {("retract", "iop_band")}
     assert _levels(check_iop(math.nan, L)) == {("retract", "iop_invalid")}
     assert check_iop(None, L) == []
+    # stale readings: hold after 0.5 s, retract after 2 s, whatever the last value said
+    assert check_iop(target, L, age_s=0.4) == []
+    assert _levels(check_iop(target, L, age_s=0.6)) == {("warn", "iop_stale")}
+    assert _levels(check_iop(None, L, age_s=2.1)) == {("retract", "iop_stale")}
 
 
 def test_switch_echo():
