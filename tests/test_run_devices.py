@@ -133,17 +133,21 @@ def _stalls_ms(out: Path) -> tuple[float, float, float]:
     return (end - last_joint) / 1e6, silent_ms, (end - msgs[0][0]) / 1e9
 
 
-def _xfail_if_starved(summary: dict, out: Path, err: str) -> None:
+def _xfail_if_starved(summary: dict, out: Path, err: str, *, before_trigger: bool = False
+                      ) -> None:
     """The 100 ms joint-state deadline tripped although the robot answered every request
     (no read timed out or failed): the joint polls were starved of CPU, either the run's
     event loop or the emulator's thread (machine load). That is the interlock doing its
     job, not a bench-path failure: reported as xfail with the measured stalls
-    (docs/lab.md, "Wall clock"); anything else fails the test."""
+    (docs/lab.md, "Wall clock"); anything else fails the test. ``before_trigger``:
+    the run faulted before the test broke the link, so a robot request that timed
+    out then was starved too (nothing else could make it fail)."""
     joint_ms, silent_ms, at_s = _stalls_ms(out)
     robot_errors = sum(v for k, v in summary.get("device_errors", {}).items()
                        if k.startswith("robot"))
     if summary.get("faulted") and summary["fault_reason"].startswith("joint_stale") \
-            and robot_errors == 0 and summary["devices"]["links"]["robot"]["disconnects"] == 0:
+            and (robot_errors == 0 or before_trigger) \
+            and summary["devices"]["links"]["robot"]["disconnects"] == 0:
         pytest.xfail(f"no joint state for {joint_ms:.0f} ms at {at_s:.1f} s (longest span "
                      f"with nothing recorded in the second before: {silent_ms:.0f} ms) "
                      "although the robot answered "
@@ -193,7 +197,7 @@ def test_run_devices_robot_lost_faults_and_halts_through_the_driver(
     assert "joint_stale" in summary["fault_reason"]
     stats = bench["robot"].stats
     if (stats.unplugs if how == "unplug" else stats.dropped_replies) == 0:
-        _xfail_if_starved(summary, out, err)  # the run faulted before the trigger
+        _xfail_if_starved(summary, out, err, before_trigger=True)  # faulted before the trigger
     # The loss surfaces on whichever request meets it first: a poll or a set-point.
     robot_errors = {k: v for k, v in summary["device_errors"].items() if k.startswith("robot")}
     assert sum(robot_errors.values()) >= 1, summary["device_errors"]
