@@ -24,13 +24,12 @@ from __future__ import annotations
 
 import math
 import os
-import stat
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from capsule_actors.errors import BadInput
+from capsule_actors.tomlfile import read_toml_file
 
 REAL_DEVICES = ("robot", "switch", "iop")  # the devices a serial driver exists for
 SIMULATED_ONLY = ("intraocular_oct", "transpupillary_oct")  # no vendor SDK here
@@ -91,27 +90,8 @@ def load_devices(path: str | Path) -> DevicesConfig:
 
 
 def _read_toml(p: Path) -> dict[str, Any]:
-    where = f"--devices {p}"
-    try:
-        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK)  # a FIFO must not wait for a writer
-    except FileNotFoundError:
-        raise BadInput(f"{where}: no such file") from None
-    except OSError as exc:
-        raise BadInput(f"{where}: cannot read ({exc.strerror or exc})") from None
-    if not stat.S_ISREG(os.fstat(fd).st_mode):
-        os.close(fd)
-        raise BadInput(f"{where}: not a regular file")
-    os.set_blocking(fd, True)
-    with os.fdopen(fd, "rb") as stream:
-        raw = stream.read(MAX_DEVICES_FILE_BYTES + 1)
-    if len(raw) > MAX_DEVICES_FILE_BYTES:
-        raise BadInput(f"{where}: larger than {MAX_DEVICES_FILE_BYTES} bytes; not a devices file")
-    try:
-        return tomllib.loads(raw.decode("utf-8"))
-    except UnicodeDecodeError as exc:
-        raise BadInput(f"{where}: not UTF-8 ({exc.reason} at byte {exc.start})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise BadInput(f"{where}: not valid TOML ({exc})") from None
+    return read_toml_file(p, where=f"--devices {p}", max_bytes=MAX_DEVICES_FILE_BYTES,
+                          kind="a devices file")
 
 
 def _devices_from_dict(data: dict[str, Any]) -> dict[str, DevicePort]:

@@ -30,8 +30,6 @@ accessors carry ``true`` in their name.
 from __future__ import annotations
 
 import math
-import os
-import stat
 import tomllib
 import zlib
 from dataclasses import dataclass, fields, replace
@@ -47,6 +45,7 @@ from capsule_actors.errors import ScenarioError
 from capsule_actors.faults import MAX_FAULTS, FaultSpec, make_fault
 from capsule_actors.geometry import transform_from_euler
 from capsule_actors.kinematics import KinematicParams
+from capsule_actors.tomlfile import read_toml_file
 
 PA_PER_MMHG = 133.322387415  # conventional millimetre of mercury (same as protocols.py)
 EYE_KINDS: tuple[str, ...] = ("phantom", "pig")
@@ -665,27 +664,8 @@ def scenario_from_dict(d: dict[str, Any]) -> Scenario:
 
 def _read_toml(p: Path) -> dict[str, Any]:
     """A scenario file's TOML table: a regular file, bounded, UTF-8, valid TOML."""
-    try:
-        # O_NONBLOCK so a FIFO named by mistake does not wait for a writer.
-        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK)
-    except FileNotFoundError:
-        raise ScenarioError(f"{p}: no such scenario file") from None
-    except OSError as exc:
-        raise ScenarioError(f"{p}: cannot read ({exc.strerror or exc})") from None
-    if not stat.S_ISREG(os.fstat(fd).st_mode):
-        os.close(fd)
-        raise ScenarioError(f"{p}: not a regular file")
-    os.set_blocking(fd, True)
-    with os.fdopen(fd, "rb") as stream:
-        raw = stream.read(MAX_SCENARIO_FILE_BYTES + 1)
-    if len(raw) > MAX_SCENARIO_FILE_BYTES:
-        raise ScenarioError(f"{p}: larger than {MAX_SCENARIO_FILE_BYTES} bytes; not a scenario")
-    try:
-        return tomllib.loads(raw.decode("utf-8"))
-    except UnicodeDecodeError as exc:
-        raise ScenarioError(f"{p}: cannot read ({exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{p}: not valid TOML ({exc})") from None
+    return read_toml_file(p, where=str(p), max_bytes=MAX_SCENARIO_FILE_BYTES, kind="a scenario",
+                          error=ScenarioError, missing="no such scenario file")
 
 
 def load_scenario(path: str | Path | None = None, seed: int | None = None,
