@@ -26,13 +26,16 @@ Failure
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Iterable
 
 import numpy as np
 
 from capsule_actors.distance_control import (
+    ASCAN_PERIOD_S,
     DistanceControllerConfig,
     PIState,
+    ff_error_step,
     interpolate_trajectory,
     pi_step,
     reset_to,
@@ -58,6 +61,9 @@ MOVE_TIMEOUT_MARGIN_S = 3.0
 FOLLOW_PAUSE_BUDGET_S = 30.0  # total hold time a trajectory may accumulate
 RESYNC_LAG_S = 0.2  # commanded pose this far ahead of the arm (at full speed): start over
 REFUSAL_PREFIX = "command_"  # safety.check_command's findings: a refused set-point, no hold
+# An A-scan block is stamped at its end; the tissue it saw is that of the block's middle.
+HALF_BLOCK_NS = round(ASCAN_PERIOD_S / 2 * 1e9)
+HISTORY_LEN = 64  # 0.64 s of joint states and set-points: longer than ESTIMATE_MAX_AGE_NS
 assert PI_EVERY_TICKS * TICK_PERIOD_S == 0.1
 
 
@@ -85,12 +91,18 @@ class Controller:
         self.settled = 0
         self.deadline_ns = 0
         self.last_cmd_ns: int | None = None
+        # (stamp_ns, d3) of the measured joints and of the follow feed-forward, for the
+        # observer: an estimate is compared with both at the time its A-scan was taken.
+        self.d3_history: deque[tuple[int, float]] = deque(maxlen=HISTORY_LEN)
+        self.ff_history: deque[tuple[int, float]] = deque(maxlen=HISTORY_LEN)
+        self.used_estimate_ns: int | None = None
 
     # ------------------------------------------------------------ dispatch
 
     def handle(self, msg: Message, now_ns: int) -> Iterable[tuple[str, Message]]:
         if isinstance(msg, JointState):
             self.q_meas = _q(msg)
+            self.d3_history.append((msg.stamp_ns, msg.d3_m))
             return ()
         if isinstance(msg, DistanceEstimate):
             self.estimate = msg
@@ -162,6 +174,8 @@ class Controller:
                                                + FOLLOW_PAUSE_BUDGET_S) * 1e9)
             self.pi = reset_to(PIState(), float(traj[0, 3]))
             self.correction_m = self.correction_target_m = 0.0
+            self.ff_history.clear()
+            self.used_estimate_ns = None
         else:  # hold / stop
             self.mode = "idle"
         return out
@@ -224,7 +238,9 @@ class Controller:
         assert req is not None and traj is not None
         self.t_s += TICK_PERIOD_S
         ff = interpolate_trajectory(traj, self.t_s)
-        if req.distance_control and tick.seq % PI_EVERY_TICKS == 0:
+        if req.distance_control and self.pi_config.structure == "observer":
+            self._observe(now_ns, req.setpoint_m)
+        elif req.distance_control and tick.seq % PI_EVERY_TICKS == 0:
             est = self.estimate
             if est is not None and not est.innovation_gated \
                     and now_ns - est.stamp_ns <= ESTIMATE_MAX_AGE_NS:
@@ -244,6 +260,7 @@ class Controller:
         # look up to 10x too fast (77 refusals in one --realtime sweep, measured).
         # On the virtual clock the two times are equal.
         out = [self._command(q, tick.stamp_ns, "controller:follow")]
+        self.ff_history.append((tick.stamp_ns, float(ff[2])))
         if self.t_s >= traj[-1, 0]:
             self.mode = "idle"
             out.append(self._status("finished", now_ns))
@@ -251,3 +268,44 @@ class Controller:
             self.mode = "idle"
             out.append(self._status("aborted", now_ns, "trajectory paused for too long"))
         return out
+
+    def _observe(self, now_ns: int, setpoint_m: float) -> None:
+        """Fold a new estimate into the correction (observer structure, once per estimate).
+
+        The estimate is compared with the measured d3 and the feed-forward at the
+        time its A-scan saw the tissue (the block's middle), both interpolated
+        from the histories: so the A-scan, tracker and smoother latency, whatever
+        it is on the wall clock, is not inside a feedback loop. Estimates older than 200 ms, gated,
+        already used or from before this follow began move nothing.
+        """
+        est = self.estimate
+        if est is None or est.innovation_gated or now_ns - est.stamp_ns > ESTIMATE_MAX_AGE_NS:
+            return
+        if self.used_estimate_ns is not None and est.stamp_ns <= self.used_estimate_ns:
+            return
+        seen_ns = est.stamp_ns - HALF_BLOCK_NS
+        d3 = _at(self.d3_history, seen_ns)
+        ff = _at(self.ff_history, seen_ns)
+        if d3 is None or ff is None:
+            return
+        self.used_estimate_ns = est.stamp_ns
+        self.correction_target_m = ff_error_step(self.correction_target_m, self.pi_config,
+                                                 est.distance_m, d3, ff, est.sigma_m, setpoint_m)
+
+
+def _at(history: deque[tuple[int, float]], t_ns: int) -> float | None:
+    """Linear interpolation in a (stamp_ns, value) history; None before it or when
+    empty, the latest value after it (the arm where it was last measured)."""
+    if not history or t_ns < history[0][0]:
+        return None
+    if t_ns >= history[-1][0]:
+        return history[-1][1]
+    prev = history[0]
+    for item in history:
+        if item[0] >= t_ns:
+            if item[0] == prev[0]:
+                return item[1]
+            f = (t_ns - prev[0]) / (item[0] - prev[0])
+            return prev[1] + f * (item[1] - prev[1])
+        prev = item
+    return None

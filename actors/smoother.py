@@ -21,6 +21,7 @@ Failure
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterable
 
 from capsule_actors.messages import Distance, DistanceEstimate, JointState, Message
@@ -31,6 +32,10 @@ from capsule_actors.smoother import SmootherConfig, SmootherState, smoother_step
 # a 10-20 mm eye): a rotation by dtheta sweeps the spot by ~lever * dtheta, and
 # on a surface tilted up to 45 deg the distance changes by as much.
 SWEEP_LEVER_M = 15e-3
+# The d3 input is taken at the A-scan's stamp, not at its arrival: on the wall clock
+# an A-scan arrives 15-80 ms after its stamp (synthesis in a thread, the tracker), and
+# a d3 change in between is not in it. On the virtual clock the two are the same.
+HISTORY_LEN = 64  # 0.64 s of 100 Hz joint states
 
 
 class Smoother:
@@ -46,11 +51,13 @@ class Smoother:
         self.d3_m: float | None = None
         self.angles: tuple[float, float] | None = None  # (theta1, theta2) now
         self.angles_at_last: tuple[float, float] | None = None
+        self.history: deque[tuple[int, float, float, float]] = deque(maxlen=HISTORY_LEN)
 
     def handle(self, msg: Message, now_ns: int) -> Iterable[tuple[str, Message]]:
         if isinstance(msg, JointState):
             self.d3_m = msg.d3_m
             self.angles = (msg.theta1_rad, msg.theta2_rad)
+            self.history.append((msg.stamp_ns, msg.d3_m, msg.theta1_rad, msg.theta2_rad))
             return ()
         if isinstance(msg, SensorConfig):
             # A new calibration changes the distance's scale and a re-centred
@@ -60,15 +67,33 @@ class Smoother:
         assert isinstance(msg, Distance)
         if self.state.initialised and msg.stamp_ns < self.state.stamp_ns:
             return ()  # an out-of-order A-scan is older than what we know
+        d3_m, angles = self._joints_at(msg.stamp_ns)
         sweep_m = 0.0
-        if self.angles is not None and self.angles_at_last is not None:
-            dtheta = max(abs(a - b) for a, b in zip(self.angles, self.angles_at_last, strict=True))
+        if angles is not None and self.angles_at_last is not None:
+            dtheta = max(abs(a - b) for a, b in zip(angles, self.angles_at_last, strict=True))
             sweep_m = SWEEP_LEVER_M * dtheta
-        self.angles_at_last = self.angles
+        self.angles_at_last = angles
         self.state, out = smoother_step(self.state, msg.distance_m, msg.found, msg.stamp_ns,
-                                        self.config, self.d3_m, sweep_m)
+                                        self.config, d3_m, sweep_m)
         if not self.state.initialised:
             return ()
         return [("distance_estimate", DistanceEstimate(
             stamp_ns=msg.stamp_ns, distance_m=out.distance_m, velocity_m_s=out.velocity_m_s,
             sigma_m=out.sigma_m, innovation_gated=out.gated))]
+
+    def _joints_at(self, t_ns: int) -> tuple[float | None, tuple[float, float] | None]:
+        """d3 and (theta1, theta2) at ``t_ns``, interpolated in the joint-state history
+        (the latest when ``t_ns`` is after it or there is none, the oldest when before)."""
+        h = self.history
+        if not h or t_ns >= h[-1][0]:
+            return self.d3_m, self.angles
+        prev = h[0]
+        if t_ns <= prev[0]:
+            return prev[1], (prev[2], prev[3])
+        for item in h:
+            if item[0] >= t_ns:
+                f = (t_ns - prev[0]) / (item[0] - prev[0])
+                vals = [p + f * (c - p) for p, c in zip(prev[1:], item[1:], strict=True)]
+                return vals[0], (vals[1], vals[2])
+            prev = item
+        return self.d3_m, self.angles

@@ -54,6 +54,7 @@ from capsule_actors.distance_control import (
     SETPOINT_M,
     DistanceControllerConfig,
     PIState,
+    ff_error_step,
     pi_step,
     reset_to,
 )
@@ -273,16 +274,27 @@ def simulate_standoff(
     pi = reset_to(PIState(), float(q_ff[0, 2]))
     tracker = TrackerState.start(SETPOINT_M - d_tip, w.tracker)
     sm = SmootherState.empty()
-    estimate: tuple[float, float, bool] | None = None  # (time, distance, gated)
+    # (time, distance, gated, sigma, tick of the block's middle, not yet used by the observer)
+    estimate: tuple[float, float, bool, float, int, bool] | None = None
     correction = correction_target = 0.0
     q_act = np.empty((n, 4))
+    enc_q = np.empty((n, 4))  # encoder joints per tick (what the joint states say)
+    observer = ctl.structure == "observer"
     angles_last: NDArray[np.float64] | None = None
     found = gated = scans = 0
     log: list[tuple[float, float, bool, float, bool, float]] = []
     ramp = ctl.rate_limit_m_s * TICK_S
     for k in range(n):
         t = k * TICK_S
-        if k % PI_EVERY_TICKS == 0 and estimate is not None and not estimate[2] \
+        if observer:
+            if estimate is not None and estimate[5] and not estimate[2] \
+                    and t - estimate[0] <= ESTIMATE_MAX_AGE_S:
+                m = estimate[4]
+                correction_target = ff_error_step(correction_target, ctl, estimate[1],
+                                                  float(enc_q[m, 2]), float(q_ff[m, 2]),
+                                                  estimate[3])
+                estimate = (*estimate[:5], False)
+        elif k % PI_EVERY_TICKS == 0 and estimate is not None and not estimate[2] \
                 and t - estimate[0] <= ESTIMATE_MAX_AGE_S:
             pi, res = pi_step(pi, ctl, estimate[1], float(q_ff[k, 2]))
             correction_target = res.correction_m
@@ -292,12 +304,13 @@ def simulate_standoff(
         arm.set_target(np.concatenate([cmd, plant.stage_m]))
         arm.step(steps)
         q_act[k] = arm.position[:4]
+        enc_q[k] = arm.encoder()[:4]
         if k % ASCAN_EVERY_TICKS == ASCAN_EVERY_TICKS - 1:
             mid = k - ASCAN_EVERY_TICKS // 2  # the pose in the middle of the averaging block
             face, axis = _true_fiber(q_act[mid], plant)
             scan = synthesize_ascan(w.eye, face - offsets[mid], axis, w.ascan, rng)
             tracker, tr = track(tracker, scan.samples, scan.sample_spacing_m, w.tracker)
-            enc = arm.encoder()
+            enc = enc_q[k]  # joints at the A-scan's stamp, as the smoother actor takes them
             sweep = 0.0 if angles_last is None else SWEEP_LEVER_M * float(
                 np.max(np.abs(enc[:2] - angles_last)))
             angles_last = enc[:2].copy()
@@ -306,7 +319,7 @@ def simulate_standoff(
             scans += 1
             found += int(tr.found)
             if sm.initialised and math.isfinite(out.distance_m):
-                estimate = (t + TICK_S, out.distance_m, out.gated)
+                estimate = (t + TICK_S, out.distance_m, out.gated, out.sigma_m, mid, True)
                 gated += int(out.gated)
             log.append((t, tr.distance_m + d_tip, tr.found, out.distance_m, out.gated,
                         scan.true_distance_m + w.fiber_offset_m))

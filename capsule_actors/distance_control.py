@@ -118,12 +118,24 @@ class DistanceControllerConfig:
     rate_limit_m_s: float = 2.0e-3  # d3 speed the outer loop may ask for
     d3_min_m: float = 0.0
     d3_max_m: float = 0.025
+    # "observer": the correction follows the measured feed-forward error
+    # (:func:`ff_error_step`); "pi": the PI on the delayed distance (:func:`pi_step`).
+    structure: str = "observer"
+    observer_gain: float = 0.8  # fraction of the remaining feed-forward error taken per estimate
+    deadband_sigmas: float = 1.0  # residuals within this many estimate sigmas move nothing
 
     def __post_init__(self) -> None:
         for name in ("setpoint_m", "period_s", "correction_limit_m", "rate_limit_m_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected finite > 0, got {v!r}")
+        if self.structure not in ("pi", "observer"):
+            raise ValueError(f"structure: expected 'pi' or 'observer', got {self.structure!r}")
+        if not (math.isfinite(self.observer_gain) and 0 < self.observer_gain <= 1):
+            raise ValueError(f"observer_gain: expected in (0, 1], got {self.observer_gain!r}")
+        if not (math.isfinite(self.deadband_sigmas) and self.deadband_sigmas >= 0):
+            raise ValueError(f"deadband_sigmas: expected finite >= 0, "
+                             f"got {self.deadband_sigmas!r}")
         if not self.d3_min_m < self.d3_max_m:
             raise ValueError(f"d3 limits: need d3_min_m < d3_max_m, got "
                              f"{self.d3_min_m!r}, {self.d3_max_m!r}")
@@ -186,6 +198,42 @@ def pi_step(state: PIState, config: DistanceControllerConfig, distance_m: float,
         command = bounded
     new = PIState(integral_m_s=integral, last_command_m=command, saturated=clamped)
     return new, ControlOutput(command, command - d3_feedforward_m, error, clamped)
+
+
+def ff_error_step(correction_m: float, config: DistanceControllerConfig, distance_m: float,
+                  d3_at_measurement_m: float, d3_feedforward_at_measurement_m: float,
+                  sigma_m: float = 0.0, setpoint_m: float | None = None) -> float:
+    """Feed-forward-error observer: the new d3 correction from one distance estimate.
+
+    The distance is ``d = D - d3`` (insertion shortens it one for one), and the
+    feed-forward ``d3_ff`` was planned so that the *modelled* ``D`` gives the
+    set-point. What the model got wrong, at the time the A-scan saw the tissue::
+
+        E = d - d* + (d3 - d3_ff)        (both d3 at the measurement time)
+
+    is what the correction must add to ``d3_ff``; it does not depend on what
+    the loop commanded since, so the A-scan and smoother latency and the inner
+    loop's lag are not in a feedback loop any more (the PI on the delayed
+    distance is, and at Ziegler-Nichols gains it rings). The correction moves
+    ``observer_gain`` of the way to ``E``, less a deadband of
+    ``deadband_sigmas * sigma_m`` (the estimate's own noise: where the
+    feed-forward is already good the loop adds no noise of its own), clamped
+    to ``±correction_limit_m``. Rate and d3 limits are the caller's (as for the PI).
+    """
+    for name, v in (("correction_m", correction_m), ("distance_m", distance_m),
+                    ("d3_at_measurement_m", d3_at_measurement_m),
+                    ("d3_feedforward_at_measurement_m", d3_feedforward_at_measurement_m)):
+        if not math.isfinite(v):
+            raise ValueError(f"{name}: expected finite, got {v!r}")
+    if not (math.isfinite(sigma_m) and sigma_m >= 0):
+        raise ValueError(f"sigma_m: expected finite >= 0, got {sigma_m!r}")
+    target = config.setpoint_m if setpoint_m is None else setpoint_m
+    ff_error = distance_m - target + (d3_at_measurement_m - d3_feedforward_at_measurement_m)
+    residual = ff_error - correction_m
+    band = config.deadband_sigmas * sigma_m
+    excess = math.copysign(max(abs(residual) - band, 0.0), residual)
+    lim = config.correction_limit_m
+    return min(max(correction_m + config.observer_gain * excess, -lim), lim)
 
 
 def reset_to(state: PIState, d3_m: float) -> PIState:

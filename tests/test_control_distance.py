@@ -157,3 +157,84 @@ def test_rejects_non_finite_input(bad):
         pi_step(PIState(), cfg, bad, 0.0)
     with pytest.raises(ValueError, match="d3_feedforward_m"):
         pi_step(PIState(), cfg, 1e-3, bad)
+
+
+# ------------------------------------------------------------ feed-forward-error observer
+
+def test_observer_takes_the_feedforward_error_less_the_deadband():
+    from dataclasses import replace
+
+    from capsule_actors.distance_control import ff_error_step
+
+    cfg = replace(DistanceControllerConfig.default(), structure="observer", observer_gain=0.5,
+                  deadband_sigmas=1.0)
+    # 1.2 mm seen with the arm 50 um deeper than planned: the model is 250 um off
+    c = ff_error_step(0.0, cfg, 1.2e-3, 5.05e-3, 5.0e-3, sigma_m=4e-6, setpoint_m=1e-3)
+    assert c == pytest.approx(0.5 * (250e-6 - 4e-6))
+    # within the deadband of the estimate's sigma nothing moves (no noise injected)
+    assert ff_error_step(10e-6, cfg, 1.0e-3, 5.013e-3, 5.0e-3, sigma_m=4e-6) == 10e-6
+    # clamped like the PI's correction
+    big = ff_error_step(0.0, replace(cfg, observer_gain=1.0), 9e-3, 5e-3, 5e-3)
+    assert big == cfg.correction_limit_m
+    with pytest.raises(ValueError):
+        ff_error_step(0.0, cfg, math.nan, 5e-3, 5e-3)
+    with pytest.raises(ValueError):
+        replace(cfg, observer_gain=0.0)
+    with pytest.raises(ValueError):
+        replace(cfg, structure="pid")
+
+
+def _latency_loop(structure, latency_s, model_error_m=200e-6, duration_s=6.0, seed=3,
+                  pulsation_m=0.0):
+    """A feed-forward wrong by ``model_error_m``, tissue pulsing at 1 Hz, A-scans
+    arriving ``latency_s`` after their block. Returns the true distance per ms."""
+    from dataclasses import replace
+
+    from capsule_actors.distance_control import ff_error_step
+
+    rng = np.random.default_rng(seed)
+    cfg = replace(DistanceControllerConfig.default(), structure=structure)
+    inner = InnerLoop()
+    ff = 5e-3
+    tissue0 = ff + 1e-3 + model_error_m
+    pi = reset_to(PIState(), ff)
+    d3 = cmd = ff
+    corr = 0.0
+    lag_ms = round(latency_s * 1e3)
+    scans, d3_hist, rows, est = [], [], [], None
+    for k in range(round(duration_s / DT_S)):
+        d3_hist.append(d3)
+        tissue = tissue0 + pulsation_m * math.sin(2 * math.pi * k * DT_S)
+        if k % 50 == 0:  # block seen now, delivered lag_ms later
+            scans.append((k + lag_ms, tissue - d3 + rng.normal(0.0, 5.6e-6), k))
+        while scans and scans[0][0] <= k:
+            est = scans.pop(0)
+            if structure == "observer":
+                corr = ff_error_step(corr, cfg, est[1], d3_hist[est[2]], ff, 5.6e-6)
+                cmd = ff + corr
+        if structure == "pi" and k % 100 == 0 and est is not None:
+            pi, o = pi_step(pi, cfg, est[1], ff)
+            cmd = o.d3_command_m
+        d3 = inner.step(d3, cmd, DT_S)
+        rows.append(tissue - d3)
+    return np.array(rows)
+
+
+def test_observer_removes_a_model_error_whatever_the_ascan_latency():
+    """The observer compares each distance with the d3 of its own A-scan, so a
+    late A-scan (the --realtime case) only delays the correction: a 200 um model
+    error is removed at 0, 100 and 200 ms of latency without an overshoot."""
+    for lat in (0.0, 0.1, 0.2):
+        d = _latency_loop("observer", lat)
+        tail = np.abs(d[3000:] - 1e-3)
+        assert tail.mean() < 10e-6, (lat, tail.mean())
+        assert d.min() > 0.985e-3  # noise only, no overshoot toward the tissue
+
+
+def test_observer_follows_a_pulsation_better_than_the_open_loop_when_prompt():
+    """20 um at 1 Hz, A-scans without transport latency: the observer and the PI
+    both beat the open loop (12.7 um mean), the observer by more. (With 100-200 ms
+    of latency neither does: the correction comes a quarter period late.)"""
+    obs = np.abs(_latency_loop("observer", 0.0, pulsation_m=20e-6)[3000:] - 1e-3).mean()
+    pi = np.abs(_latency_loop("pi", 0.0, pulsation_m=20e-6)[3000:] - 1e-3).mean()
+    assert obs < pi < 2 / math.pi * 20e-6
