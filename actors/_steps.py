@@ -42,6 +42,15 @@ OPEN_LOOP = "open-loop comparison pass"  # procedure_status detail during that p
 SETTLE_S = 0.25  # inner loop (18 Hz) settles in ~50 ms; the tracker needs 2-3 A-scans
 DISTANCES_PER_POSE = 5  # median of 5 A-scans (0.25 s at 20 Hz)
 DISTANCE_WAIT_S = 2.0  # a pose whose tracker finds nothing for 2 s is skipped
+# Refractive calibration: tracker distances per d3 step (median). The index
+# is the slope over 20 x 50 um; with the median of 5 A-scans (~3 um per
+# step at the paper's 5.6 um precision) its own std was 0.24 % (phantom in
+# air: 1.0019 +- 0.0024, truth 1.000), and the V-scan correction carries the
+# index error over the ~7.7 mm optical depth of the capsule: 14.5 um of the
+# model's 21 um depth bias, which the fibre-offset fit then absorbed into
+# d_tip (true stand-off 1.033 mm). 30 A-scans (1.5 s at 20 Hz) bring a step
+# to ~1.3 um and the index std to ~0.1 %.
+REFRACTIVE_DISTANCES_PER_STEP = 30
 MAX_INDEX = 2.0  # no ocular medium is optically denser: bounds the physical distance
 APPROACH_OPTICAL_M = 2.5e-3  # refractive calibration starts at <= 2.5 mm optical
 APPROACH_MARGIN_M = 1.0e-3
@@ -171,15 +180,16 @@ class StepContext:
         self.emit("switch_request", SwitchRequest(stamp_ns=self.now_ns, channel=channel))
         yield ("switch", channel)
 
-    def distances(self, n: int = DISTANCES_PER_POSE) -> Generator[Any, Any,
-                                                                 list[tuple[Distance, float]]]:
+    def distances(self, n: int = DISTANCES_PER_POSE, wait_s: float = DISTANCE_WAIT_S
+                  ) -> Generator[Any, Any, list[tuple[Distance, float]]]:
         self.collected = []
-        got = yield ("distances", n, self.now_ns + round(DISTANCE_WAIT_S * 1e9))
+        got = yield ("distances", n, self.now_ns + round(wait_s * 1e9))
         return got
 
     def fit(self, actor: str, kind: str, data: np.ndarray | None = None,
             params: dict[str, Any] | None = None, data2: np.ndarray | None = None,
-            volume: bool = False) -> Generator[Any, Any, FitResult]:
+            volume: bool = False, volume_z_m: tuple[float, ...] = ()
+            ) -> Generator[Any, Any, FitResult]:
         rid = self.new_id()
         cols = 0 if data is None else int(data.shape[1])
         cols2 = 0 if data2 is None else int(data2.shape[1])
@@ -189,6 +199,9 @@ class StepContext:
             columns2=cols2, data2=b"" if data2 is None else f8_bytes(data2)))
         if volume:
             self.emit("volume_request", VolumeRequest(stamp_ns=self.now_ns, request_id=rid))
+        for z in volume_z_m:  # V-scans with the window at these Z actuator positions
+            self.emit("volume_request", VolumeRequest(stamp_ns=self.now_ns, request_id=rid,
+                                                      z_actuator_m=float(z)))
         result = yield ("fit", rid)
         return result
 
@@ -329,8 +342,27 @@ def _calibrate(ctx: StepContext, rows: np.ndarray, joints: np.ndarray) -> dict[s
 # ---------------------------------------------------------------- step 1
 
 
+def _zigzag(n: int) -> list[int]:
+    """Step indices 0, n-1, 1, n-2, ...: the d3 sequence alternates between the
+    ends of the range, so a slow tissue drift during the calibration (the pig:
+    an Ornstein-Uhlenbeck drift of 20 um, 10 s) is nearly uncorrelated with d3
+    instead of adding to the slope. Measured on the pig (--quick, 10 steps in
+    order): a drift-sized error, 1.3217 +- 0.023 for 1.384."""
+    out = []
+    lo, hi = 0, n - 1
+    while lo <= hi:
+        out.append(lo)
+        if hi != lo:
+            out.append(hi)
+        lo, hi = lo + 1, hi - 1
+    return out
+
+
 def refractive_calibration(ctx: StepContext) -> Script:
-    """Step 1: 20 x 50 um d3 steps, slope of the optical distance (Sec. IV-A)."""
+    """Step 1: 20 x 50 um d3 steps, slope of the optical distance (Sec. IV-A).
+
+    The steps are taken in zig-zag order (:func:`_zigzag`), each the median of
+    ``REFRACTIVE_DISTANCES_PER_STEP`` tracker distances."""
     from capsule_actors.refractive_calibration import N_STEPS, STEP_M
 
     cfg = ctx.config
@@ -371,14 +403,15 @@ def refractive_calibration(ctx: StepContext) -> Script:
     # Guarded from here: the probe sits >= 1 mm (optical >= physical) from the
     # tissue, so stale A-scans and a closing distance stop the arm.
     ctx.guarded = True
-    for k in range(n_steps):
+    for k in _zigzag(n_steps):
         q = ctx.q_now()
         q[2] = d3_start + k * STEP_M
         status = yield from ctx.move_to(q, 0.1)
         if status.state != "arrived":
             return False, f"d3 step {k}: {status.state} {status.detail}", {}
         yield from ctx.wait_s(SETTLE_S)
-        got = yield from ctx.distances()
+        n_per_step = int(cfg.get("refractive_distances_per_step", REFRACTIVE_DISTANCES_PER_STEP))
+        got = yield from ctx.distances(n_per_step, max(DISTANCE_WAIT_S, 0.1 * n_per_step))
         if got:
             rows.append(_median(got)[::-1])  # (d3_m, optical_m)
     if len(rows) < 5:
@@ -401,21 +434,47 @@ def refractive_calibration(ctx: StepContext) -> Script:
 
 
 def pc_modelling(ctx: StepContext) -> Script:
-    """Step 2: V-scan, segmentation, Snell/Fermat correction, ellipsoid fit (Sec. IV-B)."""
+    """Step 2: V-scan, segmentation, Snell/Fermat correction, ellipsoid fit (Sec. IV-B).
+
+    As the imaging experiments do (:func:`capsule_actors.experiments.spatial_calibration`):
+    while the capsule's A-scans run out of the window in more than
+    ``MAX_TRUNCATED_FRACTION`` of its columns (what was found may be lens
+    material with the capsule below the window: a gel-filled eye), the step
+    images again with one more volume, the Z actuator half a window deeper
+    each, and the modeller stitches them; a failed deeper attempt keeps the
+    last good fit.
+    """
+    from capsule_actors.experiments import MAX_EXTRA_VOLUMES, MAX_TRUNCATED_FRACTION
+
     cfg = ctx.config
     n_medium = ctx.results.get("refractive_index", 1.0)
+    z0 = float(cfg["fov_min_m"][2])
+    shift = 0.5 * (float(cfg["fov_max_m"][2]) - z0)
+    z_max = float(cfg.get("z_actuator_range_m", z0))
+    params = {"medium_index": n_medium, "cornea_index": cfg["cornea_index"]}
     yield from ctx.switch_to(2)
-    res = yield from ctx.fit("modeler", "pc_model",
-                             params={"medium_index": n_medium,
-                                     "cornea_index": cfg["cornea_index"]}, volume=True)
+    res: FitResult | None = None
+    for k in range(MAX_EXTRA_VOLUMES + 1):
+        zs = tuple(z0 + j * shift for j in range(k + 1))
+        if zs[-1] > z_max:
+            break
+        attempt = yield from ctx.fit("modeler", "pc_model", params=dict(params, volumes=k + 1),
+                                     volume_z_m=zs)
+        if attempt.ok or res is None or not res.ok:
+            res = attempt
+        if res.ok and json.loads(res.values_json).get(
+                "capsule_truncated_fraction", 0.0) <= MAX_TRUNCATED_FRACTION:
+            break
     yield from ctx.switch_to(1)
+    assert res is not None
     if not res.ok:
         return False, res.reason, {}
     v = json.loads(res.values_json)
     ctx.results["capsule"] = v
     ctx.results["pc_cloud"] = f8_array(res.data, 3)
     return True, "", {k: v[k] for k in ("center_m", "radii_m", "rotation", "residual_rms_m",
-                                        "n_points", "pupil_radius_m", "pupil_source")}
+                                        "n_points", "pupil_radius_m", "pupil_source",
+                                        "n_volumes", "capsule_truncated_fraction")}
 
 
 def _scene(ctx: StepContext) -> tuple[Any, Any]:
@@ -462,10 +521,38 @@ def _visit(ctx: StepContext, q_list: np.ndarray, n_distances: int, settle_s: flo
         if not got:
             continue
         d, _ = _median(got)
+        caps = [s[0].capsule_distance_m for s in got if s[0].capsule_distance_m is not None]
+        led = sum(1 for s in got if s[0].capsule_distance_m is not None and s[0].lens_led)
+        d_caps = float(np.median(caps)) if caps else float("nan")
         q_meas = ctx.q_now()
         tip, axis = ctx.tool_in_oct(q_meas)
-        rows.append(np.concatenate([tip, axis, [d], q_meas]))
+        rows.append(np.concatenate([tip, axis, [d], q_meas,
+                                    [d_caps, float(bool(caps) and 2 * led > len(caps))]]))
     return rows, ""
+
+
+# Columns of a _visit row: tip(3) axis(3) front distance, q(4), capsule distance, lens-led.
+ROW_FRONT, ROW_Q, ROW_CAPSULE, ROW_LENS_LED = 6, slice(7, 11), 11, 12
+
+
+def _capsule_distances(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per visited pose the distance to the capsule and whether it is one.
+
+    The V-scan model is the capsule (the segmentation's last layer of a
+    structure, behind residual lens material), so the A-scan distances fitted
+    against it and turned into capsule points must be to the same surface:
+    the last layer the tracker actor reports (``Distance.capsule_distance_m``).
+    As in the planner's mapping (:func:`capsule_actors.mapping.simulate_mapping`):
+    when most poses see lens material in front of the capsule, the lens lines
+    the bag, so a pose without it saw a lens front whose capsule was not
+    resolved: not a capsule distance (False in the mask).
+    """
+    d = rows[:, ROW_CAPSULE]
+    ok = np.isfinite(d)
+    led = ok & (rows[:, ROW_LENS_LED] > 0.5)
+    if 2 * int(led.sum()) > int(ok.sum()):
+        ok = led
+    return d, ok
 
 
 # ---------------------------------------------------------------- step 3
@@ -485,11 +572,16 @@ def fiber_offset(ctx: StepContext) -> Script:
     rows, err = yield from _visit(ctx, wp.q[pick], DISTANCES_PER_POSE)
     if err:
         return False, err, {}
-    if len(rows) < 3:
-        return False, f"only {len(rows)} poses gave a distance", {}
-    res = yield from ctx.fit("calibrator", "fiber_offset", np.array(rows)[:, :7],
+    r = np.array(rows).reshape(-1, ROW_LENS_LED + 1)
+    d_caps, ok = _capsule_distances(r)
+    if int(ok.sum()) < 3:
+        return False, f"only {int(ok.sum())} of {len(rows)} poses gave a capsule distance", {}
+    res = yield from ctx.fit("calibrator", "fiber_offset",
+                             np.column_stack([r[ok, 0:6], d_caps[ok]]),
                              data2=ctx.results["pc_cloud"])
     v = json.loads(res.values_json)
+    v.update(poses=len(rows), lens_led=int((r[:, ROW_LENS_LED] > 0.5).sum()),
+             unresolved=int(len(rows) - ok.sum()))
     if not res.ok:
         return False, f"fibre offset fit: {res.reason}", v
     ctx.results["fiber_offset_m"] = float(v["fiber_offset_m"])
@@ -523,16 +615,21 @@ def equatorial_scan(ctx: StepContext) -> Script:
     ctx.sensor(ctx.results.get("refractive_index", 1.0), offset)
     if err:
         return False, err, {}
-    if len(rows) < 3:
-        return False, f"only {len(rows)} waypoints gave a distance", {}
-    r = np.array(rows)
-    pts = tissue_points(r[:, 0:3], r[:, 3:6], r[:, 6], offset)
+    r = np.array(rows).reshape(-1, ROW_LENS_LED + 1)
+    d_caps, ok = _capsule_distances(r)
+    if int(ok.sum()) < 3:
+        return False, f"only {int(ok.sum())} of {len(rows)} waypoints gave a capsule " \
+                      "distance", {}
+    # Capsule points (the surface the V-scan model is of); the cleaning's axial
+    # correction uses the front the tracker follows (column ROW_FRONT).
+    pts = tissue_points(r[ok, 0:3], r[ok, 3:6], d_caps[ok], offset)
     ctx.results["intraocular_points"] = pts
     ctx.results["scan_rows"] = r
     ctx.results["scan_fiber_offset_m"] = offset
     return True, "", {"waypoints": int(wp.count), "visited": int(order.size),
-                      "measured": len(rows), "tour_cost": float(tour.cost),
-                      "tour_method": tour.method}
+                      "measured": len(rows), "capsule_points": int(ok.sum()),
+                      "lens_led": int((r[:, ROW_LENS_LED] > 0.5).sum()),
+                      "tour_cost": float(tour.cost), "tour_method": tour.method}
 
 
 # ---------------------------------------------------------------- step 5
@@ -633,7 +730,7 @@ def _axial_correction(ctx: StepContext, capsule: Any) -> Any:
     offset = float(ctx.results.get("scan_fiber_offset_m", 0.0))
     faces = rows[:, 0:3] + offset * rows[:, 3:6]
     _, t = capsule.ray_intersect(faces, rows[:, 3:6])
-    off = rows[:, 6] - t
+    off = rows[:, ROW_FRONT] - t
     ok = np.isfinite(off)
     if int(ok.sum()) < MIN_CORRECTION_POINTS:
         return None

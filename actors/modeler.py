@@ -6,15 +6,19 @@ Inputs
 Outputs
     ``fit_result_modeler`` (FitResult).
 Kinds
-    ``pc_model``: the next Volume whose ``seq`` is the request id is segmented
-    (:func:`capsule_actors.segmentation.segment_vscan`), the cornea fitted and
-    every layer corrected segment by segment (Snell + Fermat,
-    :mod:`capsule_actors.refraction`) with the calibrated medium index
+    ``pc_model``: the next ``params.volumes`` (default 1) Volumes whose ``seq``
+    is the request id are stitched in depth (:func:`stitch_in_depth`: deeper
+    windows of a gel-filled eye) and calibrated as the imaging experiments do
+    (:func:`capsule_actors.refraction.spatially_calibrate_vscan`: segmentation
+    with the display's edge-bias correction when the Volume carries its scale,
+    cornea fit, every chamber piece corrected (Snell + Fermat, lens material
+    at its index), the capsule the deepest bowl) with the calibrated medium index
     (``params.medium_index``, ``params.cornea_index``), the pupil estimated from
     the iris (:func:`capsule_actors.capsule_model.estimate_pupil`) and the
     posterior capsule fitted with an ellipsoid under the pupil prior. Values:
     ``center_m``, ``radii_m``, ``rotation`` (9), ``residual_rms_m``, ``n_points``,
-    ``pupil_center_m``, ``pupil_axis``, ``pupil_radius_m``; ``data`` = the
+    ``pupil_center_m``, ``pupil_axis``, ``pupil_radius_m``, ``n_volumes``,
+    ``capsule_truncated_fraction`` (also on a failure); ``data`` = the
     corrected PC cloud (rows of 3, float64) for the fibre-offset fit.
     ``model_update``: rows of 3 intraocular capsule points (OCT frame) ->
     :func:`capsule_actors.capsule_model.update_capsule_fit` on the kept fit.
@@ -41,7 +45,30 @@ from capsule_actors.procedure import FitRequest, FitResult, f8_array, f8_bytes
 
 OUT = "fit_result_modeler"
 MAX_PENDING = 16
+MAX_VOLUMES = 8  # deeper volumes stitched for one pc_model fit
 MIN_MEDIUM_INDEX = 1.0 + 1e-6
+
+
+def stitch_in_depth(parts: list[Volume]) -> tuple[np.ndarray | None, str]:
+    """The volumes' voxels stacked in depth (the first's grid and origin), or
+    (None, reason). Each deeper volume contributes the voxels below what the
+    stack already covers; its offset is rounded to whole axial voxels (the Z
+    actuator's 1 um steps leave at most half a voxel of misregistration)."""
+    first = parts[0]
+    dz = float(first.voxel_size_m[2])
+    stack = [np.frombuffer(first.voxels, dtype=np.uint8).reshape(first.shape)]
+    n_z = first.shape[2]
+    for vol in parts[1:]:
+        if vol.shape[:2] != first.shape[:2] or tuple(vol.voxel_size_m) != \
+                tuple(first.voxel_size_m) or tuple(vol.origin_m[:2]) != tuple(first.origin_m[:2]):
+            return None, "the volumes have different lateral grids"
+        start = round((first.origin_m[2] + n_z * dz - vol.origin_m[2]) / dz)
+        if not 0 <= start <= vol.shape[2]:
+            return None, f"a deeper volume does not overlap the stack (offset {start} voxels)"
+        part = np.frombuffer(vol.voxels, dtype=np.uint8).reshape(vol.shape)[:, :, start:]
+        stack.append(part)
+        n_z += part.shape[2]
+    return (np.concatenate(stack, axis=2) if len(stack) > 1 else stack[0]), ""
 
 
 def _ellipsoid_values(fit: Any) -> dict[str, Any]:
@@ -62,8 +89,12 @@ class Modeler:
         if isinstance(msg, Volume):
             if msg.seq not in self.pending:
                 return ()
-            params = self.pending.pop(msg.seq)
-            ok, reason, values, cloud = self._pc_model(msg, params)
+            job = self.pending[msg.seq]
+            job["parts"].append(msg)
+            if len(job["parts"]) < job["volumes"]:
+                return ()
+            del self.pending[msg.seq]
+            ok, reason, values, cloud = self._pc_model(job["parts"], job["params"])
             return [(OUT, FitResult(stamp_ns=now_ns, request_id=msg.seq, kind="pc_model", ok=ok,
                                     reason=reason, values_json=json.dumps(values), columns=3,
                                     data=f8_bytes(cloud)))]
@@ -72,7 +103,11 @@ class Modeler:
             if len(self.pending) >= MAX_PENDING:
                 return [(OUT, FitResult(stamp_ns=now_ns, request_id=msg.request_id,
                                         kind=msg.kind, ok=False, reason="too many pending"))]
-            self.pending[msg.request_id] = json.loads(msg.params_json)
+            params = json.loads(msg.params_json)
+            volumes = int(params.get("volumes", 1))
+            if not 1 <= volumes <= MAX_VOLUMES:
+                raise ValueError(f"modeler: volumes: expected 1..{MAX_VOLUMES}, got {volumes}")
+            self.pending[msg.request_id] = {"params": params, "volumes": volumes, "parts": []}
             return ()
         if msg.kind != "model_update":
             raise ValueError(f"modeler: unknown fit kind {msg.kind!r}")
@@ -80,43 +115,48 @@ class Modeler:
         return [(OUT, FitResult(stamp_ns=now_ns, request_id=msg.request_id, kind=msg.kind, ok=ok,
                                 reason=reason, values_json=json.dumps(values)))]
 
-    def _pc_model(self, vol: Volume, params: dict[str, Any]
+    def _pc_model(self, parts: list[Volume], params: dict[str, Any]
                   ) -> tuple[bool, str, dict[str, Any], np.ndarray]:
         from capsule_actors.capsule_model import (
             CapsulePrior,
             estimate_pupil,
             fit_capsule_ellipsoid,
         )
-        from capsule_actors.refraction import correct_vscan_points, fit_cornea
-        from capsule_actors.segmentation import segment_vscan
+        from capsule_actors.oct_display import DisplayScale
+        from capsule_actors.refraction import spatially_calibrate_vscan
 
         empty = np.zeros((0, 3))
-        voxels = np.frombuffer(vol.voxels, dtype=np.uint8).reshape(vol.shape)
-        seg = segment_vscan(voxels, vol.voxel_size_m, vol.origin_m)
-        if not seg.ok:
-            return False, f"segmentation: {seg.reason}", {}, empty
-        cornea = fit_cornea(seg.cornea_outer.points_m, seg.cornea_inner.points_m,
-                            float(params["cornea_index"]))
-        if not cornea.ok:
-            return False, f"cornea: {cornea.reason}", {}, empty
+        voxels, why = stitch_in_depth(parts)
+        if voxels is None:
+            return False, f"stitching: {why}", {}, empty
+        first = parts[0]
+        display = None
+        if None not in (first.display_min_db, first.display_max_db, first.axial_resolution_m):
+            display = DisplayScale(first.display_min_db, first.display_max_db,
+                                   first.axial_resolution_m)
         # A calibration of air can land a hair under 1 (0.9995 measured); no
         # medium is below vacuum, and the correction needs n > 1 strictly.
         n_medium = max(float(params["medium_index"]), MIN_MEDIUM_INDEX)
-        pc = correct_vscan_points(seg.posterior_capsule.points_m, cornea, n_medium)
-        pc_pts = pc.points_m[pc.valid]
-        iris = correct_vscan_points(seg.iris.points_m, cornea, n_medium) \
-            if seg.iris.n_points else None
-        iris_pts = iris.points_m[iris.valid] if iris is not None else empty
+        cal = spatially_calibrate_vscan(voxels, first.voxel_size_m, first.origin_m,
+                                        float(params["cornea_index"]), n_medium,
+                                        display=display)
+        trunc = {"n_volumes": len(parts),
+                 "capsule_truncated_fraction": float(cal.capsule_truncated_fraction)}
+        if not cal.ok:
+            return False, cal.reason, trunc, empty
+        pc_pts = cal.capsule_points_m
+        iris_pts = cal.iris_points_m
         pupil = estimate_pupil(iris_pts, pc_pts) if iris_pts.shape[0] and pc_pts.shape[0] \
             else None
         pupil_source = "iris margin"
         if pupil is None or not pupil.ok:
-            return False, f"pupil: {pupil.reason if pupil else 'no iris points'}", {}, empty
+            return False, f"pupil: {pupil.reason if pupil else 'no iris points'}", trunc, empty
         fit = fit_capsule_ellipsoid(pc_pts, pupil.center_m, pupil.axis, CapsulePrior())
         if not fit.ok:
-            return False, f"capsule fit: {fit.reason}", {}, empty
+            return False, f"capsule fit: {fit.reason}", trunc, empty
         self.fit = fit
         values = _ellipsoid_values(fit)
+        values.update(trunc)
         values.update({"pupil_center_m": pupil.center_m.tolist(),
                        "pupil_axis": pupil.axis.tolist(),
                        "pupil_radius_m": float(pupil.radius_m), "pupil_source": pupil_source,

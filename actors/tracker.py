@@ -8,12 +8,16 @@ Outputs
     ``distance`` (Distance): physical distance ``optical / n + fiber_offset_m``,
     i.e. from the fibre end before the fibre-offset calibration and from the
     metal tooltip after it; ``found`` False when the window search kept its
-    previous value; ``stamp_ns`` is the A-scan's acquisition time.
+    previous value; ``stamp_ns`` is the A-scan's acquisition time. On a find
+    also ``capsule_distance_m`` / ``lens_led``: the last layer of the
+    structure found (:func:`capsule_actors.mapping.layer_edges`; the capsule
+    behind residual lens, the lens walked at ``refraction.LENS_INDEX``), the
+    surface the V-scan segmentation takes as the capsule.
 State
     :class:`capsule_actors.tracker.TrackerState`, the tracker config.
 Timing budget
     One zero-phase filter + derivative over 1024 samples (~0.2 ms) per A-scan
-    at 20 Hz.
+    at 20 Hz, a second one for the layers on a find.
 Failure
     A handler exception is a bug; supervision restarts the actor (fresh
     state, wide window) with backoff, and the stale-A-scan interlock covers
@@ -24,8 +28,10 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
+from capsule_actors.mapping import layer_edges
 from capsule_actors.messages import AScanBlock, Distance, Message, f32_array
 from capsule_actors.procedure import SensorConfig
+from capsule_actors.refraction import LENS_INDEX
 from capsule_actors.tracker import TrackerConfig, TrackerState, track
 
 
@@ -54,8 +60,21 @@ class Tracker:
                                            msg.window_m)
             return ()
         assert isinstance(msg, AScanBlock)
-        self.state, res = track(self.state, f32_array(msg.samples), msg.sample_spacing_m,
-                                self.config)
+        samples = f32_array(msg.samples)
+        self.state, res = track(self.state, samples, msg.sample_spacing_m, self.config)
+        capsule, led = None, False
+        if res.found:
+            # The layers of the structure found, as the planner's mapping and the
+            # V-scan segmentation read them: behind residual lens material the
+            # capsule is its last layer, the lens walked at its index.
+            layers = layer_edges(samples, msg.sample_spacing_m, res.optical_distance_m,
+                                 self.config)
+            if layers is not None:
+                led = bool(layers.lens_led)
+                hint = res.optical_distance_m
+                capsule = res.distance_m + (max(layers.last_m - hint, 0.0) / LENS_INDEX
+                                            if led else 0.0) + self.fiber_offset_m
         return [("distance", Distance(stamp_ns=msg.stamp_ns, seq=msg.seq,
                                       distance_m=res.distance_m + self.fiber_offset_m,
-                                      found=res.found, window_m=self.state.window_half_width_m))]
+                                      found=res.found, window_m=self.state.window_half_width_m,
+                                      capsule_distance_m=capsule, lens_led=led))]

@@ -87,12 +87,20 @@ class Distance(Message, frozen=True):
 
     ``found`` is False when the window search found nothing and the previous
     value was held; ``window_m`` is the current search half-width.
+    ``capsule_distance_m``: on a find, the distance to the last layer of the
+    structure found (the capsule behind residual lens material, which the
+    V-scan segmentation also takes; equal to ``distance_m`` when the
+    structure has one layer), ``lens_led`` whether a weaker (lens) layer
+    leads into it; None / False when not examined (no find, or recordings
+    made before these fields existed).
     """
 
     seq: int
     distance_m: float
     found: bool
     window_m: float
+    capsule_distance_m: float | None = None
+    lens_led: bool = False
 
 
 class DistanceEstimate(Message, frozen=True):

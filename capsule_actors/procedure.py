@@ -243,7 +243,14 @@ class SwitchRequest(Message, frozen=True):
 
 
 class VolumeRequest(Message, frozen=True):
+    """Procedure -> transpupillary OCT: one V-scan, its ``seq`` set to ``request_id``.
+
+    ``z_actuator_m``: move the scan window there first (a deeper volume, e.g.
+    a gel-filled eye's capsule below the first window); None: where it is.
+    """
+
     request_id: int
+    z_actuator_m: float | None = None
 
 
 def f8_bytes(values: np.ndarray) -> bytes:

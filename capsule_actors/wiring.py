@@ -71,6 +71,7 @@ JOINT_POLL_HZ = 100.0  # encoder reads
 IOP_POLL_HZ = 10.0  # pressure reads (the IOP loop's time constant is seconds)
 ASCAN_READ_TIMEOUT_S = 0.5  # the driver's own deadline; here only a cap on a stuck call
 VOLUME_TIMEOUT_S = 5.0  # a V-scan takes 0.1 s; 50x is a dead device
+Z_MOVE_TIMEOUT_S = 20.0  # the whole 40 mm actuator range at 5 mm/s is 8 s (paper)
 COMMAND_TIMEOUT_S = 0.5  # a set-point write
 RETRACT_TIMEOUT_S = 2.0  # the shielded retract write + halt
 ASCAN_PAUSE_POLL_S = 0.05  # while A-scans are paused, look again every A-scan period
@@ -159,6 +160,7 @@ def procedure_config(scenario: Any, options: RunOptions) -> dict[str, Any]:
         "skip": list(options.skip_steps),
         "oct_from_base_guess": setup_guess(scenario).ravel().tolist(),
         "fov_min_m": fov_min, "fov_max_m": fov_max,
+        "z_actuator_range_m": tp.z_actuator_range_m,
         "cornea_index": scenario.eye.cornea_index,
         "iris_thickness_m": scenario.eye.iris_thickness_m,
         "preop_in_air": options.preop_in_air,
@@ -410,6 +412,10 @@ def _volume_driver(toct: Any, monitor: Monitor):
             for _ in range(MAX_LOOPS):
                 req = await ctx.receive()
                 try:
+                    z = req.z_actuator_m
+                    if z is not None and z != getattr(toct, "z_actuator_m", None):
+                        with anyio.fail_after(Z_MOVE_TIMEOUT_S):
+                            await toct.move_z_actuator(z)
                     with anyio.fail_after(VOLUME_TIMEOUT_S):
                         vol = await toct.acquire_volume()
                 except (DeviceError, TimeoutError):

@@ -173,8 +173,12 @@ class SimTranspupillaryOCT:
         w.volume_truth.append(VolumeTruth(seq=seq, stamp_ns=t1, t_mid_s=t_mid,
                                           oct_from_tool=oct_from_tool, imaged=imaged,
                                           faults=faults))
+        display = self._config.display_scale()  # the device's dB display range and PSF
         return Volume(stamp_ns=t1, seq=seq, shape=shape, voxel_size_m=voxel_size,
-                      origin_m=origin, z_actuator_m=self.z_actuator_m, voxels=voxels)
+                      origin_m=origin, z_actuator_m=self.z_actuator_m,
+                      display_min_db=display.display_min_db,
+                      display_max_db=display.display_max_db,
+                      axial_resolution_m=display.axial_resolution_m, voxels=voxels)
 
     async def move_z_actuator(self, z_m: float) -> None:
         """Move the scan window; ``DeviceRejected`` outside the actuator range."""

@@ -141,3 +141,62 @@ def test_controller_follow_carries_on_after_a_refused_setpoint():
     assert [t for t, _ in out] == ["motion_command"]
     c.handle(SafetyEvent(stamp_ns=0, level="warn", reason="ascan_stale"), 25 * MS)
     assert list(c.handle(Tick(stamp_ns=30 * MS, seq=3, period_ns=10 * MS), 30 * MS)) == []
+
+
+def _lens_ascan(seq, front_m, lens_m, capsule_m=30e-6):
+    """A weak diffuse (lens) layer of optical thickness ``lens_m`` leading into a
+    thin bright capsule layer, as in the pig A-scans (lens ~40, capsule ~200)."""
+    z = np.arange(1024) * SPACING
+    rng = np.random.default_rng(seq)
+    s = 1.0 + 0.1 * rng.standard_normal(1024)
+    s = s + np.where((z >= front_m) & (z < front_m + lens_m), 40.0, 0.0)
+    s = s + np.where((z >= front_m + lens_m) & (z < front_m + lens_m + capsule_m), 200.0, 0.0)
+    return AScanBlock(stamp_ns=seq * 50 * MS, seq=seq, sample_spacing_m=SPACING,
+                      lines_averaged=100, samples=f32_bytes(s))
+
+
+def test_tracker_reports_the_capsule_behind_lens_material():
+    from capsule_actors.refraction import LENS_INDEX
+
+    tr = Tracker(initial_distance_m=1e-3)
+    tr.handle(SensorConfig(stamp_ns=0, refractive_index=1.333, fiber_offset_m=-0.3e-3,
+                           expected_distance_m=1.0e-3 - 0.3e-3, window_m=0.5e-3), 0)
+    (_, d), = tr.handle(_lens_ascan(0, 1.333e-3, 0.21e-3), 0)
+    assert d.found and d.lens_led
+    assert abs(d.distance_m - (1.0e-3 - 0.3e-3)) < 20e-6  # the front the tracker follows
+    assert abs(d.capsule_distance_m - (1.0e-3 + 0.21e-3 / LENS_INDEX - 0.3e-3)) < 20e-6
+    # One opaque layer (the phantom): the capsule is the front.
+    (_, d), = tr.handle(_ascan(1, 1.333e-3), 0)
+    assert d.found and not d.lens_led and d.capsule_distance_m == d.distance_m
+
+
+def test_capsule_distances_drop_unresolved_lens_fronts():
+    from capsule_actors.actors._steps import ROW_CAPSULE, ROW_LENS_LED, _capsule_distances
+
+    rows = np.zeros((5, ROW_LENS_LED + 1))
+    rows[:, ROW_CAPSULE] = [1.1e-3, 1.2e-3, 1.0e-3, np.nan, 1.15e-3]
+    rows[:, ROW_LENS_LED] = [1, 1, 0, 0, 1]
+    d, ok = _capsule_distances(rows)
+    assert ok.tolist() == [True, True, False, False, True]  # lens lines the bag
+    rows[:, ROW_LENS_LED] = [0, 0, 0, 0, 1]
+    assert _capsule_distances(rows)[1].tolist() == [True, True, True, False, True]
+
+
+def test_modeler_stitches_deeper_volumes_in_depth():
+    from capsule_actors.actors.modeler import stitch_in_depth
+
+    from capsule_actors.messages import Volume
+
+    dz = 10e-6
+    deep = np.arange(4 * 3 * 20, dtype=np.uint8).reshape(4, 3, 20)
+
+    def vol(z0, k0):
+        return Volume(stamp_ns=0, seq=1, shape=(4, 3, 10), voxel_size_m=(1e-4, 1e-4, dz),
+                      origin_m=(0.0, 0.0, z0), z_actuator_m=z0,
+                      voxels=np.ascontiguousarray(deep[:, :, k0:k0 + 10]).tobytes())
+
+    stack, why = stitch_in_depth([vol(5e-3, 0), vol(5e-3 + 5 * dz + 0.4e-6, 5),
+                                  vol(5e-3 + 10 * dz, 10)])
+    assert why == "" and np.array_equal(stack, deep)
+    stack, why = stitch_in_depth([vol(5e-3, 0), vol(5e-3 + 12 * dz, 10)])
+    assert stack is None and "overlap" in why

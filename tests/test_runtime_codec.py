@@ -36,7 +36,7 @@ def test_encoding_is_plain_msgpack_and_deterministic() -> None:
                                    window_m=2e-4))
     generic = msgspec.msgpack.decode(data)
     assert generic == {"stamp_ns": 5, "seq": 1, "distance_m": 1.5e-3, "found": True,
-                       "window_m": 2e-4}
+                       "window_m": 2e-4, "capsule_distance_m": None, "lens_led": False}
 
 
 def test_schema_name_and_json_schema_describe_the_type() -> None:

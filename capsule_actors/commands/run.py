@@ -287,15 +287,20 @@ def _tracking(rows: list, world: Any, scenario: Any) -> dict[str, Any]:
         return {}
     measured = np.array([r[2] for r in rows])
     truth_by_seq = {t.seq: t.true_distance_m for t in world.ascan_truth}
-    true_tip = np.array([truth_by_seq[r[1]] + scenario.noise.fiber_offset_m
-                         for r in rows if r[1] in truth_by_seq
-                         and math.isfinite(truth_by_seq[r[1]])])
+    paired = [(r[2], truth_by_seq[r[1]] + scenario.noise.fiber_offset_m)
+              for r in rows if r[1] in truth_by_seq and math.isfinite(truth_by_seq[r[1]])]
+    true_tip = np.array([p[1] for p in paired])
     err_m = np.abs(measured - 1e-3)
     out = {"samples": int(measured.size),
            "measured_mean_abs_error_um": float(err_m.mean() * 1e6),
            "measured_rms_error_um": float(np.sqrt(np.mean(err_m**2)) * 1e6)}
     if true_tip.size:
         terr = np.abs(true_tip - 1e-3)
+        # Signed: the true stand-off's mean offset from 1 mm, and the tracker's
+        # bias (true minus measured, the same A-scans).
+        out.update({"true_mean_error_um": float(np.mean(true_tip - 1e-3) * 1e6),
+                    "true_minus_measured_mean_um":
+                        float(np.mean([p[1] - p[0] for p in paired]) * 1e6)})
         out.update({"true_samples": int(true_tip.size),
                     "true_mean_abs_error_um": float(terr.mean() * 1e6),
                     "true_rms_error_um": float(np.sqrt(np.mean(terr**2)) * 1e6),
@@ -327,6 +332,7 @@ def _capsule_error(figures: dict[str, Any], world: Any) -> dict[str, Any]:
     u = np.random.default_rng(0).normal(size=(4000, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     surface = true_caps.center_m + (u * true_caps.radii_m) @ true_caps.rotation.T
+    posterior = world.eye.posterior_capsule_points(200e-6)
     for step in ("pc_modelling", "model_update"):
         v = figures.get(step)
         if not v or not v.get("ok") or "center_m" not in v:
@@ -337,6 +343,12 @@ def _capsule_error(figures: dict[str, Any], world: Any) -> dict[str, Any]:
         d = np.linalg.norm(fitted.closest_point(surface) - surface, axis=1)
         out[f"{step}_rms_um"] = float(np.sqrt(np.mean(d**2)) * 1e6)
         out[f"{step}_radii_mm"] = [r * 1e3 for r in v["radii_m"]]
+        # Where it matters (the bag's posterior wall and equatorial band, the
+        # exact capsule surface: a pig's is lens-shaped, not the ellipsoid
+        # above): signed, + where the true capsule lies outside the model.
+        sd = fitted.signed_distance(posterior)
+        out[f"{step}_posterior_rms_um"] = float(np.sqrt(np.mean(sd**2)) * 1e6)
+        out[f"{step}_posterior_mean_um"] = float(np.mean(sd) * 1e6)
     out["true_radii_mm"] = [r * 1e3 for r in true_caps.radii_m]
     return out
 
@@ -410,6 +422,10 @@ def print_summary(s: dict[str, Any]) -> None:
         f"registration RMS   {_fmt(s['registration_residual_um'], '.1f', ' um')}",
         f"capsule map RMS    V-scan model {_fmt(cm.get('pc_modelling_rms_um'), '.0f', ' um')}, "
         f"after update {_fmt(cm.get('model_update_rms_um'), '.0f', ' um')} (vs true surface)",
+        f"posterior capsule  V-scan model {_fmt(cm.get('pc_modelling_posterior_rms_um'), '.1f')}"
+        f" um RMS (signed mean {_fmt(cm.get('pc_modelling_posterior_mean_um'), '+.1f')}), "
+        f"after update {_fmt(cm.get('model_update_posterior_rms_um'), '.1f')} um "
+        f"({_fmt(cm.get('model_update_posterior_mean_um'), '+.1f')}; + = truth outside)",
         f"distance tracking  |d - 1 mm| measured mean "
         f"{_fmt(t.get('measured_mean_abs_error_um'), '.1f')} / RMS "
         f"{_fmt(t.get('measured_rms_error_um'), '.1f', ' um')}; true mean "
