@@ -178,6 +178,7 @@ def test_capsule_distances_drop_unresolved_lens_fronts():
     rows[:, ROW_LENS_LED] = [1, 1, 0, 0, 1]
     d, ok = _capsule_distances(rows)
     assert ok.tolist() == [True, True, False, False, True]  # lens lines the bag
+    assert np.array_equal(d[ok], [1.1e-3, 1.2e-3, 1.15e-3])
     rows[:, ROW_LENS_LED] = [0, 0, 0, 0, 1]
     assert _capsule_distances(rows)[1].tolist() == [True, True, True, False, True]
 
@@ -200,3 +201,44 @@ def test_modeler_stitches_deeper_volumes_in_depth():
     assert why == "" and np.array_equal(stack, deep)
     stack, why = stitch_in_depth([vol(5e-3, 0), vol(5e-3 + 12 * dz, 10)])
     assert stack is None and "overlap" in why
+
+
+def test_pc_modelling_images_deeper_while_the_capsule_runs_out_of_the_window():
+    import json
+
+    from capsule_actors.actors._steps import StepContext, pc_modelling
+
+    from capsule_actors.procedure import FitRequest, FitResult, VolumeRequest
+
+    ctx = StepContext({"fov_min_m": [0, 0, 10e-3], "fov_max_m": [0, 0, 19.4e-3],
+                       "z_actuator_range_m": 40e-3, "cornea_index": 1.38})
+    gen = pc_modelling(ctx)
+    assert next(gen) == ("switch", 2)
+    ctx.switch_echo = 2
+    fits = []
+
+    def answer(values, ok=True):
+        req = [m for t, m in ctx.out if isinstance(m, FitRequest)][-1]
+        vols = [m for t, m in ctx.out if isinstance(m, VolumeRequest)]
+        fits.append((json.loads(req.params_json)["volumes"], [v.z_actuator_m for v in vols]))
+        ctx.out.clear()
+        return gen.send(FitResult(stamp_ns=0, request_id=req.request_id, kind="pc_model",
+                                  ok=ok, values_json=json.dumps(values)))
+
+    wait = gen.send(2)
+    assert wait[0] == "fit"
+    base = {"center_m": [0, 0, 0], "radii_m": [1, 1, 1], "rotation": [1, 0, 0, 0, 1, 0, 0, 0, 1],
+            "residual_rms_m": 1e-6, "n_points": 10, "pupil_radius_m": 3e-3,
+            "pupil_source": "iris margin", "pupil_center_m": [0, 0, 0], "pupil_axis": [0, 0, 1]}
+    wait = answer(dict(base, n_volumes=1, capsule_truncated_fraction=0.9))  # lens front?
+    wait = answer({"n_volumes": 2, "capsule_truncated_fraction": 0.0}, ok=False)  # failed
+    wait = answer(dict(base, n_volumes=3, capsule_truncated_fraction=0.01))
+    assert wait == ("switch", 1)
+    ctx.switch_echo = 1
+    try:
+        gen.send(1)
+    except StopIteration as stop:
+        ok, _, figures = stop.value
+    assert ok and figures["n_volumes"] == 3
+    assert [f[0] for f in fits] == [1, 2, 3]
+    assert np.allclose(fits[2][1], [10e-3, 14.7e-3, 19.4e-3])
