@@ -82,12 +82,14 @@ def test_same_seed_same_messages(clean_run, tmp_path):
 
 # (fault, events the supervisor must raise, exit code, outcome)
 # A retract restarts the interrupted step, so dropout and IOP runs complete.
-# The second tissue: the supervisor holds while the smoother gates it; once
-# it persists the tracker follows it and the index fit rejects the slope
-# (outside 0.9..2.0): the step fails rather than report a wrong index.
+# The second tissue: the supervisor holds while the smoother gates it; the
+# refractive steps take the median of 30 A-scans each (1.5 s), so the 2 s of
+# it touch few steps and the index stays within 1 % (measured 0.9955 on seed
+# 3; with the median of 5 the tracker followed it and the fit rejected the
+# slope, exit 1).
 @pytest.mark.parametrize(("fault", "expected_events", "expected_code", "faulted"), [
     ("ascan_dropout@8:1", {"warn:ascan_stale", "retract:ascan_stale"}, 0, False),
-    ("second_tissue@8:2,offset_mm=-0.4", {"warn:distance_gated"}, 1, False),
+    ("second_tissue@8:2,offset_mm=-0.4", {"warn:distance_gated"}, 0, False),
     ("iop_excursion@7:3", {"retract:iop_band"}, 0, False),
     ("serial_disconnect@8:3,device=iop", {"warn:iop_stale", "retract:iop_stale"}, 0, False),
     ("encoder_freeze@8:1", {"fault:encoder_frozen"}, 1, True),
@@ -99,6 +101,8 @@ def test_injected_fault_makes_the_supervisor_react(tmp_path, fault, expected_eve
     assert code == expected_code, summary.get("safety_events")
     assert expected_events <= _events(summary), summary.get("safety_events")
     assert summary["faulted"] == faulted
+    if fault.startswith("second_tissue"):
+        assert abs(summary["refractive_index"] - 1.0) < 0.01
     rec = read_recording(out)  # closed properly: footer, every channel readable
     assert rec.has_footer
     assert any(c.topic == "safety_event" for c in rec.channels.values())
