@@ -18,9 +18,15 @@ Failure
     ``warn`` (hold) pauses the trajectory clock; ``info/clear`` resumes it from
     the measured position; ``retract``/``fault`` abort the request (status
     "aborted") and reset the PI. A move that does not arrive within its
-    expected time + 3 s is reported "aborted". The PI only uses estimates
-    younger than 200 ms that passed the smoother's gate; otherwise the last
-    correction is held (the supervisor's interlocks cover the rest).
+    expected time + 3 s is reported "aborted". The distance loop only uses
+    estimates younger than 200 ms that passed the smoother's gate; otherwise
+    the last correction is held (the supervisor's interlocks cover the rest).
+Distance loop
+    ``pi_config.structure`` "observer" (default): each new estimate moves the
+    correction toward the feed-forward error measured at its A-scan's time
+    (:func:`capsule_actors.distance_control.ff_error_step`, from 0.64 s
+    histories of joint states and set-points); "pi": the 10 Hz PI as before.
+    Measured in docs/distance_loop.md.
 """
 
 from __future__ import annotations

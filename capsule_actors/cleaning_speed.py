@@ -13,8 +13,10 @@ that, instead of assuming a speed:
   surface speed) is played at 100 Hz into the inner-loop model
   (:class:`capsule_actors.robot_model.ArmModel`, 1 kHz PID, 18 Hz
   bandwidth, encoder quantisation) exactly as the controller actor does
-  (feed-forward + the PI correction spread at its rate limit, PI at 10 Hz on
-  estimates younger than 200 ms that passed the smoother's gate);
+  (feed-forward + the correction spread at its rate limit; the correction from
+  the feed-forward-error observer on each new estimate, or with
+  ``structure="pi"`` the PI at 10 Hz, on estimates younger than 200 ms that
+  passed the smoother's gate);
 * every 50 ms (100 lines at 2 kHz) an A-scan is synthesised on the *true*
   eye (:func:`capsule_actors.ascan_model.synthesize_ascan`) from the true
   fibre pose at the middle of the averaging block (the arm's actual joints,
