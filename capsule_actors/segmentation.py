@@ -704,15 +704,31 @@ def _finish(keep0: NDArray[np.bool_], d0: NDArray[np.float64], keep1: NDArray[np
 # the other way and the iris is flat. A radius of curvature below 100 mm
 # (trace of the depth Hessian below -2/100 mm) counts as a bowl.
 _BOWL_TRACE_PER_M = -2.0 / 0.1
+# The pole of a posterior capsule is seen through the pupil, which is centred
+# on the lens axis (the capsule model's pupil prior): the pole lies on the
+# piece (a piece column within this fraction of the piece's narrower width:
+# one lateral step is ~1 % of it) and the piece extends on every side of it
+# by at least this fraction of its width (a 6 deg eye tilt moves the pole
+# ~0.6 mm off the middle of a ~6 mm pupil patch: ~0.4 of the width is left
+# on the near side; the pig's capsule: 0.49). A nearly flat layer (the iris
+# seen through the cornea: apparent Hessian trace +13 /m and -25 /m on pig
+# seeds 3 and 6, radii 150 and 80 mm) has its fitted apex wherever the noise
+# puts it: in the pupil hole of the iris annulus or at the edge of the field.
+_POLE_GAP_FRACTION = 0.1
+_POLE_MARGIN_FRACTION = 0.25
 
 
 def is_posterior_bowl(points_m: NDArray[np.float64], bowl_trace_per_m: float) -> bool:
     """A posterior capsule seen through the pupil: z(x, y) is a bowl (Hessian
     trace below ``bowl_trace_per_m``) whose deepest point (the posterior
     pole, a few tenths of a millimetre off-centre for a tilted eye) lies
-    within the piece's lateral extent. A patch of the iris or the periphery
-    seen in a corner of the field can curve the same way, but its fitted
-    apex lies far outside it."""
+    on the piece, well inside it: the pupil around the pole bounds the patch
+    on every side. A patch of the iris or the periphery seen in a corner of
+    the field can curve the same way, but its fitted apex lies far outside
+    it; the nearly flat iris annulus (pig, seed 6: apparent trace -25 /m,
+    apex 0.17 mm from the field's edge) can dip below the bowl threshold,
+    but its apex is then not surrounded by it. A capsule whose pole lies
+    beyond the window is not a bowl here (the caller images deeper)."""
     if points_m.shape[0] < 6:
         return False
     c = points_m - points_m.mean(axis=0)
@@ -726,7 +742,11 @@ def is_posterior_bowl(points_m: NDArray[np.float64], bowl_trace_per_m: float) ->
         return False
     apex = np.linalg.solve(hess, -coef[1:3])
     lo, hi = c[:, :2].min(axis=0), c[:, :2].max(axis=0)
-    return bool(np.all(apex >= lo) and np.all(apex <= hi))
+    width = hi - lo
+    if not np.all(np.minimum(apex - lo, hi - apex) >= _POLE_MARGIN_FRACTION * width):
+        return False
+    gap = float(np.min(np.hypot(c[:, 0] - apex[0], c[:, 1] - apex[1])))
+    return gap <= _POLE_GAP_FRACTION * float(np.min(width))
 
 
 def _resolve_lens(d2: NDArray[np.float64], lead: NDArray[np.float64],

@@ -342,3 +342,27 @@ def test_conic_cornea_is_fitted_where_the_data_need_it_and_sphere_otherwise() ->
     cornea = fit_cornea(pts, _inner_apparent(xy, sphere, _spheroid([0, 0, 17.6e-3], 6.8e-3,
                                                                    6.8e-3), n_c), n_c)
     assert cornea.outer_surface().radii_m[0] == cornea.outer.radius_m
+
+
+def test_posterior_bowl_needs_its_pole_seen_and_surrounded() -> None:
+    """The posterior pole is seen through the pupil: on the piece, well inside it.
+
+    A nearly flat iris annulus (apparent trace -25 /m as pig seed 6's iris
+    through the cornea) is not a capsule, whether its fitted apex falls at the
+    edge of the field or in the pupil hole; a 6 mm bowl patch is, also with
+    its pole 0.6 mm off the patch's middle (a tilted eye)."""
+    from capsule_actors.segmentation import _BOWL_TRACE_PER_M, is_posterior_bowl
+
+    g = np.arange(-5e-3, 5e-3 + 1e-9, 1e-4)
+    x, y = (a.ravel() for a in np.meshgrid(g, g, indexing="ij"))
+    r2_pupil = 3.5e-3 ** 2
+    iris = (x * x + y * y) > r2_pupil
+    k = -12.5  # z = z0 + k/2 ((x - xa)^2 + (y - ya)^2): trace 2k = -25 /m
+    for xa in (4.83e-3, 0.0):  # apex at the field's edge; apex in the pupil hole
+        z = 13.8e-3 + 0.5 * k * ((x - xa) ** 2 + (y - 1e-3 * (xa > 0)) ** 2)
+        pts = np.column_stack([x, y, z])[iris]
+        assert not is_posterior_bowl(pts, _BOWL_TRACE_PER_M)
+    pupil = ~iris
+    for xa in (0.0, 0.6e-3):
+        z = 20.5e-3 - ((x - xa) ** 2 + y * y) / (2 * 5e-3)  # radius 5 mm bowl
+        assert is_posterior_bowl(np.column_stack([x, y, z])[pupil], _BOWL_TRACE_PER_M)
