@@ -512,7 +512,12 @@ def _visit(ctx: StepContext, q_list: np.ndarray, n_distances: int, settle_s: flo
         status = yield from ctx.move_to(q, speed_fraction)
         if status.state != "arrived":
             return rows, f"move: {status.state} {status.detail}"
-        ctx.sensor(n, 0.0, 1.0e-3 - fiber_offset_m, PLANNED_WINDOW_M)
+        # Tool-to-tissue distances (the calibrated offset applied): the
+        # supervisor's distance interlocks are for the tip. With the offset
+        # left at 0 they compared the fibre distance, 0.3 mm longer on these
+        # probes: on the pig (--quick) a 394 um fibre reading only warned while
+        # the true tip was 87 um from tissue. Rows keep fibre distances.
+        ctx.sensor(n, fiber_offset_m, 1.0e-3, PLANNED_WINDOW_M)
         if not ctx.guarded:
             yield from ctx.wait_s(FRESH_ASCAN_S)
             ctx.guarded = True
@@ -520,8 +525,9 @@ def _visit(ctx: StepContext, q_list: np.ndarray, n_distances: int, settle_s: flo
         got = yield from ctx.distances(n_distances)
         if not got:
             continue
-        d, _ = _median(got)
-        caps = [s[0].capsule_distance_m for s in got if s[0].capsule_distance_m is not None]
+        d = _median(got)[0] - fiber_offset_m
+        caps = [s[0].capsule_distance_m - fiber_offset_m for s in got
+                if s[0].capsule_distance_m is not None]
         led = sum(1 for s in got if s[0].capsule_distance_m is not None and s[0].lens_led)
         d_caps = float(np.median(caps)) if caps else float("nan")
         q_meas = ctx.q_now()
