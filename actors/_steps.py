@@ -358,6 +358,10 @@ def _zigzag(n: int) -> list[int]:
     return out
 
 
+# The index fit's 1-sigma, relative, above which the step fails (see below).
+REFRACTIVE_MAX_REL_STD = 0.01
+
+
 def refractive_calibration(ctx: StepContext) -> Script:
     """Step 1: 20 x 50 um d3 steps, slope of the optical distance (Sec. IV-A).
 
@@ -420,6 +424,16 @@ def refractive_calibration(ctx: StepContext) -> Script:
     v = json.loads(res.values_json)
     if not res.ok:
         return False, f"refractive index fit: {res.reason}", v
+    # An index this uncertain is not applied: its error scales every depth of
+    # the V-scan model (1 % of the capsule's ~8 mm optical depth is ~80 um),
+    # d_tip absorbs it and the tracker then reads 1 mm where the tissue is
+    # nearer; the interlocks act on that reading and cannot see it (pig:
+    # 1.3217 for 1.384 left a true 0.37 mm while the tracker read 1 mm).
+    max_rel = float(cfg.get("refractive_max_rel_std", REFRACTIVE_MAX_REL_STD))
+    rel = float(v.get("refractive_index_std", 0.0)) / max(float(v["refractive_index"]), 1e-9)
+    if not rel <= max_rel:
+        return False, (f"refractive index {v['refractive_index']:.4f} +- {rel:.2%}: more "
+                       f"uncertain than {max_rel:.2%} (tissue motion?), not applied"), v
     # Applied index: the measured slope, but never below vacuum (air measures
     # 0.9995-1.009; the tracker and the Snell correction need n >= 1).
     ctx.results["refractive_index"] = max(float(v["refractive_index"]), 1.0)

@@ -49,3 +49,19 @@ def test_recording_replays_and_covers_every_actor(tiny_run):
     assert consumed == {f"_rt/consumed/{a}" for a in (
         "acquisition", "tracker", "smoother", "controller", "supervisor", "procedure",
         "calibrator", "modeler")}
+
+
+def test_an_uncertain_index_is_not_applied(tmp_path):
+    """The refractive step refuses an index more uncertain than its bound (the
+    pig's pulsation gave +-1.8-2.3 %): the procedure stops there instead of
+    building a capsule model and a stand-off on it."""
+    steps, missing = available_steps()
+    if missing:
+        pytest.skip(f"algorithms missing: {missing}")
+    summary = simulate_procedure(load_scenario(None, seed=3), tmp_path / "strict.mcap",
+                                 quick=True, available=steps, skip=("registration",),
+                                 overrides={"refractive_steps": 6,
+                                            "refractive_max_rel_std": 1e-6})
+    assert summary["phase"] == "aborted"
+    assert summary["steps"]["refractive_calibration"] == "failed"
+    assert "more uncertain than" in summary["abort_reason"]
