@@ -56,10 +56,10 @@ START_MAX_POLLS = round(START_MOVE_TIMEOUT_S / START_POLL_S)
 assert START_MAX_POLLS * START_POLL_S >= START_MOVE_TIMEOUT_S
 
 
-class BenchRobot:
-    """RobotDriver: a :class:`SerialRobot` whose joint states also place the simulated tool."""
+class _BenchDevice:
+    """A serial driver that also tells the simulated world what it saw."""
 
-    def __init__(self, serial: SerialRobot, world: SimWorld) -> None:
+    def __init__(self, serial: Any, world: SimWorld) -> None:
         self.serial = serial
         self.name = serial.name
         self._world = world
@@ -69,6 +69,18 @@ class BenchRobot:
         return self.serial.stats
 
     async def open(self) -> None:
+        await self.serial.open()
+
+    async def close(self) -> None:
+        await self.serial.close()
+
+
+class BenchRobot(_BenchDevice):
+    """RobotDriver: a :class:`SerialRobot` whose joint states also place the simulated tool."""
+
+    serial: SerialRobot
+
+    async def open(self) -> None:
         """Open the port, then read once so the world knows the pose before any A-scan."""
         await self.serial.open()
         try:
@@ -76,9 +88,6 @@ class BenchRobot:
         except BaseException:
             await self.serial.close()
             raise
-
-    async def close(self) -> None:
-        await self.serial.close()
 
     async def read_state(self) -> JointState:
         state = await self.serial.read_state()
@@ -95,7 +104,7 @@ class BenchRobot:
         await self.serial.halt()
 
 
-class BenchSwitch:
+class BenchSwitch(_BenchDevice):
     """OpticalSwitchDriver: a :class:`SerialSwitch` whose echoes gate the simulated OCTs.
 
     The mirror moves somewhere between the request and the echo, so the world
@@ -104,20 +113,7 @@ class BenchSwitch:
     supervisor faults on the missing echo (``switch_echo_timeout_s``).
     """
 
-    def __init__(self, serial: SerialSwitch, world: SimWorld) -> None:
-        self.serial = serial
-        self.name = serial.name
-        self._world = world
-
-    @property
-    def stats(self) -> Any:
-        return self.serial.stats
-
-    async def open(self) -> None:
-        await self.serial.open()
-
-    async def close(self) -> None:
-        await self.serial.close()
+    serial: SerialSwitch
 
     def _observe(self, t0_ns: int, channel: int) -> None:
         w = self._world
