@@ -75,6 +75,21 @@ def _sag_slope(rho: float, s: float, radius_m: float, conic: float) -> float:
     return math.inf if den <= 0 else rho / den
 
 
+def _last_above_equator(rho_max: float, height_m: float, radius_m: float, conic: float,
+                        rounding_m: float) -> float:
+    """Largest rho in [0, rho_max) whose offset point still stands above the
+    equatorial plane (bisection: the offset height falls monotonically with rho)."""
+    lo, hi = 0.0, rho_max * (1.0 - 1e-12)
+    for _ in range(_BISECT_SCALAR):
+        mid = 0.5 * (lo + hi)
+        c = _offset_point(mid, height_m, radius_m, conic, rounding_m)
+        if c is not None and c[1] > 0.0:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
 def _offset_point(rho: float, height_m: float, radius_m: float, conic: float,
                   rounding_m: float) -> tuple[float, float] | None:
     """Centre of the rounding circle tangent to the face at ``rho`` (inward offset)."""
@@ -102,14 +117,7 @@ def _rim_miss(radius_m: float, conic: float, height_m: float, a_m: float,
         # Never reaches the equatorial plane: too wide if the face still
         # stands above it at rho = a, too narrow if it closes before.
         return 1.0 if rho_max >= a_m * (1.0 - 1e-9) else -1.0
-    lo, hi = 0.0, rho_max * (1.0 - 1e-12)
-    for _ in range(_BISECT_SCALAR):  # offset height falls monotonically with rho
-        mid = 0.5 * (lo + hi)
-        c = _offset_point(mid, height_m, radius_m, conic, rounding_m)
-        if c is not None and c[1] > 0.0:
-            lo = mid
-        else:
-            hi = mid
+    lo = _last_above_equator(rho_max, height_m, radius_m, conic, rounding_m)
     c = _offset_point(lo, height_m, radius_m, conic, rounding_m)
     assert c is not None
     return c[0] - (a_m - rounding_m)
@@ -153,14 +161,7 @@ def solve_face(radius_m: float, height_m: float, a_m: float,
             hi = mid
     q = 0.5 * (lo + hi)
     rho_max = a_m if q <= -1.0 else min(a_m, radius_m / math.sqrt(1.0 + q))
-    lo_r, hi_r = 0.0, rho_max * (1.0 - 1e-12)
-    for _ in range(_BISECT_SCALAR):
-        mid = 0.5 * (lo_r + hi_r)
-        c = _offset_point(mid, height_m, radius_m, q, rounding_m)
-        if c is not None and c[1] > 0.0:
-            lo_r = mid
-        else:
-            hi_r = mid
+    lo_r = _last_above_equator(rho_max, height_m, radius_m, q, rounding_m)
     # A genuine tangency: the conic point lies on the rim circle, short of the
     # outermost point (a face that only reaches the cylinder rho = a above the
     # equator -- a too large apex radius -- fails here).
