@@ -567,12 +567,10 @@ def _capsule_distances(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     the bag, so a pose without it saw a lens front whose capsule was not
     resolved: not a capsule distance (False in the mask).
     """
+    from capsule_actors.mapping import capsule_resolved
+
     d = rows[:, ROW_CAPSULE]
-    ok = np.isfinite(d)
-    led = ok & (rows[:, ROW_LENS_LED] > 0.5)
-    if 2 * int(led.sum()) > int(ok.sum()):
-        ok = led
-    return d, ok
+    return d, capsule_resolved(np.isfinite(d), rows[:, ROW_LENS_LED] > 0.5)
 
 
 # ---------------------------------------------------------------- step 3

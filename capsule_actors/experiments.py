@@ -61,7 +61,8 @@ from capsule_actors.kinematics import (
     inverse_kinematics,
 )
 from capsule_actors.localization import LocalizationErrors, localization_errors
-from capsule_actors.refraction import spatially_calibrate_vscan
+from capsule_actors.mapping import capsule_resolved, layer_edges
+from capsule_actors.refraction import LENS_INDEX, spatially_calibrate_vscan
 from capsule_actors.refractive_calibration import fit_refractive_index, step_positions
 from capsule_actors.registration import (
     calibrate_kinematics,
@@ -412,22 +413,53 @@ class Knowledge:
         return self.oct_from_base @ forward_kinematics(q_encoder, self.kin, self.stage_m)
 
 
+@dataclass(frozen=True)
+class _Readings:
+    """What the algorithm saw at each planned pose of a scan.
+
+    ``tip_m``/``axis``: estimated tooltip and shaft direction (OCT frame, from
+    encoders and the knowledge); ``front_optical_m``: the tracker's converged
+    optical distance to the structure it follows (NaN where it found
+    nothing); ``lens_optical_m``: the optical length of residual lens material
+    between that front and the capsule behind it (0 where the structure has
+    one layer, :func:`~capsule_actors.mapping.layer_edges`); ``capsule``:
+    whether the reading is a capsule distance
+    (:func:`~capsule_actors.mapping.capsule_resolved`); ``q_true``: the true
+    joints (evaluation only).
+    """
+
+    tip_m: NDArray[np.float64]
+    axis: NDArray[np.float64]
+    front_optical_m: NDArray[np.float64]
+    lens_optical_m: NDArray[np.float64]
+    capsule: NDArray[np.bool_]
+    q_true: NDArray[np.float64]
+
+    def capsule_distance_m(self, medium_index: float) -> NDArray[np.float64]:
+        """Physical fibre-to-capsule distance: the medium walked at ``medium_index``,
+        the lens layer at its material index (NaN where not a capsule reading)."""
+        d = self.front_optical_m / medium_index + self.lens_optical_m / LENS_INDEX
+        return np.where(self.capsule, d, np.nan)
+
+
 def _measure(world: _World, know: Knowledge, q_plan: NDArray[np.float64],
              standoff_m: float, config: ExperimentConfig, rng: np.random.Generator
-             ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
-                        NDArray[np.float64]]:
+             ) -> _Readings:
     """Drive to each planned pose, track the A-scans, return what the algorithm sees.
 
-    Returns ``(tip_m, axis, optical_distance_m, q_true)``: estimated tooltip
-    and shaft direction (OCT frame, from encoders + ``know``), the converged
-    optical distance (NaN where the tracker found nothing) and the true joints
-    (for evaluation only). The tracker starts from the planned stand-off, as
-    the paper's "initial distance".
+    The tracker starts from the planned stand-off, as the paper's "initial
+    distance". Behind residual lens material the capsule is the last layer of
+    the structure found, read as the procedure's tracker actor reads it
+    (``Distance.capsule_distance_m``); the fibre offset is fitted and the
+    tissue points are placed on that surface, the one the V-scan model is of.
     """
     cfg = replace(config.tracker, refractive_index=1.0)  # track in optical units
     spacing = world.ascan_config.sample_spacing_m
     n = q_plan.shape[0]
-    tips, axes, dist, q_true = np.empty((n, 3)), np.empty((n, 3)), np.full(n, np.nan), []
+    tips, axes = np.empty((n, 3)), np.empty((n, 3))
+    front, lens = np.full(n, np.nan), np.zeros(n)
+    led = np.zeros(n, dtype=bool)
+    q_true = []
     n_scans = max(config.scans_per_step, 1)
     for i in range(n):
         qt, qe = world.actuate(q_plan[i], rng)
@@ -436,15 +468,23 @@ def _measure(world: _World, know: Knowledge, q_plan: NDArray[np.float64],
         tips[i] = t[:3, 3]
         axes[i] = t[:3, 2] / np.linalg.norm(t[:3, 2])
         state = TrackerState.start(standoff_m * know.refractive_index, cfg)
-        found = []
+        found: list[tuple[float, float, bool]] = []
         for _ in range(n_scans + 2):  # two extra scans to let the window settle
             syn = world.ascan(qt, rng)
             state, res = track(state, syn.samples, spacing, cfg)
-            if res.found:
-                found.append(res.optical_distance_m)
+            if not res.found:
+                continue
+            hint = res.optical_distance_m
+            layers = layer_edges(syn.samples, spacing, hint, cfg)
+            behind = layers is not None and layers.lens_led
+            found.append((hint, max(layers.last_m - hint, 0.0) if behind else 0.0, behind))
         if found:
-            dist[i] = float(np.mean(found[-n_scans:]))
-    return tips, axes, dist, np.array(q_true)
+            last = np.array(found[-n_scans:])
+            front[i] = float(np.mean(last[:, 0]))
+            lens[i] = float(np.mean(last[:, 1]))
+            led[i] = 2 * int(last[:, 2].sum()) > last.shape[0]
+    capsule = capsule_resolved(np.isfinite(front), led)
+    return _Readings(tips, axes, front, lens, capsule, np.array(q_true))
 
 
 @dataclass(frozen=True)
@@ -655,15 +695,17 @@ def probe_calibration(world: _World, know: Knowledge, setup: _Setup, config: Exp
         return {"ok": False, "reason": f"{pupillary.size} pupillary waypoints"}
     pick = pupillary[_spread(wps.target_in_oct_m[pupillary], config.fiber_poses)]
     standoff = WaypointConfig(alpha_rad=float(np.deg2rad(config.alpha_deg))).standoff_m
-    tips, axes, dopt, _ = _measure(world, know, wps.q[pick], standoff, config, rng)
-    good = np.isfinite(dopt)
-    d = dopt[good] / know.refractive_index
-    fit = fit_fiber_offset(tips[good], axes[good], d, know.pc_points_m)
-    before = truth.errors(tissue_points(tips[good], axes[good], d, 0.0))
-    after = truth.errors(tissue_points(tips[good], axes[good], d, fit.fiber_offset_m))
+    seen = _measure(world, know, wps.q[pick], standoff, config, rng)
+    good = seen.capsule
+    tips, axes = seen.tip_m[good], seen.axis[good]
+    d = seen.capsule_distance_m(know.refractive_index)[good]
+    fit = fit_fiber_offset(tips, axes, d, know.pc_points_m)
+    before = truth.errors(tissue_points(tips, axes, d, 0.0))
+    after = truth.errors(tissue_points(tips, axes, d, fit.fiber_offset_m))
     return {"ok": fit.ok, "reason": fit.reason, "fiber_offset_m": fit.fiber_offset_m,
             "fiber_offset_error_m": fit.fiber_offset_m - world.fiber_offset_true_m,
-            "n_poses": int(good.sum()), "before": _rms_std(before.errors_m),
+            "n_poses": int(good.sum()), "n_lens_led": int((seen.lens_optical_m[good] > 0).sum()),
+            "before": _rms_std(before.errors_m),
             "after": _rms_std(after.errors_m),
             "errors_m": {"before": before.errors_m, "after": after.errors_m}}
 
@@ -673,22 +715,28 @@ def localization_scan(world: _World, know: Knowledge, setup: _Setup, config: Exp
     """Paper Sec. IV Step 4 / V-B: A-scans at every waypoint (alpha grid, 1 mm stand-off)."""
     wps = _waypoints(know, setup, config)
     standoff = WaypointConfig(alpha_rad=float(np.deg2rad(config.alpha_deg))).standoff_m
-    tips, axes, dopt, _ = _measure(world, know, wps.q, standoff, config, rng)
-    return {"tips": tips, "axes": axes, "optical_distance_m": dopt,
-            "pupillary": wps.region == REGION_PUPILLARY, "n_waypoints": wps.count}
+    seen = _measure(world, know, wps.q, standoff, config, rng)
+    return {"readings": seen, "pupillary": wps.region == REGION_PUPILLARY,
+            "n_waypoints": wps.count}
 
 
 def localization_errors_for(scan: dict[str, Any], refractive_index: float, fiber_offset_m: float,
                             truth: _Truth) -> dict[str, Any]:
-    """Localisation error (paper Eq. 10) of a scan reconstructed with the given calibration."""
-    good = np.isfinite(scan["optical_distance_m"])
-    d = scan["optical_distance_m"][good] / refractive_index
-    pts = tissue_points(scan["tips"][good], scan["axes"][good], d, fiber_offset_m)
+    """Localisation error (paper Eq. 10) of a scan reconstructed with the given calibration.
+
+    ``n_missed``: poses where the tracker found nothing; ``n_unresolved``:
+    finds that were a lens front with no capsule resolved behind it (not
+    capsule points, dropped as the procedure drops them)."""
+    seen: _Readings = scan["readings"]
+    good = seen.capsule
+    d = seen.capsule_distance_m(refractive_index)[good]
+    pts = tissue_points(seen.tip_m[good], seen.axis[good], d, fiber_offset_m)
     e = truth.errors(pts)
     pup = scan["pupillary"][good]
+    found = np.isfinite(seen.front_optical_m)
     return {"pupillary": _rms_std(e.errors_m[pup]), "whole": _rms_std(e.errors_m),
-            "n_outside_cube": e.n_outside_cube, "n_missed": int((~good).sum()),
-            "errors_m": e.errors_m}
+            "n_outside_cube": e.n_outside_cube, "n_missed": int((~found).sum()),
+            "n_unresolved": int((found & ~good).sum()), "errors_m": e.errors_m}
 
 
 # ------------------------------------------------------------------ per seed
@@ -768,6 +816,7 @@ def run_seed(scenario: Any, config: ExperimentConfig, progress: Progress | None 
         out["localization_air"] = {"pupillary": loc["pupillary"], "whole": loc["whole"],
                                    "n_outside_cube": loc["n_outside_cube"],
                                    "n_missed": loc["n_missed"],
+                                   "n_unresolved": loc["n_unresolved"],
                                    "errors_m": {"whole": loc["errors_m"]}}
     step(STAGES[4])
     out["localization_gel"] = _gel(world, base, setup, config, truth, out, scenario)
@@ -798,7 +847,8 @@ def _gel(world: _World, base: Knowledge, setup: _Setup, config: ExperimentConfig
     scan = localization_scan(gel, know, setup, config, rng)
     cal = localization_errors_for(scan, n_gel, know.fiber_offset_m, truth)
     uncal = localization_errors_for(scan, 1.0, 0.0, truth)
-    return {"with_calibration": {k: cal[k] for k in ("pupillary", "whole", "n_outside_cube")},
+    return {"with_calibration": {k: cal[k] for k in ("pupillary", "whole", "n_outside_cube",
+                                                      "n_missed", "n_unresolved")},
             "without_calibration": {k: uncal[k] for k in ("pupillary", "whole",
                                                           "n_outside_cube")},
             "refractive_index": n_gel, "fiber_offset_m": know.fiber_offset_m,
@@ -897,4 +947,28 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     ]
     out["targets"] = targets
     out["all_pass"] = all(t["pass"] for t in targets)
+    out["per_seed"] = [_headline(r) for r in runs]
     return out
+
+
+def _headline(run: dict[str, Any]) -> dict[str, Any]:
+    """One seed's figures behind the targets (a mean hides its outliers)."""
+    def rms(*path: str) -> float:
+        r: Any = run
+        for k in path:
+            r = r.get(k, {}) if isinstance(r, dict) else {}
+        return float(r.get("rms_m", math.nan)) if isinstance(r, dict) else math.nan
+
+    gel = run.get("localization_gel", {}).get("with_calibration", {})
+    return {"seed": run.get("seed"),
+            "worst_index_error_fraction": max(
+                (abs(x["error_fraction"]) for x in run["refractive_index"].values()),
+                default=math.nan),
+            "spatial_after_rms_m": rms("spatial_calibration", "after"),
+            "probe_after_rms_m": rms("probe_calibration", "after"),
+            "fiber_offset_error_m": float(run.get("probe_calibration", {}).get(
+                "fiber_offset_error_m", math.nan)),
+            "gel_calibrated_whole_rms_m": rms("localization_gel", "with_calibration", "whole"),
+            "gel_uncalibrated_whole_rms_m": rms("localization_gel", "without_calibration",
+                                                "whole"),
+            "gel_n_missed": gel.get("n_missed"), "gel_n_unresolved": gel.get("n_unresolved")}

@@ -336,6 +336,19 @@ _TAIL_RATIO = 2.0
 EDGE_MODES = ("capsule", "first")
 
 
+def capsule_resolved(found: ArrayLike, lens_led: ArrayLike) -> NDArray[np.bool_]:
+    """Which finds are capsule distances, given which were led by lens material.
+
+    When most finds show lens material in front of the capsule, the lens lines
+    the bag, so a find without it is a lens front whose capsule was not
+    resolved (a long oblique path through the layer): not a capsule distance.
+    Otherwise (no residual lens, or only a few fragments) every find is one.
+    """
+    f = np.asarray(found, dtype=bool)
+    led = f & np.asarray(lens_led, dtype=bool)
+    return led if 2 * int(led.sum()) > int(f.sum()) else f.copy()
+
+
 @dataclass(frozen=True)
 class LayerEdges:
     """Edges of the structure an A-scan found (optical distances from the fibre face, m).
@@ -522,11 +535,8 @@ def simulate_mapping(
             lens_led[i] = 2 * led > len(dist)
             points[i] = est_face[i] + est_axis[i] * float(np.median(dist))
     unresolved = np.zeros(len(qa), dtype=bool)
-    if edge == "capsule" and 2 * int(lens_led.sum()) > int(found.sum()):
-        # Most finds show lens material in front of the capsule: the lens lines
-        # the bag, so a find without it is a lens front whose capsule was not
-        # resolved (long oblique paths through the layer): not a capsule point.
-        unresolved = found & ~lens_led
+    if edge == "capsule":
+        unresolved = found & ~capsule_resolved(found, lens_led)
         found &= ~unresolved
         points[unresolved] = np.nan
     err = np.full(len(qa), np.nan)
@@ -703,6 +713,7 @@ __all__ = [
     "PlanningScene",
     "SimulatedRegistration",
     "axial_correction",
+    "capsule_resolved",
     "consistent_offsets",
     "eye_motion",
     "layer_edges",
