@@ -12,15 +12,19 @@ Kinds
     ``tip_m``, ``axis``. ``registration``: rows ``p_o(3) z_o(3) p_b(3) z_b(3)``
     -> :func:`capsule_actors.registration.register_robot_to_oct`; values
     ``oct_from_base`` (16, row major), ``residual_rms_m``, ``orientation_rms_rad``,
-    ``n_poses``. ``refractive_index``: rows ``d3_m, optical_distance_m`` ->
-    :func:`capsule_actors.refractive_calibration.fit_refractive_index`.
+    ``n_poses``. ``refractive_index``: rows ``t_s, d3_m, optical_distance_m``
+    (every tracker distance) ->
+    :func:`capsule_actors.refractive_calibration.fit_refractive_index_motion`;
+    rows ``d3_m, optical_distance_m`` (per-step medians, recordings made before)
+    -> :func:`capsule_actors.refractive_calibration.fit_refractive_index`.
     ``fiber_offset``: rows ``tip(3) axis(3) distance`` (OCT frame) and the
     reference cloud in ``data2`` -> :func:`capsule_actors.fiber_calibration.fit_fiber_offset`.
 State
     Pending tooltip requests (id -> axis hint); at most 64.
 Timing budget
     Tooltip detection on one V-scan: tens of ms to a few s of CPU (virtual time
-    does not advance); the other fits are milliseconds.
+    does not advance); the motion-aware index fit 0.1-1 s (300-600 samples; the
+    REML grid's Kalman filter); the other fits are milliseconds.
 Failure
     A fit that fails on data answers ``ok=False`` with its ``reason``; the
     procedure fails the step. A bad request (wrong columns) raises: a bug.
@@ -94,15 +98,30 @@ class Calibrator:
         return reg.ok, reg.reason, values
 
     def _refractive(self, msg: FitRequest, params: dict) -> tuple[bool, str, dict]:
-        from capsule_actors.refractive_calibration import fit_refractive_index
+        from capsule_actors.refractive_calibration import (
+            fit_refractive_index,
+            fit_refractive_index_motion,
+        )
 
-        rows = f8_array(msg.data, 2)
-        fit = fit_refractive_index(rows[:, 0], rows[:, 1])
-        values = {"refractive_index": _finite(fit.refractive_index),
-                  "refractive_index_std": _finite(fit.refractive_index_std),
-                  "residual_rms_m": _finite(fit.residual_rms_m), "n_points": fit.n_points,
-                  "n_rejected": fit.n_rejected}
-        return fit.ok, fit.reason, values
+        if msg.columns == 2:  # recordings before the time-stamped rows: per-step medians
+            rows = f8_array(msg.data, 2)
+            fit = fit_refractive_index(rows[:, 0], rows[:, 1])
+            return fit.ok, fit.reason, {
+                "refractive_index": _finite(fit.refractive_index),
+                "refractive_index_std": _finite(fit.refractive_index_std),
+                "residual_rms_m": _finite(fit.residual_rms_m), "n_points": fit.n_points,
+                "n_rejected": fit.n_rejected}
+        rows = f8_array(msg.data, 3)
+        mfit = fit_refractive_index_motion(rows[:, 0], rows[:, 1], rows[:, 2])
+        return mfit.ok, mfit.reason, {
+            "refractive_index": _finite(mfit.refractive_index),
+            "refractive_index_std": _finite(mfit.refractive_index_std),
+            "residual_rms_m": _finite(mfit.residual_rms_m), "n_points": mfit.n_points,
+            "n_rejected": mfit.n_rejected, "motion_model": mfit.motion_model,
+            "motion_amplitude_m": _finite(mfit.motion_amplitude_m),
+            "motion_frequency_hz": _finite(mfit.motion_frequency_hz),
+            "drift_std_m": _finite(mfit.drift_std_m),
+            "drift_time_constant_s": _finite(mfit.drift_time_constant_s)}
 
     def _fiber(self, msg: FitRequest, params: dict) -> tuple[bool, str, dict]:
         from capsule_actors.fiber_calibration import fit_fiber_offset
