@@ -53,15 +53,20 @@ def test_recording_replays_and_covers_every_actor(tiny_run):
 
 def test_an_uncertain_index_is_not_applied(tmp_path):
     """The refractive step refuses an index more uncertain than its bound (the
-    pig's pulsation gave +-1.8-2.3 %): the procedure stops there instead of
-    building a capsule model and a stand-off on it."""
+    pig's pulsation gave +-1.8-2.3 % with per-step medians): it visits the d3
+    positions again, up to its pass limit, then the procedure stops there
+    instead of building a capsule model and a stand-off on it."""
     steps, missing = available_steps()
     if missing:
         pytest.skip(f"algorithms missing: {missing}")
     summary = simulate_procedure(load_scenario(None, seed=3), tmp_path / "strict.mcap",
                                  quick=True, available=steps, skip=("registration",),
                                  overrides={"refractive_steps": 6,
-                                            "refractive_max_rel_std": 1e-6})
+                                            "refractive_max_rel_std": 1e-6,
+                                            "refractive_max_passes": 2})
     assert summary["phase"] == "aborted"
     assert summary["steps"]["refractive_calibration"] == "failed"
     assert "more uncertain than" in summary["abort_reason"]
+    figures = summary["step_figures"]["refractive_calibration"]
+    assert figures["passes"] == 2
+    assert figures["n_points"] > 6 * 30  # every distance of both passes, not 6 medians
