@@ -156,7 +156,7 @@ def fit_refractive_index(d3_m: ArrayLike, optical_distance_m: ArrayLike) -> Refr
 # cannot follow them), so stage 1's own slope is off and its standard error
 # too small (Monte-Carlo, pig motion, 10 zig-zag steps, 24 seeds: std of
 # error / stated std 1.7, 2.6, 4.8, 4.9 for knots 1, 2, 3, 4 s apart; mean
-# |error| 1.0-2.6 %); stage 2's ratio is 0.76-1.17 over every protocol and
+# |error| 1.0-2.6 %); stage 2's ratio is 0.76-1.22 over every protocol and
 # motion studied (docs/calibration.md).
 
 # Band searched for a periodic tissue motion (pulsation, ventilation, the

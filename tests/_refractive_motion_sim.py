@@ -165,6 +165,30 @@ def study(seeds: int, order: list[int], motion: MotionConfig | None, per_step: i
     return out
 
 
+def adaptive(seeds: int, n_steps: int, motion: MotionConfig | None, max_passes: int = 3,
+             gate: float = 0.01) -> dict[str, float]:
+    """The procedure's rule: pass after pass (:func:`passes`) until the stated
+    relative std is within ``gate``, at most ``max_passes``."""
+    err, std, used = [], [], []
+    for seed in range(seeds):
+        s = simulate_sweep(passes(n_steps, max_passes), motion, np.random.default_rng(seed))
+        visits = [n_steps + (n_steps - 1) * p for p in range(max_passes)]
+        for p, v in enumerate(visits, start=1):
+            k = s.step < v
+            n, sd, _ = new_fit(Sweep(s.t_s[k], s.d3_m[k], s.optical_m[k], s.step[k]))
+            if sd / n <= gate or p == max_passes:
+                break
+        err.append(n - N_GEL)
+        std.append(sd)
+        used.append(p)
+    e, sd = np.array(err), np.array(std)
+    return {"mean_abs_pct": float(100 * np.mean(np.abs(e)) / N_GEL),
+            "rms_pct": float(100 * np.sqrt(np.mean(e**2)) / N_GEL),
+            "max_abs_pct": float(100 * np.max(np.abs(e)) / N_GEL),
+            "std_pct": float(100 * np.mean(sd) / N_GEL), "z": float(np.std(e / sd)),
+            "pass": float(np.mean(sd / N_GEL <= gate)), "mean_passes": float(np.mean(used))}
+
+
 def main(argv: list[str]) -> None:
     seeds = int(argv[0]) if argv else 24
     for n_steps in (10, 20):
@@ -174,6 +198,9 @@ def main(argv: list[str]) -> None:
                 print(n_steps, n_passes, label,
                       {k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()},
                       flush=True)
+        for label, motion in (("pig", pig_motion()), ("still", None)):
+            a = adaptive(seeds, n_steps, motion)
+            print(n_steps, "adaptive", label, {k: round(v, 3) for k, v in a.items()}, flush=True)
 
 
 if __name__ == "__main__":
