@@ -24,6 +24,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from capsule_actors.actors._steps import _passes
+from capsule_actors.actors._steps import _zigzag as zigzag  # noqa: F401 (re-exported to the tests)
 from numpy.typing import NDArray
 
 from capsule_actors.refractive_calibration import (
@@ -116,24 +118,10 @@ def new_fit(s: Sweep, **kw) -> tuple[float, float, str]:
     return f.refractive_index, f.refractive_index_std, f.motion_model
 
 
-def zigzag(n: int) -> list[int]:
-    out, lo, hi = [], 0, n - 1
-    while lo <= hi:
-        out.append(lo)
-        if hi != lo:
-            out.append(hi)
-        lo, hi = lo + 1, hi - 1
-    return out
-
-
 def passes(n_steps: int, n_passes: int) -> list[int]:
     """The procedure's order: zig-zag, then the zig-zag backwards (without
     repeating the turning position), alternately."""
-    z = zigzag(n_steps)
-    out = list(z)
-    for p in range(1, n_passes):
-        out += (z[::-1] if p % 2 else z)[1:]
-    return out
+    return [k for one in _passes(n_steps, n_passes) for k in one]
 
 
 def study(seeds: int, order: list[int], motion: MotionConfig | None, per_step: int = PER_STEP,
