@@ -48,6 +48,23 @@ MAX_EXTRAPOLATION_M = 0.5e-3
 # The uncertainty withdrawn on top of the prediction is capped here (a noisy
 # neighbourhood should not push the tissue out of the tracker's window).
 MAX_UNCERTAINTY_M = 0.25e-3
+# The model is not planned on where the tissue is predicted (or probed) more
+# than this nearer than the model: there the true incidence is unknown too
+# (pig: 1-4 mm off at the rounded equator, where withdrawing along the beam
+# barely moves the tip away from the wall). Offline on the procedure's pig
+# model with the simulator's truth: 0.6 mm kept every pose and transit >= 0.80
+# mm from tissue (217 of 374 waypoints); 0.8 mm visited 258, but 4 probes of
+# waypoints then skipped came within 0.07 mm; 1.0 mm within -0.3 mm.
+MAX_MODEL_ERROR_M = 0.6e-3
+# A prediction is trusted without a probe only from >= 3 neighbours within
+# the radius and when it says the model is off by no more than this.
+PROBE_ABOVE_M = 0.3e-3
+# A probe stops this much further back than the corrected pose (at least),
+# or by the predicted error itself if that is larger (the error doubled).
+PROBE_WITHDRAW_M = 0.5e-3
+# Margin kept after a probe (the A-scan median's noise and the tissue's
+# pulsation between the probe and the measurement, ~30 um on the pig).
+PROBE_MARGIN_M = 50e-6
 _MAD_TO_SIGMA = 1.4826
 
 
@@ -160,7 +177,8 @@ def predict_offset(aims_rad: ArrayLike, keys_m: ArrayLike, offsets_m: ArrayLike,
                    band_width_m: float = float("inf"),
                    neighbours: int = NEIGHBOURS, max_deeper_m: float = MAX_DEEPER_M,
                    max_extrapolation_m: float = MAX_EXTRAPOLATION_M,
-                   max_uncertainty_m: float = MAX_UNCERTAINTY_M) -> OffsetPrediction:
+                   max_uncertainty_m: float = MAX_UNCERTAINTY_M,
+                   trend_margin: float = 0.0, relative_margin: float = 0.0) -> OffsetPrediction:
     """The model's error at ``aim_rad`` from the offsets measured at visited aims.
 
     Parameters
@@ -225,7 +243,8 @@ def predict_offset(aims_rad: ArrayLike, keys_m: ArrayLike, offsets_m: ArrayLike,
         trend = max(trend, med - max_extrapolation_m)
         if trend < med:
             pred, extrapolated = trend, True
-    corr = min(pred - spread, max_deeper_m)
+    margin = spread + trend_margin * (med - pred) + relative_margin * max(-pred, 0.0)
+    corr = min(pred - margin, max_deeper_m)
     if not near:
         corr = min(corr, 0.0)
     return OffsetPrediction(pred, float(corr), float(spread), int(on.size), near, extrapolated)
@@ -262,11 +281,19 @@ class OutwardScan:
     band_width_m: float = float("inf")
     limits: JointLimits = field(default_factory=JointLimits)
     max_deeper_m: float = MAX_DEEPER_M
+    max_extrapolation_m: float = MAX_EXTRAPOLATION_M
+    trend_margin: float = 0.0
+    relative_margin: float = 0.0
+    max_offset_m: float = MAX_MODEL_ERROR_M
+    probe: bool = True
     predictions: list[OffsetPrediction | None] = field(default_factory=list)
     measured_m: list[float] = field(default_factory=list)
     _aims: list[NDArray[np.float64]] = field(default_factory=list)
     _keys: list[float] = field(default_factory=list)
     _order: list[int] = field(default_factory=list)
+    probed: list[float] = field(default_factory=list)
+    skipped_model: int = 0
+    _offsets: list[float] = field(default_factory=list)  # measured, skipped probes' too
 
     def __post_init__(self) -> None:
         self.q = np.asarray(self.q, dtype=np.float64)
@@ -276,20 +303,64 @@ class OutwardScan:
                              f"{self.keys_m.shape}")
         self.predictions = [None] * len(self.q)
         self.measured_m = [float("nan")] * len(self.q)
+        self.probed = [float("nan")] * len(self.q)
 
     def pose(self, i: int) -> NDArray[np.float64] | None:
         """The corrected pose of waypoint ``i`` (None: skip it)."""
         p = predict_offset(np.array(self._aims).reshape(-1, 2), np.array(self._keys),
-                           np.array([self.measured_m[j] for j in self._order]),
+                           np.array(self._offsets),
                            self.q[i, :2], float(self.keys_m[i]), self.radius_rad,
-                           self.band_width_m, max_deeper_m=self.max_deeper_m)
+                           self.band_width_m, max_deeper_m=self.max_deeper_m,
+                           max_extrapolation_m=self.max_extrapolation_m,
+                           trend_margin=self.trend_margin, relative_margin=self.relative_margin)
         self.predictions[i] = p
-        return corrected_pose(self.q[i], p.correction_m, self.limits)
+        if p.offset_m < -self.max_offset_m:
+            self.skipped_model += 1
+            return None  # the model is too far off here to plan a stand-off on it
+        corr = p.correction_m
+        if self.probing(i):
+            corr = min(corr, 0.0) - self.probe_withdrawal_m(i)
+        return corrected_pose(self.q[i], corr, self.limits)
+
+    def probing(self, i: int) -> bool:
+        """Whether waypoint ``i`` is first approached withdrawn and measured (a
+        probe), because its prediction is not trusted: fewer than 3 neighbours
+        within the radius, or a predicted error over ``PROBE_ABOVE_M``."""
+        p = self.predictions[i]
+        if not self.probe or p is None or not np.isfinite(p.offset_m):
+            return False
+        return not p.near or p.neighbours < 3 or -p.offset_m > PROBE_ABOVE_M
+
+    def probe_withdrawal_m(self, i: int) -> float:
+        """How much further back than the corrected pose the probe stops."""
+        p = self.predictions[i]
+        off = 0.0 if p is None or not np.isfinite(p.offset_m) else max(-p.offset_m, 0.0)
+        return max(PROBE_WITHDRAW_M, off)
+
+    def refine(self, i: int, probe_offset_m: float) -> NDArray[np.float64] | None:
+        """The pose of waypoint ``i`` from the offset measured at its probe (same aim,
+        measured minus modelled along the beam; NaN: nothing found there -> the
+        prediction's pose). None: the model is off by more than ``max_offset_m``."""
+        self.probed[i] = float(probe_offset_m)
+        p = self.predictions[i]
+        if not np.isfinite(probe_offset_m):
+            return None if p is None else corrected_pose(self.q[i], min(p.correction_m, 0.0),
+                                                        self.limits)
+        if probe_offset_m < -self.max_offset_m:
+            # Not visited, but what the probe saw tells the waypoints further out.
+            self.skipped_model += 1
+            self._aims.append(self.q[i, :2].copy())
+            self._keys.append(float(self.keys_m[i]))
+            self._offsets.append(float(probe_offset_m))
+            return None
+        corr = min(float(probe_offset_m) - PROBE_MARGIN_M, self.max_deeper_m)
+        return corrected_pose(self.q[i], corr, self.limits)
 
     def record(self, i: int, offset_m: float) -> None:
         self.measured_m[i] = float(offset_m)
         self._aims.append(self.q[i, :2].copy())
         self._keys.append(float(self.keys_m[i]))
+        self._offsets.append(float(offset_m))
         self._order.append(i)
 
     def figures(self) -> dict[str, float | int | None]:
@@ -316,7 +387,9 @@ class OutwardScan:
             "max_correction_m": float(np.max(np.abs(corr))) if corr.size else 0.0,
             "max_withdrawal_m": float(max(0.0, -np.min(corr))) if corr.size else 0.0,
             "max_deeper_m": float(max(0.0, np.max(corr))) if corr.size else 0.0,
-            "skipped_limits": int(skipped),
+            "skipped_limits": int(skipped - self.skipped_model),
+            "skipped_model_error": int(self.skipped_model),
+            "probed": int(np.sum(np.isfinite(np.array(self.probed)))),
         }
 
 
@@ -335,3 +408,28 @@ def model_offsets_m(model: Any, tips_m: ArrayLike, axes: ArrayLike, fiber_offset
     d = np.asarray(fiber_distances_m, dtype=np.float64).reshape(-1)
     _, t = model.ray_intersect(tips + fiber_offset_m * ax, ax)
     return np.asarray(d - np.asarray(t, dtype=np.float64), dtype=np.float64)
+
+
+# Hops longer than this many grid steps in aim space (after skipped
+# waypoints, between bands) go withdrawn: the straight joint line between
+# two poses 6-20 deg apart at the pig's periphery passed within 0.3 mm of
+# the wall (offline, the procedure's pig model and the simulator's truth).
+LONG_HOP_ALPHA = 1.5
+TRANSIT_WITHDRAW_M = 1.0e-3
+
+
+def transit_poses(q_from: ArrayLike, q_to: ArrayLike, alpha_rad: float, limits: JointLimits,
+                  withdraw_m: float = TRANSIT_WITHDRAW_M) -> list[NDArray[np.float64]]:
+    """Intermediate poses of a hop: none for a short one (at most
+    ``LONG_HOP_ALPHA`` grid steps in aim space); else back along the shaft to
+    ``withdraw_m`` short of the shallower of the two poses, across at that
+    depth, and (the caller's move) in to ``q_to``."""
+    a = np.asarray(q_from, dtype=np.float64)
+    b = np.asarray(q_to, dtype=np.float64)
+    if float(np.linalg.norm(b[:2] - a[:2])) <= LONG_HOP_ALPHA * alpha_rad:
+        return []
+    d3 = max(min(float(a[2]), float(b[2])) - withdraw_m, float(limits.lower[2]))
+    back, across = a.copy(), b.copy()
+    back[2] = d3
+    across[2] = d3
+    return [back, across]

@@ -20,6 +20,7 @@ from capsule_actors.scan_outward import (
     outward_keys,
     outward_order,
     predict_offset,
+    transit_poses,
 )
 from capsule_actors.tour import joint_costs, solve_local
 
@@ -59,6 +60,7 @@ def _scene(scale: float) -> dict[str, np.ndarray]:
 
 def _scan(s: dict[str, np.ndarray], correct: bool, noise_m: float = 20e-6
           ) -> tuple[np.ndarray, OutwardScan]:
+    """True stand-off at every pose taken (probes included), the scan."""
     keys = outward_keys(s["targets"], s["cloud"], RCM_M, AXIS)
     width = default_band_width_m(s["targets"])
     order = outward_order(np.zeros(4), s["q"], outward_bands(keys, width)).order
@@ -66,11 +68,18 @@ def _scan(s: dict[str, np.ndarray], correct: bool, noise_m: float = 20e-6
     scan = OutwardScan(s["q"][order], keys[order], radius_rad=2 * ALPHA_RAD, band_width_m=width,
                        limits=WIDE_LIMITS)
     standoff = []
+    offset = s["t_true"] - s["t_model"]  # measured minus modelled along the beam (d3 cancels)
     for i, j in enumerate(order):
         q = scan.pose(i) if correct else s["q"][j]
-        assert q is not None
+        if q is None:
+            continue
+        if correct and scan.probing(i):  # approached further back first, then placed
+            standoff.append(s["t_true"][j] - q[2])
+            q = scan.refine(i, offset[j] + noise[i])
+            if q is None:
+                continue
         standoff.append(s["t_true"][j] - q[2])  # true tip-to-tissue distance along the beam
-        scan.record(i, s["t_true"][j] - s["t_model"][j] + noise[i])
+        scan.record(i, offset[j] + noise[i])
     return np.array(standoff), scan
 
 
@@ -101,16 +110,18 @@ def test_keys_without_a_cloud_are_the_distance_from_the_pupil_axis() -> None:
 
 def test_correction_keeps_the_standoff_where_the_plain_plan_does_not() -> None:
     """Model 5 % too large about the pole: the plain plan comes to 0.84 mm;
-    corrected every pose stays within 1 mm -0.05 / +0.2 mm (it withdraws the
-    prediction's uncertainty, never inserts on a guess)."""
+    corrected every pose stays >= 0.95 mm (it withdraws the prediction's
+    uncertainty, never inserts on a guess) and the placed ones within
+    ~50 um RMS of 1 mm."""
     s = _scene(1.05)
     plain, _ = _scan(s, correct=False)
     fixed, scan = _scan(s, correct=True)
     assert plain.min() < 0.87e-3
     assert fixed.min() >= 0.95e-3, fixed.min()
-    assert fixed.max() <= 1.2e-3, fixed.max()
+    assert fixed.max() <= 1.6e-3, fixed.max()  # a probe: 0.5 mm further back
     f = scan.figures()
     assert f["predicted"] == len(s["q"]) - 1  # all but the first have a measured neighbour
+    assert f["skipped_model_error"] == 0  # 5 %: the model is never 0.6 mm off here
     # The prediction tracks the known error to ~ the noise (20 um) + one band's trend.
     assert f["prediction_residual_rms_m"] < 40e-6
     assert f["offset_rms_m"] > 2 * f["prediction_residual_rms_m"]
@@ -119,12 +130,40 @@ def test_correction_keeps_the_standoff_where_the_plain_plan_does_not() -> None:
 
 
 def test_correction_on_a_large_model_error() -> None:
-    """20 % (0.5 mm too large at the periphery): plain 0.50 mm, corrected >= 0.8 mm."""
+    """20 % (0.5 mm too large at the periphery): plain 0.50 mm; corrected every
+    pose, probes included, >= 0.9 mm, and the waypoints placed after a probe
+    within 0.1 mm of 1 mm."""
     s = _scene(1.20)
     plain, _ = _scan(s, correct=False)
-    fixed, _ = _scan(s, correct=True)
+    fixed, scan = _scan(s, correct=True)
     assert plain.min() < 0.55e-3
-    assert fixed.min() >= 0.8e-3, fixed.min()
+    assert fixed.min() >= 0.9e-3, fixed.min()
+    assert scan.figures()["probed"] > 10
+    assert scan.figures()["error_rms_m"] < 0.1e-3
+
+
+def test_the_scan_stops_where_the_model_is_too_far_off() -> None:
+    """50 % (1.4 mm too large at the periphery): waypoints predicted (or probed)
+    more than 0.6 mm off are not visited; every pose taken keeps >= 0.9 mm."""
+    s = _scene(1.50)
+    plain, _ = _scan(s, correct=False)
+    fixed, scan = _scan(s, correct=True)
+    assert plain.min() < 0.2e-3
+    f = scan.figures()
+    assert f["skipped_model_error"] > 10
+    assert fixed.min() >= 0.9e-3, fixed.min()
+    assert f["offset_min_m"] >= -0.6e-3
+
+
+def test_long_hops_go_withdrawn() -> None:
+    lim = JointLimits()
+    a = np.array([-0.5, 0.0, 8e-3, 0.0])
+    b = np.array([-0.5 + ALPHA_RAD, 0.0, 7e-3, 0.0])
+    assert transit_poses(a, b, ALPHA_RAD, lim) == []
+    c = np.array([-0.5 + 3 * ALPHA_RAD, 0.0, 7.5e-3, 0.0])
+    back, across = transit_poses(a, c, ALPHA_RAD, lim)
+    assert back[2] == pytest.approx(6.5e-3) and np.allclose(back[:2], a[:2])
+    assert across[2] == pytest.approx(6.5e-3) and np.allclose(across[:2], c[:2])
 
 
 def test_prediction_rules() -> None:
