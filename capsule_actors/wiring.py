@@ -128,6 +128,9 @@ class Monitor:
     # monitor snapshots it at every safety event (never seen by an actor).
     truth_probe: Any = None
     event_truths: list[Any] = field(default_factory=list)
+    # Sim only, for evaluation: [start_ns, end_ns] spans during which the
+    # equatorial scan had the distance interlocks armed (end -1: still open).
+    scan_spans: list[list[int]] = field(default_factory=list)
 
     def count_error(self, device: str) -> None:
         self.device_errors[device] = self.device_errors.get(device, 0) + 1
@@ -488,6 +491,12 @@ def _monitor_driver(monitor: Monitor):
             elif topic == "procedure_status":
                 monitor.status = msg
                 cleaning_active = msg.step == "cleaning" and msg.distance_guarded
+                scanning = msg.step == "equatorial_scan" and msg.distance_guarded
+                spans = monitor.scan_spans
+                if scanning and (not spans or spans[-1][1] >= 0):
+                    spans.append([msg.stamp_ns, -1])
+                elif not scanning and spans and spans[-1][1] < 0:
+                    spans[-1][1] = msg.stamp_ns
                 open_loop = msg.detail == OPEN_LOOP
                 if msg.phase in ("done", "aborted"):
                     monitor.request_stop()

@@ -308,6 +308,23 @@ def _tracking(rows: list, world: Any, scenario: Any) -> dict[str, Any]:
     return out
 
 
+def _scan_truth(monitor: Any, world: Any, scenario: Any, now_ns: int) -> dict[str, Any]:
+    """True tool-to-tissue distance over the A-scans of the equatorial scan while
+    its interlocks were armed (hidden truth, for evaluation)."""
+    import numpy as np
+
+    spans = [(a, now_ns if b < 0 else b) for a, b in monitor.scan_spans]
+    if not spans:
+        return {}
+    tip = np.array([t.true_distance_m + scenario.noise.fiber_offset_m for t in world.ascan_truth
+                    if math.isfinite(t.true_distance_m)
+                    and any(a <= t.stamp_ns <= b for a, b in spans)])
+    if not tip.size:
+        return {"ascans": 0}
+    return {"ascans": int(tip.size), "true_min_distance_um": float(tip.min() * 1e6),
+            "true_below_500um": int(np.sum(tip < 0.5e-3))}
+
+
 def _distance_events(monitor: Any, world: Any) -> list[dict[str, Any]]:
     """Each distance interlock event with the simulator's true fibre-to-tissue
     distance of the last A-scan before it (hidden truth, for evaluation)."""
@@ -383,6 +400,7 @@ def summarise(scenario: Any, monitor: Any, world: Any, result: Any, wall_s: floa
         "capsule_map": _capsule_error(figures, world),
         "tracking": _tracking(monitor.cleaning_distances, world, scenario),
         "tracking_open_loop": _tracking(monitor.open_loop_distances, world, scenario),
+        "scan_truth": _scan_truth(monitor, world, scenario, now_ns),
         "coverage": figures.get("cleaning", {}).get("coverage"),
         "simulated_s": (now_ns - world.start_ns) * 1e-9,
         "wall_s": wall_s,
