@@ -513,42 +513,113 @@ def _waypoints(ctx: StepContext, alpha_deg: float) -> Any:
                               ctx.stage_m())
 
 
+# Moves mostly along the shaft (a withdrawn hop's way back and in, a probe's
+# way in): at 0.8 of the d3 speed a 1.5 mm withdrawal ran ahead of the
+# tracker and the smoother's gate held the arm (phantom --quick: 40-52 holds).
+SHAFT_SPEED_FRACTION = 0.2
+
+
 def _visit(ctx: StepContext, q_list: np.ndarray, n_distances: int, settle_s: float = SETTLE_S,
-           speed_fraction: float = 0.5, fiber_offset_m: float = 0.0
+           speed_fraction: float = 0.5, fiber_offset_m: float = 0.0, scan: Any = None,
+           model: Any = None, alpha_rad: float = 0.0
            ) -> Generator[Any, Any, tuple[list[np.ndarray], str]]:
     """Visit planned poses (1 mm from the capsule model); at each, re-centre the
     tracker on the planned distance and take the median fibre distance ->
     rows (tip_oct, axis_oct, distance, q). The distance interlocks are armed from
-    the first arrival on (the transit from elsewhere is not near tissue)."""
+    the first arrival on (the transit from elsewhere is not near tissue).
+
+    With ``scan`` (:class:`capsule_actors.scan_outward.OutwardScan` over
+    ``q_list``) each pose is first moved along the shaft by the model error
+    predicted from the poses already measured (None: skipped); where the
+    prediction is not trusted the pose is probed first, further back, and
+    placed from what the probe measured; long hops go withdrawn
+    (:func:`~capsule_actors.scan_outward.transit_poses`); the offset measured
+    against ``model`` is recorded for the next poses."""
+    from capsule_actors.scan_outward import model_offsets_m, transit_poses
+
     rows = []
-    n = ctx.results.get("refractive_index", 1.0)
-    for q in q_list:
-        status = yield from ctx.move_to(q, speed_fraction)
-        if status.state != "arrived":
-            return rows, f"move: {status.state} {status.detail}"
-        # Tool-to-tissue distances (the calibrated offset applied): the
-        # supervisor's distance interlocks are for the tip. With the offset
-        # left at 0 they compared the fibre distance, 0.3 mm longer on these
-        # probes: on the pig (--quick) a 394 um fibre reading only warned while
-        # the true tip was 87 um from tissue. Rows keep fibre distances.
-        ctx.sensor(n, fiber_offset_m, 1.0e-3, PLANNED_WINDOW_M)
-        if not ctx.guarded:
-            yield from ctx.wait_s(FRESH_ASCAN_S)
-            ctx.guarded = True
-        yield from ctx.wait_s(settle_s)
-        got = yield from ctx.distances(n_distances)
+    prev = None
+    for i, q_plan in enumerate(q_list):
+        q = q_plan if scan is None else scan.pose(i)
+        if q is None:
+            continue
+        hops = [] if scan is None or prev is None else transit_poses(prev, q, alpha_rad,
+                                                                     ctx.limits)
+        probing = scan is not None and scan.probing(i)
+        extra = max(float(prev[2] - hops[0][2]) if hops else 0.0,
+                    scan.probe_withdrawal_m(i) if probing else 0.0)
+        if extra > 0:
+            # The tracker's window from the planned 1 mm out to the withdrawn
+            # distance: it follows the tissue back and in (a +-0.5 mm window
+            # lost it, re-found it 1 mm further and the smoother's gate held).
+            ctx.sensor(ctx.results.get("refractive_index", 1.0), fiber_offset_m,
+                       1.0e-3 + 0.5 * extra, PLANNED_WINDOW_M + 0.5 * extra)
+        for k, hop in enumerate(hops):  # back along the shaft slowly, across at speed
+            status = yield from ctx.move_to(hop, SHAFT_SPEED_FRACTION if k == 0
+                                            else speed_fraction)
+            if status.state != "arrived":
+                return rows, f"move: {status.state} {status.detail}"
+        if probing:
+            extra = scan.probe_withdrawal_m(i)
+            err, got = yield from _measure_at(ctx, q, n_distances, settle_s,
+                                              SHAFT_SPEED_FRACTION if hops else speed_fraction,
+                                              fiber_offset_m, extra)
+            if err:
+                return rows, err
+            prev = ctx.q_now()
+            offset = float("nan")
+            if got:
+                tip, axis = ctx.tool_in_oct(prev)
+                d = _median(got)[0] - fiber_offset_m
+                offset = float(model_offsets_m(model, tip, axis, fiber_offset_m, d)[0])
+            q = scan.refine(i, offset)
+            if q is None:
+                continue
+        err, got = yield from _measure_at(ctx, q, n_distances, settle_s,
+                                          SHAFT_SPEED_FRACTION if hops or probing
+                                          else speed_fraction, fiber_offset_m, 0.0)
+        if err:
+            return rows, err
+        prev = ctx.q_now()
         if not got:
+            if scan is not None:
+                scan.record(i, float("nan"))
             continue
         d = _median(got)[0] - fiber_offset_m
         caps = [s[0].capsule_distance_m - fiber_offset_m for s in got
                 if s[0].capsule_distance_m is not None]
         led = sum(1 for s in got if s[0].capsule_distance_m is not None and s[0].lens_led)
         d_caps = float(np.median(caps)) if caps else float("nan")
-        q_meas = ctx.q_now()
+        q_meas = prev
         tip, axis = ctx.tool_in_oct(q_meas)
         rows.append(np.concatenate([tip, axis, [d], q_meas,
                                     [d_caps, float(bool(caps) and 2 * led > len(caps))]]))
+        if scan is not None:
+            scan.record(i, float(model_offsets_m(model, tip, axis, fiber_offset_m, d)[0]))
     return rows, ""
+
+
+def _measure_at(ctx: StepContext, q: np.ndarray, n_distances: int, settle_s: float,
+                speed_fraction: float, fiber_offset_m: float, extra_m: float
+                ) -> Generator[Any, Any, tuple[str, list[tuple[Distance, float]]]]:
+    """Move to ``q`` and take the tracker's distances there, the tracker
+    re-centred on the planned 1 mm plus ``extra_m`` (a probe's withdrawal)."""
+    status = yield from ctx.move_to(q, speed_fraction)
+    if status.state != "arrived":
+        return f"move: {status.state} {status.detail}", []
+    # Tool-to-tissue distances (the calibrated offset applied): the
+    # supervisor's distance interlocks are for the tip. With the offset
+    # left at 0 they compared the fibre distance, 0.3 mm longer on these
+    # probes: on the pig (--quick) a 394 um fibre reading only warned while
+    # the true tip was 87 um from tissue. Rows keep fibre distances.
+    ctx.sensor(ctx.results.get("refractive_index", 1.0), fiber_offset_m, 1.0e-3 + extra_m,
+               PLANNED_WINDOW_M + 0.5 * extra_m)
+    if not ctx.guarded:
+        yield from ctx.wait_s(FRESH_ASCAN_S)
+        ctx.guarded = True
+    yield from ctx.wait_s(settle_s)
+    got = yield from ctx.distances(n_distances)
+    return "", got
 
 
 # Columns of a _visit row: tip(3) axis(3) front distance, q(4), capsule distance, lens-led.
@@ -611,25 +682,65 @@ def fiber_offset(ctx: StepContext) -> Script:
 
 
 def equatorial_scan(ctx: StepContext) -> Script:
-    """Step 4: TSP-ordered waypoints at alpha = 3 deg, tracker running (Sec. IV-D)."""
-    from capsule_actors.fiber_calibration import tissue_points
-    from capsule_actors.tour import joint_costs, solve_local
+    """Step 4: waypoints at alpha = 3 deg, mapped outward, tracker running (Sec. IV-D).
 
-    alpha = float(ctx.config.get("scan_alpha_deg", 3.0))
+    Order (``scan_order``, default "outward"): bands of increasing lateral
+    distance from the V-scan cloud's footprint, a short tour in each
+    (:func:`capsule_actors.scan_outward.outward_order`); "tsp": one tour over
+    all. Stand-off (``scan_standoff_correction``, default true): before each
+    waypoint d3 is moved by the model error predicted from the capsule
+    distances already measured nearby (:class:`~capsule_actors.scan_outward.OutwardScan`).
+    """
+    from capsule_actors.fiber_calibration import tissue_points
+    from capsule_actors.scan_outward import (
+        NEIGHBOUR_RADIUS_ALPHA,
+        OutwardScan,
+        default_band_width_m,
+        outward_bands,
+        outward_keys,
+        outward_order,
+    )
+    from capsule_actors.tour import joint_costs, path_cost, solve_local
+
+    cfg = ctx.config
+    alpha = float(cfg.get("scan_alpha_deg", 3.0))
     wp = _waypoints(ctx, alpha)
     if wp.count < 3:
         return False, f"only {wp.count} scanning waypoints at {alpha:g} deg", {}
     yield ("joints",)
+    capsule, pupil = _scene(ctx)
+    keys = outward_keys(wp.target_in_oct_m, ctx.results.get("pc_cloud"), pupil.center_m,
+                        pupil.axis)
     # solve_local, not fast_tsp: fast_tsp works to a wall-clock budget with its
     # own seeds, so a run and its replay (or two runs) could order differently.
-    tour = solve_local(joint_costs(ctx.q_now(), wp.q), wp.q)
+    q0 = ctx.q_now()
+    width = float(cfg.get("scan_band_width_m", default_band_width_m(wp.target_in_oct_m)))
+    if cfg.get("scan_order", "outward") == "tsp":
+        tour = solve_local(joint_costs(q0, wp.q), wp.q)
+    else:
+        tour = outward_order(q0, wp.q, outward_bands(keys, width))
     order = np.asarray(tour.order)
-    cap = int(ctx.config.get("scan_max_waypoints", 10_000))
-    order = order[:cap]
+    cap = int(cfg.get("scan_max_waypoints", 10_000))
+    # A capped outward scan (--quick) takes every k-th waypoint of the order:
+    # still outward, over all bands; the neighbourhood grows with the spacing.
+    # ("tsp": the first ones, as before.)
+    thinning = 1.0
+    if cfg.get("scan_order", "outward") == "tsp":
+        order = order[:cap]
+    elif order.size > cap:
+        thinning = order.size / max(cap, 1)
+        order = order[np.unique(np.linspace(0, order.size - 1, cap).astype(int))]
     offset = ctx.results.get("fiber_offset_m", 0.0)
+    scan = None
+    if cfg.get("scan_standoff_correction", True):
+        spacing = float(np.sqrt(thinning))
+        scan = OutwardScan(wp.q[order], keys[order],
+                           radius_rad=NEIGHBOUR_RADIUS_ALPHA * float(np.deg2rad(alpha)) * spacing,
+                           band_width_m=width * spacing, limits=ctx.limits)
     yield from ctx.switch_to(1)
     # Neighbouring waypoints are 3 deg apart: short hops; 0.1 s settle, 3 A-scans.
-    rows, err = yield from _visit(ctx, wp.q[order], 3, SCAN_SETTLE_S, 0.8, offset)
+    rows, err = yield from _visit(ctx, wp.q[order], 3, SCAN_SETTLE_S, 0.8, offset, scan, capsule,
+                                  float(np.deg2rad(alpha)))
     ctx.sensor(ctx.results.get("refractive_index", 1.0), offset)
     if err:
         return False, err, {}
@@ -644,10 +755,18 @@ def equatorial_scan(ctx: StepContext) -> Script:
     ctx.results["intraocular_points"] = pts
     ctx.results["scan_rows"] = r
     ctx.results["scan_fiber_offset_m"] = offset
-    return True, "", {"waypoints": int(wp.count), "visited": int(order.size),
-                      "measured": len(rows), "capsule_points": int(ok.sum()),
-                      "lens_led": int((r[:, ROW_LENS_LED] > 0.5).sum()),
-                      "tour_cost": float(tour.cost), "tour_method": tour.method}
+    figures: dict[str, Any] = {
+        "waypoints": int(wp.count), "visited": int(order.size), "measured": len(rows),
+        "capsule_points": int(ok.sum()), "lens_led": int((r[:, ROW_LENS_LED] > 0.5).sum()),
+        # the path visited (the whole tour's cost when not capped)
+        "tour_cost": path_cost(joint_costs(q0, wp.q), order + 1), "tour_method": tour.method,
+        "standoff_correction": scan is not None,
+        # The tool-to-tissue distance the tracker measured at the poses (front).
+        "min_measured_standoff_m": float(np.nanmin(r[:, ROW_FRONT] + offset)) if len(r)
+        else None}
+    if scan is not None:
+        figures.update({f"standoff_{k}": v for k, v in scan.figures().items()})
+    return True, "", figures
 
 
 # ---------------------------------------------------------------- step 5

@@ -41,6 +41,18 @@ def test_every_step_runs(tiny_run):
     assert t["true_mean_abs_error_um"] < 100  # holding 1 mm during the sweep
 
 
+def test_scan_maps_outward_and_reports_its_correction(tiny_run):
+    summary, _ = tiny_run
+    f = summary["step_figures"]["equatorial_scan"]
+    assert f["tour_method"].startswith("outward:")
+    assert f["visited"] == TINY["scan_max_waypoints"] and f["capsule_points"] >= 3
+    assert f["standoff_correction"] and f["standoff_predicted"] >= 1
+    # The phantom's V-scan model is good to ~30 um: the correction stays small.
+    assert f["standoff_max_correction_m"] < 0.2e-3
+    assert 0.5e-3 < f["min_measured_standoff_m"] < 1.5e-3
+    assert summary["scan_truth"]["true_min_distance_um"] > 500
+
+
 def test_recording_replays_and_covers_every_actor(tiny_run):
     _, out = tiny_run
     verify_recording(out)
