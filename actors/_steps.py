@@ -538,7 +538,10 @@ def _visit(ctx: StepContext, q_list: np.ndarray, n_distances: int, settle_s: flo
     from capsule_actors.scan_outward import model_offsets_m, transit_poses
 
     rows = []
-    prev = None
+    # From where the arm is: after a retract (2 mm back at the periphery) the
+    # restarted scan's first hop, to the centre, crossed the bag at depth
+    # (pig, full run: a retract 0.25 s after the restart).
+    prev = None if scan is None else ctx.q_now()
     for i, q_plan in enumerate(q_list):
         q = q_plan if scan is None else scan.pose(i)
         if q is None:
