@@ -752,15 +752,27 @@ def fiber_offset(ctx: StepContext) -> Script:
 # ---------------------------------------------------------------- step 4
 
 
+# The outward, self-correcting scan is opt-in (procedure config ``scan_order =
+# "outward"``, ``scan_standoff_correction = True``): on the phantom it is no
+# worse (full run: model after the update 13.2 vs 14.1 um, cleaning 96.7 %),
+# but on the pig (full run, seed 2, index gate loosened) the scan completed
+# while the simulator's true tool-to-tissue distance reached -225 um (two
+# retracts) where the TSP scan aborts after three retracts. Until that is
+# understood and measured safe the default is the TSP scan (docs/planning.md).
+SCAN_ORDER_DEFAULT = "tsp"
+SCAN_STANDOFF_CORRECTION_DEFAULT = False
+
+
 def equatorial_scan(ctx: StepContext) -> Script:
     """Step 4: waypoints at alpha = 3 deg, mapped outward, tracker running (Sec. IV-D).
 
-    Order (``scan_order``, default "outward"): bands of increasing lateral
-    distance from the V-scan cloud's footprint, a short tour in each
-    (:func:`capsule_actors.scan_outward.outward_order`); "tsp": one tour over
-    all. Stand-off (``scan_standoff_correction``, default true): before each
-    waypoint d3 is moved by the model error predicted from the capsule
-    distances already measured nearby (:class:`~capsule_actors.scan_outward.OutwardScan`).
+    Order (``scan_order``, default :data:`SCAN_ORDER_DEFAULT`): "tsp", one
+    tour over all; "outward", bands of increasing lateral distance from the
+    V-scan cloud's footprint, a short tour in each
+    (:func:`capsule_actors.scan_outward.outward_order`). Stand-off
+    (``scan_standoff_correction``, default off): before each waypoint d3 is
+    moved by the model error predicted from the capsule distances already
+    measured nearby (:class:`~capsule_actors.scan_outward.OutwardScan`).
     """
     from capsule_actors.fiber_calibration import tissue_points
     from capsule_actors.scan_outward import (
@@ -786,7 +798,7 @@ def equatorial_scan(ctx: StepContext) -> Script:
     # own seeds, so a run and its replay (or two runs) could order differently.
     q0 = ctx.q_now()
     width = float(cfg.get("scan_band_width_m", default_band_width_m(wp.target_in_oct_m)))
-    if cfg.get("scan_order", "outward") == "tsp":
+    if cfg.get("scan_order", SCAN_ORDER_DEFAULT) == "tsp":
         tour = solve_local(joint_costs(q0, wp.q), wp.q)
     else:
         tour = outward_order(q0, wp.q, outward_bands(keys, width))
@@ -796,14 +808,14 @@ def equatorial_scan(ctx: StepContext) -> Script:
     # still outward, over all bands; the neighbourhood grows with the spacing.
     # ("tsp": the first ones, as before.)
     thinning = 1.0
-    if cfg.get("scan_order", "outward") == "tsp":
+    if cfg.get("scan_order", SCAN_ORDER_DEFAULT) == "tsp":
         order = order[:cap]
     elif order.size > cap:
         thinning = order.size / max(cap, 1)
         order = order[np.unique(np.linspace(0, order.size - 1, cap).astype(int))]
     offset = ctx.results.get("fiber_offset_m", 0.0)
     scan = None
-    if cfg.get("scan_standoff_correction", True):
+    if cfg.get("scan_standoff_correction", SCAN_STANDOFF_CORRECTION_DEFAULT):
         spacing = float(np.sqrt(thinning))
         scan = OutwardScan(wp.q[order], keys[order],
                            radius_rad=NEIGHBOUR_RADIUS_ALPHA * float(np.deg2rad(alpha)) * spacing,

@@ -12,7 +12,9 @@ from capsule_actors.runtime import read_recording, verify_recording
 from capsule_actors.scenario import load_scenario
 
 TINY = {"registration_poses": 4, "refractive_steps": 6, "fiber_poses": 4, "scan_alpha_deg": 8.0,
-        "scan_max_waypoints": 6, "cleaning_max_s": 3.0}
+        "scan_max_waypoints": 6, "cleaning_max_s": 3.0,
+        # the opt-in outward scan (the default is the TSP scan), so both are run
+        "scan_order": "outward", "scan_standoff_correction": True}
 
 
 @pytest.fixture(scope="module")
