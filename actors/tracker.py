@@ -31,7 +31,6 @@ from collections.abc import Iterable
 from capsule_actors.mapping import layer_edges
 from capsule_actors.messages import AScanBlock, Distance, Message, f32_array
 from capsule_actors.procedure import SensorConfig
-from capsule_actors.refraction import LENS_INDEX
 from capsule_actors.tracker import TrackerConfig, TrackerState, track
 
 
@@ -71,9 +70,8 @@ class Tracker:
                                  self.config)
             if layers is not None:
                 led = bool(layers.lens_led)
-                hint = res.optical_distance_m
-                capsule = res.distance_m + (max(layers.last_m - hint, 0.0) / LENS_INDEX
-                                            if led else 0.0) + self.fiber_offset_m
+                capsule = layers.capsule_distance_m(
+                    res.optical_distance_m, self.config.refractive_index) + self.fiber_offset_m
         return [("distance", Distance(stamp_ns=msg.stamp_ns, seq=msg.seq,
                                       distance_m=res.distance_m + self.fiber_offset_m,
                                       found=res.found, window_m=self.state.window_half_width_m,

@@ -363,6 +363,15 @@ class LayerEdges:
     last_m: float
     lens_led: bool
 
+    def capsule_distance_m(self, hint_optical_m: float, medium_index: float) -> float:
+        """Physical distance to the capsule for the tracker find at ``hint_optical_m``:
+        the medium walked at ``medium_index``, a leading lens layer at
+        :data:`~capsule_actors.refraction.LENS_INDEX`."""
+        d = hint_optical_m / medium_index
+        if self.lens_led:
+            d += max(self.last_m - hint_optical_m, 0.0) / LENS_INDEX
+        return d
+
 
 def layer_edges(samples: ArrayLike, sample_spacing_m: float, optical_hint_m: float,
                 config: TrackerConfig) -> LayerEdges | None:
@@ -522,8 +531,7 @@ def simulate_mapping(
                 if layers is None:
                     continue
                 if layers.lens_led:  # the lens layer walked at its index
-                    hint = last.optical_distance_m
-                    d = hint / n_med + max(layers.last_m - hint, 0.0) / LENS_INDEX
+                    d = layers.capsule_distance_m(last.optical_distance_m, n_med)
                     led += 1
             dist.append(d)
             if len(dist) >= found_per_waypoint:
