@@ -39,7 +39,7 @@ Failure
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -57,6 +57,8 @@ class PlanRequest(Message, frozen=True):
 
     ``capsule_rotation`` and ``oct_from_base`` are row-major 3x3 / 4x4.
     """
+
+    schema_id: ClassVar[str] = "capsule_actors.actors.planner.PlanRequest"
 
     request_id: int
     kind: str
@@ -77,6 +79,8 @@ class PlanRequest(Message, frozen=True):
 
 class PlannedTrajectory(Message, frozen=True):
     """The plan: set-points (float64 LE rows of 4) and what they achieve."""
+
+    schema_id: ClassVar[str] = "capsule_actors.actors.planner.PlannedTrajectory"
 
     request_id: int
     kind: str

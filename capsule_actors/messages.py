@@ -24,6 +24,11 @@ class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=T
 
     # Bumped when a type's fields change incompatibly; part of the schema name.
     schema_version: ClassVar[int] = 1
+    # The type's name on the wire (MCAP schema name without the version). Every
+    # concrete message sets its own and keeps it forever: moving or renaming the
+    # class must not change a recording. Existing ids are the module paths the
+    # types had when the ids were frozen; they are names now, not import paths.
+    schema_id: ClassVar[str] = ""
 
 
 def f32_bytes(values: np.ndarray) -> bytes:
@@ -47,6 +52,8 @@ class AScanBlock(Message, frozen=True):
     geometric). ``lines_averaged`` raw lines were averaged into it.
     """
 
+    schema_id: ClassVar[str] = "capsule_actors.messages.AScanBlock"
+
     seq: int
     sample_spacing_m: float
     lines_averaged: int
@@ -55,6 +62,8 @@ class AScanBlock(Message, frozen=True):
 
 class JointState(Message, frozen=True):
     """Measured joint positions of the RCM arm (encoders) and the XYZ stage."""
+
+    schema_id: ClassVar[str] = "capsule_actors.messages.JointState"
 
     theta1_rad: float
     theta2_rad: float
@@ -70,11 +79,15 @@ class JointState(Message, frozen=True):
 class Pressure(Message, frozen=True):
     """Intraocular pressure reading."""
 
+    schema_id: ClassVar[str] = "capsule_actors.messages.Pressure"
+
     iop_pa: float
 
 
 class SwitchState(Message, frozen=True):
     """Optical switch channel as echoed by the device (1 = intraocular, 2 = transpupillary)."""
+
+    schema_id: ClassVar[str] = "capsule_actors.messages.SwitchState"
 
     channel: int
 
@@ -95,6 +108,8 @@ class Distance(Message, frozen=True):
     made before these fields existed).
     """
 
+    schema_id: ClassVar[str] = "capsule_actors.messages.Distance"
+
     seq: int
     distance_m: float
     found: bool
@@ -106,6 +121,8 @@ class Distance(Message, frozen=True):
 class DistanceEstimate(Message, frozen=True):
     """Kalman-smoothed distance and its rate, with the filter's 1-sigma."""
 
+    schema_id: ClassVar[str] = "capsule_actors.messages.DistanceEstimate"
+
     distance_m: float
     velocity_m_s: float
     sigma_m: float
@@ -115,6 +132,8 @@ class DistanceEstimate(Message, frozen=True):
 class JointCommand(Message, frozen=True):
     """Position set-point for the arm, as requested by the controller or planner."""
 
+    schema_id: ClassVar[str] = "capsule_actors.messages.JointCommand"
+
     theta1_rad: float
     theta2_rad: float
     d3_m: float
@@ -123,11 +142,15 @@ class JointCommand(Message, frozen=True):
 
 
 class SwitchCommand(Message, frozen=True):
+    schema_id: ClassVar[str] = "capsule_actors.messages.SwitchCommand"
+
     channel: int
 
 
 class SafetyEvent(Message, frozen=True):
     """A supervisor decision: ``level`` is "info", "warn", "retract" or "fault"."""
+
+    schema_id: ClassVar[str] = "capsule_actors.messages.SafetyEvent"
 
     level: str
     reason: str
@@ -136,6 +159,8 @@ class SafetyEvent(Message, frozen=True):
 
 class OperatorCommand(Message, frozen=True):
     """An operator request: "start", "pause", "resume", "abort"."""
+
+    schema_id: ClassVar[str] = "capsule_actors.messages.OperatorCommand"
 
     command: str
     argument: str = ""
@@ -160,6 +185,8 @@ class Volume(Message, frozen=True, kw_only=True):
     as found), so recordings made before they existed still decode; they
     precede ``voxels``, which stays the one large trailing field.
     """
+
+    schema_id: ClassVar[str] = "capsule_actors.messages.Volume"
 
     seq: int
     shape: tuple[int, int, int]

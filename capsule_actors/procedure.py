@@ -20,6 +20,7 @@ fit requests to the calibrator / modeller, and the procedure's status.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import ClassVar
 
 import numpy as np
 
@@ -177,6 +178,8 @@ class MotionRequest(Message, frozen=True):
     ``distance_control``), or "stop".
     """
 
+    schema_id: ClassVar[str] = "capsule_actors.procedure.MotionRequest"
+
     request_id: int
     mode: str
     theta1_rad: float = 0.0
@@ -192,6 +195,8 @@ class MotionRequest(Message, frozen=True):
 class MotionStatus(Message, frozen=True):
     """Controller -> procedure: ``state`` is "arrived", "finished", "refused" or "aborted"."""
 
+    schema_id: ClassVar[str] = "capsule_actors.procedure.MotionStatus"
+
     request_id: int
     state: str
     detail: str = ""
@@ -204,6 +209,8 @@ class ProcedureStatus(Message, frozen=True):
     distance and stale-A-scan interlocks are armed.
     """
 
+    schema_id: ClassVar[str] = "capsule_actors.procedure.ProcedureStatus"
+
     phase: str
     step: str
     step_states: tuple[str, ...]
@@ -214,6 +221,8 @@ class ProcedureStatus(Message, frozen=True):
 
 class StepReport(Message, frozen=True):
     """The outcome of one step with its measured figures (JSON text, SI)."""
+
+    schema_id: ClassVar[str] = "capsule_actors.procedure.StepReport"
 
     step: str
     ok: bool
@@ -230,6 +239,8 @@ class SensorConfig(Message, frozen=True):
     half-width ``window_m`` (physical; 0: the tracker's widest window).
     """
 
+    schema_id: ClassVar[str] = "capsule_actors.procedure.SensorConfig"
+
     refractive_index: float
     fiber_offset_m: float
     expected_distance_m: float = 0.0
@@ -238,6 +249,8 @@ class SensorConfig(Message, frozen=True):
 
 class SwitchRequest(Message, frozen=True):
     """Procedure -> acquisition: which OCT head the engine should read."""
+
+    schema_id: ClassVar[str] = "capsule_actors.procedure.SwitchRequest"
 
     channel: int
 
@@ -248,6 +261,8 @@ class VolumeRequest(Message, frozen=True):
     ``z_actuator_m``: move the scan window there first (a deeper volume, e.g.
     a gel-filled eye's capsule below the first window); None: where it is.
     """
+
+    schema_id: ClassVar[str] = "capsule_actors.procedure.VolumeRequest"
 
     request_id: int
     z_actuator_m: float | None = None
@@ -269,6 +284,8 @@ class FitRequest(Message, frozen=True):
     """Procedure -> calibrator / modeller: fit ``kind`` to ``data`` (float64 rows of
     ``columns``) with ``params_json`` (JSON object, SI)."""
 
+    schema_id: ClassVar[str] = "capsule_actors.procedure.FitRequest"
+
     request_id: int
     kind: str
     columns: int
@@ -280,6 +297,8 @@ class FitRequest(Message, frozen=True):
 
 class FitResult(Message, frozen=True):
     """The fit's outcome; ``values_json`` holds its results (JSON object, SI)."""
+
+    schema_id: ClassVar[str] = "capsule_actors.procedure.FitResult"
 
     request_id: int
     kind: str

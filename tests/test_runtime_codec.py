@@ -76,3 +76,25 @@ def test_decode_rejects_malformed_msgpack(data: bytes) -> None:
 def test_unknown_or_untrusted_schema_names_are_rejected(name: str) -> None:
     with pytest.raises(DecodeError):
         type_from_schema_name(name)
+
+
+def test_every_message_type_has_its_own_stable_schema_id() -> None:
+    from capsule_actors.runtime.codec import message_types
+
+    table = message_types()
+    assert len(table) >= 25
+    for schema_id, cls in table.items():
+        assert cls.schema_id == schema_id
+        assert type_from_schema_name(schema_name(cls)) is cls
+    # Frozen names: recordings made before the modules moved still resolve.
+    assert table["capsule_actors.procedure.ProcedureStatus"].__name__ == "ProcedureStatus"
+    assert table["capsule_actors.messages.Volume"].__name__ == "Volume"
+
+
+def test_a_schema_name_is_looked_up_not_imported() -> None:
+    import sys
+
+    assert "capsule_actors.lab_nope" not in sys.modules
+    with pytest.raises(DecodeError, match="not a message type"):
+        type_from_schema_name("capsule_actors.lab_nope.Thing/v1")
+    assert "capsule_actors.lab_nope" not in sys.modules

@@ -20,7 +20,7 @@ import time
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import anyio
 import numpy as np
@@ -40,6 +40,8 @@ DRAIN_TIMEOUT_S = 120.0
 
 class Hop(Message, frozen=True):
     """A benchmark message: ``origin_ns`` is when the feed published it."""
+
+    schema_id: ClassVar[str] = "capsule_actors.runtime.bench.Hop"
 
     seq: int
     origin_ns: int

@@ -3,8 +3,10 @@
 Every message type encodes to plain MessagePack (msgspec) and has a JSON Schema
 (``msgspec.json.schema``) that the recorder stores as the MCAP channel schema,
 so a recording is self-describing. The schema name is
-``<module>.<TypeName>/v<schema_version>``; :func:`type_from_schema_name` maps
-it back to the class when a recording is replayed.
+``<schema_id>/v<schema_version>``: ``schema_id`` is a stable name each message
+class declares (independent of where the class lives), and
+:func:`type_from_schema_name` maps it back to the class through a table of the
+project's message types; a name in a file is never imported.
 
 Decoding validates: a payload that is not valid MessagePack, has a wrong field
 type, a missing field or an unknown field raises
@@ -15,7 +17,6 @@ from __future__ import annotations
 
 import importlib
 import json
-import sys
 from typing import Any
 
 import msgspec
@@ -31,12 +32,23 @@ MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 # Modules a recording may name as the home of a message type. Anything else
 # must already be imported (a recording must not make us import arbitrary code).
 TRUSTED_MODULE_PREFIX = "capsule_actors"
+# The project's modules that define message types: imported (a fixed list, never
+# a name from a file) before a schema name is looked up, so every type of the
+# product, the runtime and its demos is in the table.
+MESSAGE_MODULES: tuple[str, ...] = (
+    "capsule_actors.messages",
+    "capsule_actors.procedure",
+    "capsule_actors.runtime.records",
+    "capsule_actors.runtime.demo",
+    "capsule_actors.runtime.bench",
+    "capsule_actors.actors.planner",
+)
 
 # Message types with one large trailing bytes field, by "module.Type": the recorder
 # stores that field packed (runtime._writer.pack_tail; read_recording restores the
 # exact bytes) and live runs encode them off the loop. Kept here, not on the
 # message classes, so messages.py stays what the algorithms see.
-BULK_BYTES_FIELDS: dict[str, str] = {"capsule_actors.messages.Volume": "voxels"}
+BULK_BYTES_FIELDS: dict[str, str] = {"capsule_actors.messages.Volume": "voxels"}  # by schema_id
 
 _ENCODER = msgspec.msgpack.Encoder()
 _DECODERS: dict[type[Message], msgspec.msgpack.Decoder[Any]] = {}
@@ -72,9 +84,8 @@ def decode(msg_type: type[Message], data: bytes) -> Message:
 
 
 def schema_name(msg_type: type[Message]) -> str:
-    """The MCAP schema name of a type: ``module.TypeName/v<schema_version>``."""
-    _check_message_type(msg_type)
-    return f"{msg_type.__module__}.{msg_type.__qualname__}/v{msg_type.schema_version}"
+    """The MCAP schema name of a type: ``schema_id/v<schema_version>``."""
+    return f"{_schema_id(msg_type)}/v{msg_type.schema_version}"
 
 
 def json_schema(msg_type: type[Message]) -> bytes:
@@ -89,30 +100,44 @@ def json_schema(msg_type: type[Message]) -> bytes:
     return json.dumps(schema, sort_keys=True, separators=(",", ":")).encode()
 
 
+def message_types() -> dict[str, type[Message]]:
+    """Every message type of the project by ``schema_id`` (imports :data:`MESSAGE_MODULES`).
+
+    Raises
+    ------
+    TypeError
+        Two classes declare the same ``schema_id`` (a programming error).
+    """
+    for module_name in MESSAGE_MODULES:
+        importlib.import_module(module_name)
+    table: dict[str, type[Message]] = {}
+    pending: list[type[Message]] = list(Message.__subclasses__())
+    while pending:
+        cls = pending.pop()
+        pending.extend(cls.__subclasses__())
+        if not cls.schema_id:
+            continue
+        other = table.setdefault(cls.schema_id, cls)
+        if other is not cls:
+            raise TypeError(f"schema_id {cls.schema_id!r} declared by {other!r} and {cls!r}")
+    return table
+
+
 def type_from_schema_name(name: str) -> type[Message]:
     """Resolve a schema name written by :func:`schema_name` back to its class.
 
     Raises
     ------
     DecodeError
-        The name is malformed, its module is not trusted, the type does not
-        exist, is not a Message, or its version differs from the recorded one.
+        The name is malformed, names no message type of the project, or its
+        version differs from the recorded one.
     """
-    path, sep, version = name.rpartition("/v")
-    module_name, dot, qualname = path.rpartition(".")
-    if not sep or not dot or not version.isdigit():
-        raise DecodeError(f"schema name {name!r} is not of the form module.Type/vN")
-    if module_name not in sys.modules and not (
-        module_name == TRUSTED_MODULE_PREFIX or module_name.startswith(TRUSTED_MODULE_PREFIX + ".")
-    ):
-        raise DecodeError(f"schema {name!r}: module {module_name!r} is not trusted")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise DecodeError(f"schema {name!r}: cannot import {module_name!r}") from exc
-    msg_type = getattr(module, qualname, None)
-    if not (isinstance(msg_type, type) and issubclass(msg_type, Message)):
-        raise DecodeError(f"schema {name!r}: {qualname!r} is not a Message type")
+    schema_id, sep, version = name.rpartition("/v")
+    if not sep or not schema_id or not version.isdigit():
+        raise DecodeError(f"schema name {name!r} is not of the form name/vN")
+    msg_type = message_types().get(schema_id)
+    if msg_type is None:
+        raise DecodeError(f"schema {name!r}: not a message type of this project")
     if msg_type.schema_version != int(version):
         raise DecodeError(
             f"schema {name!r}: recorded version {version}, code has {msg_type.schema_version}"
@@ -122,7 +147,14 @@ def type_from_schema_name(name: str) -> type[Message]:
 
 def bulk_field(msg_type: type[Message]) -> str | None:
     """The large trailing bytes field of ``msg_type`` (:data:`BULK_BYTES_FIELDS`), if any."""
-    return BULK_BYTES_FIELDS.get(f"{msg_type.__module__}.{msg_type.__qualname__}")
+    return BULK_BYTES_FIELDS.get(_schema_id(msg_type))
+
+
+def _schema_id(msg_type: type[Message]) -> str:
+    _check_message_type(msg_type)
+    if not msg_type.schema_id:
+        raise TypeError(f"{msg_type.__qualname__} declares no schema_id")
+    return msg_type.schema_id
 
 
 def _check_message_type(msg_type: type[Message]) -> None:

@@ -8,6 +8,7 @@ accumulator. The golden recording in ``recordings/`` comes from
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import ClassVar
 
 from capsule_actors.messages import Message
 from capsule_actors.runtime.graph import Graph, restart
@@ -24,17 +25,23 @@ SINK_CAPACITY = 4
 class Sample(Message, frozen=True):
     """A simulated measurement (a stand-in for an A-scan-derived distance)."""
 
+    schema_id: ClassVar[str] = "capsule_actors.runtime.demo.Sample"
+
     seq: int
     value_m: float
 
 
 class Scaled(Message, frozen=True):
+    schema_id: ClassVar[str] = "capsule_actors.runtime.demo.Scaled"
+
     seq: int
     value_m: float
 
 
 class Summary(Message, frozen=True):
     """Mean of the samples since the previous tick."""
+
+    schema_id: ClassVar[str] = "capsule_actors.runtime.demo.Summary"
 
     tick_seq: int
     count: int

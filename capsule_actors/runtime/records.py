@@ -6,6 +6,8 @@ channels whose topics start with ``_rt/``.
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 from capsule_actors.messages import Message
 
 RUNTIME_TOPIC_PREFIX = "_rt/"
@@ -16,6 +18,8 @@ SUPERVISION_TOPIC = "_rt/supervision"
 
 class Tick(Message, frozen=True):
     """A timer firing; ``stamp_ns`` is the scheduled time, ``seq`` counts from 0."""
+
+    schema_id: ClassVar[str] = "capsule_actors.runtime.records.Tick"
 
     seq: int
     period_ns: int
@@ -29,6 +33,8 @@ class Consumed(Message, frozen=True):
     message (its MCAP channel topic and sequence).
     """
 
+    schema_id: ClassVar[str] = "capsule_actors.runtime.records.Consumed"
+
     seq: int
     topic: str
     topic_seq: int
@@ -40,6 +46,8 @@ class Drop(Message, frozen=True):
     ``policy`` is the edge's overflow policy; ``dropped_total`` counts drops on
     this (topic, subscriber) edge including this one.
     """
+
+    schema_id: ClassVar[str] = "capsule_actors.runtime.records.Drop"
 
     topic: str
     topic_seq: int
@@ -54,6 +62,8 @@ class SupervisionEvent(Message, frozen=True):
     ``consumed_seq`` is the consumption whose handler raised; ``attempt`` is the
     restart number (1-based) or the failure count on escalation.
     """
+
+    schema_id: ClassVar[str] = "capsule_actors.runtime.records.SupervisionEvent"
 
     actor: str
     action: str
