@@ -23,7 +23,7 @@ import numpy as np
 
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
 from capsule_actors.messages import Distance, JointState, Message, SwitchState
-from capsule_actors.procedure import (
+from capsule_actors.procedure.machine import (
     FitRequest,
     FitResult,
     MotionRequest,
@@ -259,7 +259,7 @@ def registration(ctx: StepContext) -> Script:
 
 
 def _register(ctx: StepContext) -> Script:
-    from capsule_actors.registration import choose_registration_poses
+    from capsule_actors.calibration.registration import choose_registration_poses
 
     cfg = ctx.config
     ctx.params = KinematicParams.nominal()  # a restarted step selects and fits from nominal
@@ -309,7 +309,7 @@ def _register(ctx: StepContext) -> Script:
 def _calibrate(ctx: StepContext, rows: np.ndarray, joints: np.ndarray) -> dict[str, Any]:
     """Joint registration + kinematic calibration on the registration poses.
 
-    :func:`capsule_actors.registration.calibrate_kinematics` (a pure,
+    :func:`capsule_actors.calibration.registration.calibrate_kinematics` (a pure,
     deterministic fit, milliseconds) refines ``oct_from_base`` together with
     the link parameters the poses identify; every later step uses both
     (``ctx.params``). Measured in the planner's simulation: intraocular
@@ -317,7 +317,7 @@ def _calibrate(ctx: StepContext, rows: np.ndarray, joints: np.ndarray) -> dict[s
     docs/planning.md. When the fit fails, the nominal links and the plain
     registration stay, and the figures say so.
     """
-    from capsule_actors.registration import calibrate_kinematics, register_robot_to_oct
+    from capsule_actors.calibration.registration import calibrate_kinematics, register_robot_to_oct
 
     if not ctx.config.get("kinematic_calibration", True):
         return {"kinematics": "nominal", "kinematics_reason": "disabled by config"}
@@ -380,7 +380,7 @@ def _passes(n_steps: int, n_passes: int) -> list[list[int]]:
 def _approach(ctx: StepContext, n_steps: int) -> Generator[Any, Any, str]:
     """Bounded approach to <= APPROACH_OPTICAL_M optical of the tissue the probe
     aims at, leaving d3 room for the sweep; the reason it failed, or ""."""
-    from capsule_actors.refractive_calibration import STEP_M
+    from capsule_actors.calibration.refractive_index import STEP_M
 
     for _ in range(APPROACH_MAX_MOVES):
         got = yield from ctx.distances()
@@ -416,7 +416,7 @@ def _refractive_pass(ctx: StepContext, order: list[int], d3_start: float,
     """Visit ``order`` (step indices); append every distance as (t_s, d3_m,
     optical_m) to ``rows`` (time stamps strictly increasing) and the steps that
     gave one to ``seen``; "" or the reason the pass stopped."""
-    from capsule_actors.refractive_calibration import STEP_M
+    from capsule_actors.calibration.refractive_index import STEP_M
 
     n_per_step = int(ctx.config.get("refractive_distances_per_step",
                                     REFRACTIVE_DISTANCES_PER_STEP))
@@ -440,7 +440,7 @@ def _refractive_pass(ctx: StepContext, order: list[int], d3_start: float,
 def _refractive_sweep(ctx: StepContext, n_steps: int
                       ) -> Generator[Any, Any, tuple[bool, str, dict[str, Any]]]:
     """The d3 passes and the fits after each, until the index is certain enough."""
-    from capsule_actors.refractive_calibration import MAX_MOTION_POINTS
+    from capsule_actors.calibration.refractive_index import MAX_MOTION_POINTS
 
     cfg = ctx.config
     max_rel = float(cfg.get("refractive_max_rel_std", REFRACTIVE_MAX_REL_STD))
@@ -485,11 +485,11 @@ def refractive_calibration(ctx: StepContext) -> Script:
     tracker distances at each; every distance goes to the calibrator with its
     time stamp, rows ``(t_s, d3_m, optical_m)``, for the fit that separates
     the index from tissue motion
-    (:func:`capsule_actors.refractive_calibration.fit_refractive_index_motion`).
+    (:func:`capsule_actors.calibration.refractive_index.fit_refractive_index_motion`).
     While the index is more uncertain than ``REFRACTIVE_MAX_REL_STD`` the
     positions are visited again (:func:`_passes`), at most
     ``REFRACTIVE_MAX_PASSES`` times, and refitted with all samples."""
-    from capsule_actors.refractive_calibration import N_STEPS
+    from capsule_actors.calibration.refractive_index import N_STEPS
 
     n_steps = int(ctx.config.get("refractive_steps", N_STEPS))
     yield from ctx.switch_to(1)
@@ -518,7 +518,7 @@ def refractive_calibration(ctx: StepContext) -> Script:
 def pc_modelling(ctx: StepContext) -> Script:
     """Step 2: V-scan, segmentation, Snell/Fermat correction, ellipsoid fit (Sec. IV-B).
 
-    As the imaging experiments do (:func:`capsule_actors.experiments.spatial_calibration`):
+    As the imaging experiments do (:func:`capsule_actors.lab.experiments.spatial_calibration`):
     while the capsule's A-scans run out of the window in more than
     ``MAX_TRUNCATED_FRACTION`` of its columns (what was found may be lens
     material with the capsule below the window: a gel-filled eye), the step
@@ -526,7 +526,7 @@ def pc_modelling(ctx: StepContext) -> Script:
     each, and the modeller stitches them; a failed deeper attempt keeps the
     last good fit.
     """
-    from capsule_actors.experiments import MAX_EXTRA_VOLUMES, MAX_TRUNCATED_FRACTION
+    from capsule_actors.lab.experiments import MAX_EXTRA_VOLUMES, MAX_TRUNCATED_FRACTION
 
     cfg = ctx.config
     n_medium = ctx.results.get("refractive_index", 1.0)
@@ -561,7 +561,7 @@ def pc_modelling(ctx: StepContext) -> Script:
 
 def _scene(ctx: StepContext) -> tuple[Any, Any]:
     from capsule_actors.geometry import Ellipsoid
-    from capsule_actors.waypoints import PupilAperture
+    from capsule_actors.planning.waypoints import PupilAperture
 
     v = ctx.results["capsule"]
     capsule = Ellipsoid(np.array(v["center_m"]), np.array(v["radii_m"]),
@@ -573,7 +573,7 @@ def _scene(ctx: StepContext) -> tuple[Any, Any]:
 
 
 def _waypoints(ctx: StepContext, alpha_deg: float) -> Any:
-    from capsule_actors.waypoints import WaypointConfig, generate_waypoints
+    from capsule_actors.planning.waypoints import WaypointConfig, generate_waypoints
 
     capsule, pupil = _scene(ctx)
     return generate_waypoints(capsule, pupil, ctx.results["oct_from_base"], ctx.params,
@@ -596,14 +596,14 @@ def _visit(ctx: StepContext, q_list: np.ndarray, n_distances: int, settle_s: flo
     rows (tip_oct, axis_oct, distance, q). The distance interlocks are armed from
     the first arrival on (the transit from elsewhere is not near tissue).
 
-    With ``scan`` (:class:`capsule_actors.scan_outward.OutwardScan` over
+    With ``scan`` (:class:`capsule_actors.planning.scan_outward.OutwardScan` over
     ``q_list``) each pose is first moved along the shaft by the model error
     predicted from the poses already measured (None: skipped); where the
     prediction is not trusted the pose is probed first, further back, and
     placed from what the probe measured; long hops go withdrawn
-    (:func:`~capsule_actors.scan_outward.transit_poses`); the offset measured
+    (:func:`~capsule_actors.planning.scan_outward.transit_poses`); the offset measured
     against ``model`` is recorded for the next poses."""
-    from capsule_actors.scan_outward import model_offsets_m, transit_poses
+    from capsule_actors.planning.scan_outward import model_offsets_m, transit_poses
 
     rows = []
     # From where the arm is: after a retract (2 mm back at the periphery) the
@@ -704,12 +704,12 @@ def _capsule_distances(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     structure, behind residual lens material), so the A-scan distances fitted
     against it and turned into capsule points must be to the same surface:
     the last layer the tracker actor reports (``Distance.capsule_distance_m``).
-    As in the planner's mapping (:func:`capsule_actors.mapping.simulate_mapping`):
+    As in the planner's mapping (:func:`capsule_actors.lab.mapping.simulate_mapping`):
     when most poses see lens material in front of the capsule, the lens lines
     the bag, so a pose without it saw a lens front whose capsule was not
     resolved: not a capsule distance (False in the mask).
     """
-    from capsule_actors.mapping import capsule_resolved
+    from capsule_actors.lab.mapping import capsule_resolved
 
     d = rows[:, ROW_CAPSULE]
     return d, capsule_resolved(np.isfinite(d), rows[:, ROW_LENS_LED] > 0.5)
@@ -720,7 +720,7 @@ def _capsule_distances(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def fiber_offset(ctx: StepContext) -> Script:
     """Step 3: d_tip from A-scans at pupillary poses vs the corrected V-scan (Sec. IV-C)."""
-    from capsule_actors.waypoints import REGION_PUPILLARY
+    from capsule_actors.planning.waypoints import REGION_PUPILLARY
 
     wp = _waypoints(ctx, float(ctx.config.get("fiber_alpha_deg", 3.0)))
     pupillary = np.flatnonzero(wp.region == REGION_PUPILLARY)
@@ -769,13 +769,13 @@ def equatorial_scan(ctx: StepContext) -> Script:
     Order (``scan_order``, default :data:`SCAN_ORDER_DEFAULT`): "tsp", one
     tour over all; "outward", bands of increasing lateral distance from the
     V-scan cloud's footprint, a short tour in each
-    (:func:`capsule_actors.scan_outward.outward_order`). Stand-off
+    (:func:`capsule_actors.planning.scan_outward.outward_order`). Stand-off
     (``scan_standoff_correction``, default off): before each waypoint d3 is
     moved by the model error predicted from the capsule distances already
-    measured nearby (:class:`~capsule_actors.scan_outward.OutwardScan`).
+    measured nearby (:class:`~capsule_actors.planning.scan_outward.OutwardScan`).
     """
-    from capsule_actors.fiber_calibration import tissue_points
-    from capsule_actors.scan_outward import (
+    from capsule_actors.calibration.fiber_offset import tissue_points
+    from capsule_actors.planning.scan_outward import (
         NEIGHBOUR_RADIUS_ALPHA,
         OutwardScan,
         default_band_width_m,
@@ -783,7 +783,7 @@ def equatorial_scan(ctx: StepContext) -> Script:
         outward_keys,
         outward_order,
     )
-    from capsule_actors.tour import joint_costs, path_cost, solve_local
+    from capsule_actors.planning.tour import joint_costs, path_cost, solve_local
 
     cfg = ctx.config
     alpha = float(cfg.get("scan_alpha_deg", 3.0))
@@ -871,13 +871,13 @@ def model_update(ctx: StepContext) -> Script:
 
 def cleaning(ctx: StepContext) -> Script:
     """Sinusoidal sweep with the PI distance loop holding 1 mm (Sec. VI-D)."""
-    from capsule_actors.cleaning import (
+    from capsule_actors.planning.cleaning import (
         CORRECTED_SENSITIVITY_RATE_PER_S,
         CORRECTED_SURFACE_SPEED_M_S,
         CleaningConfig,
         plan_cleaning,
     )
-    from capsule_actors.waypoints import WaypointConfig
+    from capsule_actors.planning.waypoints import WaypointConfig
 
     capsule, pupil = _scene(ctx)
     yield ("joints",)
@@ -936,9 +936,9 @@ def cleaning(ctx: StepContext) -> Script:
 
 def _axial_correction(ctx: StepContext, capsule: Any) -> Any:
     """The scan's measured-minus-modelled fibre distance per waypoint on the current
-    model (:class:`capsule_actors.mapping.AxialCorrection`), or None (no scan,
+    model (:class:`capsule_actors.lab.mapping.AxialCorrection`), or None (no scan,
     too few points, or ``axial_correction`` false in the config)."""
-    from capsule_actors.mapping import (
+    from capsule_actors.lab.mapping import (
         MIN_CORRECTION_POINTS,
         AxialCorrection,
         consistent_offsets,

@@ -26,7 +26,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from capsule_actors.messages import AScanBlock, Message, SwitchCommand, SwitchState, f32_array
-from capsule_actors.procedure import SwitchRequest
+from capsule_actors.procedure.machine import SwitchRequest
 
 INTRAOCULAR = 1
 TRANSPUPILLARY = 2

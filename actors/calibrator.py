@@ -8,17 +8,18 @@ Outputs
     ``fit_result_calibrator`` (FitResult).
 Kinds
     ``tooltip``: the next Volume whose ``seq`` equals the request id is searched
-    for the tool (:func:`capsule_actors.tooltip.detect_tooltip`); values
+    for the tool (:func:`capsule_actors.imaging.tooltip.detect_tooltip`); values
     ``tip_m``, ``axis``. ``registration``: rows ``p_o(3) z_o(3) p_b(3) z_b(3)``
-    -> :func:`capsule_actors.registration.register_robot_to_oct`; values
+    -> :func:`capsule_actors.calibration.registration.register_robot_to_oct`; values
     ``oct_from_base`` (16, row major), ``residual_rms_m``, ``orientation_rms_rad``,
     ``n_poses``. ``refractive_index``: rows ``t_s, d3_m, optical_distance_m``
     (every tracker distance) ->
-    :func:`capsule_actors.refractive_calibration.fit_refractive_index_motion`;
+    :func:`capsule_actors.calibration.refractive_index.fit_refractive_index_motion`;
     rows ``d3_m, optical_distance_m`` (per-step medians, recordings made before)
-    -> :func:`capsule_actors.refractive_calibration.fit_refractive_index`.
+    -> :func:`capsule_actors.calibration.refractive_index.fit_refractive_index`.
     ``fiber_offset``: rows ``tip(3) axis(3) distance`` (OCT frame) and the
-    reference cloud in ``data2`` -> :func:`capsule_actors.fiber_calibration.fit_fiber_offset`.
+    reference cloud in ``data2`` ->
+    :func:`capsule_actors.calibration.fiber_offset.fit_fiber_offset`.
 State
     Pending tooltip requests (id -> axis hint); at most 64.
 Timing budget
@@ -38,7 +39,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from capsule_actors.messages import Message, Volume
-from capsule_actors.procedure import FitRequest, FitResult, f8_array
+from capsule_actors.procedure.machine import FitRequest, FitResult, f8_array
 
 MAX_PENDING = 64
 OUT = "fit_result_calibrator"
@@ -77,7 +78,7 @@ class Calibrator:
                                 ok=ok, reason=reason, values_json=json.dumps(values)))]
 
     def _tooltip(self, vol: Volume, hint: list[float] | None, now_ns: int) -> FitResult:
-        from capsule_actors.tooltip import detect_tooltip
+        from capsule_actors.imaging.tooltip import detect_tooltip
 
         voxels = np.frombuffer(vol.voxels, dtype=np.uint8).reshape(vol.shape)
         det = detect_tooltip(voxels, vol.voxel_size_m, vol.origin_m, axis_hint=hint)
@@ -87,7 +88,7 @@ class Calibrator:
                          reason=det.reason, values_json=json.dumps(values))
 
     def _registration(self, msg: FitRequest, params: dict) -> tuple[bool, str, dict]:
-        from capsule_actors.registration import register_robot_to_oct
+        from capsule_actors.calibration.registration import register_robot_to_oct
 
         rows = f8_array(msg.data, 12)
         reg = register_robot_to_oct(rows[:, 0:3], rows[:, 3:6], rows[:, 6:9], rows[:, 9:12])
@@ -98,7 +99,7 @@ class Calibrator:
         return reg.ok, reg.reason, values
 
     def _refractive(self, msg: FitRequest, params: dict) -> tuple[bool, str, dict]:
-        from capsule_actors.refractive_calibration import (
+        from capsule_actors.calibration.refractive_index import (
             fit_refractive_index,
             fit_refractive_index_motion,
         )
@@ -124,7 +125,7 @@ class Calibrator:
             "drift_time_constant_s": _finite(mfit.drift_time_constant_s)}
 
     def _fiber(self, msg: FitRequest, params: dict) -> tuple[bool, str, dict]:
-        from capsule_actors.fiber_calibration import fit_fiber_offset
+        from capsule_actors.calibration.fiber_offset import fit_fiber_offset
 
         rows = f8_array(msg.data, 7)
         cloud = f8_array(msg.data2, 3)

@@ -10,7 +10,7 @@ Outputs
     ``motion_status`` (MotionStatus) back to the procedure.
 State
     The current request, the last commanded joints, the trajectory clock, the
-    PI state (:mod:`capsule_actors.distance_control`), the applied correction.
+    PI state (:mod:`capsule_actors.control.distance_control`), the applied correction.
 Timing budget
     Every 10 ms tick: one interpolation and one command; every 100 ms (10 Hz,
     the paper's outer-loop rate) one PI step. Well under 1 ms.
@@ -24,7 +24,7 @@ Failure
 Distance loop
     ``pi_config.structure`` "observer" (default): each new estimate moves the
     correction toward the feed-forward error measured at its A-scan's time
-    (:func:`capsule_actors.distance_control.ff_error_step`, from 0.64 s
+    (:func:`capsule_actors.control.distance_control.ff_error_step`, from 0.64 s
     histories of joint states and set-points); "pi": the 10 Hz PI as before.
     Measured in docs/distance_loop.md.
 """
@@ -37,7 +37,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from capsule_actors.distance_control import (
+from capsule_actors.control.distance_control import (
     ASCAN_PERIOD_S,
     DistanceControllerConfig,
     PIState,
@@ -55,7 +55,7 @@ from capsule_actors.messages import (
     Message,
     SafetyEvent,
 )
-from capsule_actors.procedure import MotionRequest, MotionStatus, f8_array
+from capsule_actors.procedure.machine import MotionRequest, MotionStatus, f8_array
 from capsule_actors.runtime.records import Tick
 
 TICK_PERIOD_S = 0.01  # 100 Hz set-points to the 1 kHz inner loop

@@ -9,19 +9,19 @@ Kinds
     ``pc_model``: the next ``params.volumes`` (default 1) Volumes whose ``seq``
     is the request id are stitched in depth (:func:`stitch_in_depth`: deeper
     windows of a gel-filled eye) and calibrated as the imaging experiments do
-    (:func:`capsule_actors.refraction.spatially_calibrate_vscan`: segmentation
+    (:func:`capsule_actors.imaging.refraction.spatially_calibrate_vscan`: segmentation
     with the display's edge-bias correction when the Volume carries its scale,
     cornea fit, every chamber piece corrected (Snell + Fermat, lens material
     at its index), the capsule the deepest bowl) with the calibrated medium index
     (``params.medium_index``, ``params.cornea_index``), the pupil estimated from
-    the iris (:func:`capsule_actors.capsule_model.estimate_pupil`) and the
+    the iris (:func:`capsule_actors.imaging.capsule_model.estimate_pupil`) and the
     posterior capsule fitted with an ellipsoid under the pupil prior. Values:
     ``center_m``, ``radii_m``, ``rotation`` (9), ``residual_rms_m``, ``n_points``,
     ``pupil_center_m``, ``pupil_axis``, ``pupil_radius_m``, ``n_volumes``,
     ``capsule_truncated_fraction`` (also on a failure); ``data`` = the
     corrected PC cloud (rows of 3, float64) for the fibre-offset fit.
     ``model_update``: rows of 3 intraocular capsule points (OCT frame) ->
-    :func:`capsule_actors.capsule_model.update_capsule_fit` on the kept fit.
+    :func:`capsule_actors.imaging.capsule_model.update_capsule_fit` on the kept fit.
 State
     The last capsule fit (so an update reuses its points, weights and prior);
     pending V-scan requests.
@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from capsule_actors.messages import Message, Volume
-from capsule_actors.procedure import FitRequest, FitResult, f8_array, f8_bytes
+from capsule_actors.procedure.machine import FitRequest, FitResult, f8_array, f8_bytes
 
 OUT = "fit_result_modeler"
 MAX_PENDING = 16
@@ -117,13 +117,13 @@ class Modeler:
 
     def _pc_model(self, parts: list[Volume], params: dict[str, Any]
                   ) -> tuple[bool, str, dict[str, Any], np.ndarray]:
-        from capsule_actors.capsule_model import (
+        from capsule_actors.imaging.capsule_model import (
             CapsulePrior,
             estimate_pupil,
             fit_capsule_ellipsoid,
         )
-        from capsule_actors.oct_display import DisplayScale
-        from capsule_actors.refraction import spatially_calibrate_vscan
+        from capsule_actors.imaging.oct_display import DisplayScale
+        from capsule_actors.imaging.refraction import spatially_calibrate_vscan
 
         empty = np.zeros((0, 3))
         voxels, why = stitch_in_depth(parts)
@@ -165,7 +165,7 @@ class Modeler:
 
     def _update(self, points: np.ndarray, params: dict[str, Any]
                 ) -> tuple[bool, str, dict[str, Any]]:
-        from capsule_actors.capsule_model import update_capsule_fit
+        from capsule_actors.imaging.capsule_model import update_capsule_fit
 
         if self.fit is None:
             return False, "no capsule fit to update", {}

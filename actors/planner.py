@@ -9,12 +9,12 @@ Outputs
     ``q``/``qdot`` at ``rate_hz`` as little-endian float64 bytes (rows of 4),
     and for a scan the waypoints in visiting order (rows of 4).
 Kinds
-    ``scan``: waypoints at ``alpha_rad`` (:mod:`capsule_actors.waypoints`),
-    ordered as an open TSP path from ``start_q`` (:mod:`capsule_actors.tour`),
+    ``scan``: waypoints at ``alpha_rad`` (:mod:`capsule_actors.planning.waypoints`),
+    ordered as an open TSP path from ``start_q`` (:mod:`capsule_actors.planning.tour`),
     timed waypoint to waypoint with ``dwell_s`` at each
-    (:func:`capsule_actors.trajectory.point_to_point`).
+    (:func:`capsule_actors.planning.trajectory.point_to_point`).
     ``clean``: the sinusoidal sweep over the mapped region
-    (:func:`capsule_actors.cleaning.plan_cleaning`) with its coverage.
+    (:func:`capsule_actors.planning.cleaning.plan_cleaning`) with its coverage.
 State
     Only its configuration: every request is planned from scratch.
 Determinism
@@ -144,7 +144,7 @@ class Planner:
 
     def _scene(self, msg: PlanRequest) -> tuple[Any, ...]:
         from capsule_actors.geometry import Ellipsoid
-        from capsule_actors.waypoints import PupilAperture, WaypointConfig
+        from capsule_actors.planning.waypoints import PupilAperture, WaypointConfig
 
         rot = np.asarray(msg.capsule_rotation, dtype=np.float64)
         tf = np.asarray(msg.oct_from_base, dtype=np.float64)
@@ -167,9 +167,9 @@ class Planner:
 
     def _scan(self, capsule: Any, pupil: Any, o_from_b: Any, cfg: Any, stage: Any,
               start: Any) -> dict[str, Any]:
-        from capsule_actors import tour as tour_mod
-        from capsule_actors.trajectory import point_to_point
-        from capsule_actors.waypoints import generate_waypoints
+        from capsule_actors.planning import tour as tour_mod
+        from capsule_actors.planning.trajectory import point_to_point
+        from capsule_actors.planning.waypoints import generate_waypoints
 
         wp = generate_waypoints(capsule, pupil, o_from_b, self.params, self.limits, cfg, stage)
         if wp.count == 0:
@@ -192,7 +192,7 @@ class Planner:
 
     def _clean(self, msg: PlanRequest, capsule: Any, pupil: Any, o_from_b: Any, cfg: Any,
                stage: Any) -> dict[str, Any]:
-        from capsule_actors.cleaning import CleaningConfig, plan_cleaning
+        from capsule_actors.planning.cleaning import CleaningConfig, plan_cleaning
 
         ccfg = CleaningConfig(working_width_m=msg.working_width_m, rate_hz=self.rate_hz)
         plan = plan_cleaning(capsule, pupil, o_from_b, self.params, self.limits, cfg, ccfg,

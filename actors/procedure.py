@@ -11,7 +11,7 @@ Outputs
     ``fit_request_calibrator``, ``fit_request_modeler``, ``procedure_status``,
     ``step_report``.
 State
-    The pure :class:`capsule_actors.procedure.ProcedureState`, the running
+    The pure :class:`capsule_actors.procedure.machine.ProcedureState`, the running
     step's script (a generator, see :mod:`capsule_actors.actors._steps`), the
     results of finished steps (registration, index, model, ...).
 Timing budget
@@ -41,7 +41,7 @@ from capsule_actors.messages import (
     SafetyEvent,
     SwitchState,
 )
-from capsule_actors.procedure import (
+from capsule_actors.procedure.machine import (
     STEPS,
     FitResult,
     MotionStatus,

@@ -10,7 +10,7 @@ Outputs
     is initialised; ``innovation_gated`` True when that measurement was rejected
     (second tissue, garbage) and the value is a prediction.
 State
-    :class:`capsule_actors.smoother.SmootherState`, the latest d3.
+    :class:`capsule_actors.sensing.smoother.SmootherState`, the latest d3.
 Timing budget
     One 2-state predict/update (~50 µs with filterpy) per A-scan at 20 Hz.
 Failure
@@ -25,8 +25,8 @@ from collections import deque
 from collections.abc import Iterable
 
 from capsule_actors.messages import Distance, DistanceEstimate, JointState, Message
-from capsule_actors.procedure import SensorConfig
-from capsule_actors.smoother import SmootherConfig, SmootherState, smoother_step
+from capsule_actors.procedure.machine import SensorConfig
+from capsule_actors.sensing.smoother import SmootherConfig, SmootherState, smoother_step
 
 # Lever from the RCM to the tissue the beam meets (tip at up to 25 mm of d3 in
 # a 10-20 mm eye): a rotation by dtheta sweeps the spot by ~lever * dtheta, and

@@ -48,7 +48,7 @@ from capsule_actors.messages import (
     SwitchCommand,
     SwitchState,
 )
-from capsule_actors.procedure import ProcedureStatus
+from capsule_actors.procedure.machine import ProcedureStatus
 from capsule_actors.runtime.records import Drop, Tick
 from capsule_actors.safety import (
     Finding,

@@ -14,7 +14,7 @@ Frames
   translates the whole chain: ``base_from_tool = T(stage) @ chain``.
 * tool ``{t}``: origin at the metal tooltip, ``z`` along the tool shaft
   (pointing out of the tip, into the eye). The fibre sits on this axis at
-  ``fiber_offset_m`` (see :mod:`capsule_actors.scenario`).
+  ``fiber_offset_m`` (see :mod:`capsule_actors.drivers.sim.scenario`).
 
 Joints ``q = (theta1_rad, theta2_rad, d3_m, theta4_rad)``: with the nominal
 parameters ``theta1`` pitches the shaft (negative = tip down), ``theta2``

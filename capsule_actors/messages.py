@@ -174,14 +174,14 @@ class Volume(Message, frozen=True, kw_only=True):
     Voxel ``(i, j, k)`` is the apparent point ``origin_m + (i*dx, j*dy,
     k*dz)`` in the OCT frame ({o}): apparent, because depth is optical path
     length and the beam is refracted at the cornea (see
-    ``capsule_actors.refraction`` for the correction). ``z_actuator_m`` is the
+    ``capsule_actors.imaging.refraction`` for the correction). ``z_actuator_m`` is the
     position of the OCT's Z actuator when the volume was taken (already
     folded into ``origin_m``).
 
     ``display_min_db`` .. ``display_max_db`` is the intensity range (dB) the
     device mapped to 0..255 and ``axial_resolution_m`` its axial PSF (FWHM):
     with them the segmentation corrects the bias a dB display puts on edges
-    (``capsule_actors.oct_display``). Optional (None: unknown, edges are used
+    (``capsule_actors.imaging.oct_display``). Optional (None: unknown, edges are used
     as found), so recordings made before they existed still decode; they
     precede ``voxels``, which stays the one large trailing field.
     """

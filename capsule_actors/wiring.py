@@ -48,7 +48,7 @@ from capsule_actors.messages import (
     SwitchState,
     Volume,
 )
-from capsule_actors.procedure import (
+from capsule_actors.procedure.machine import (
     STEPS,
     FitRequest,
     FitResult,

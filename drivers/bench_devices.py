@@ -2,7 +2,7 @@
 two OCTs simulated against the virtual eye (``capsule-actors run --devices``).
 
 There is no OCT hardware driver (no vendor SDK), so both OCTs stay
-:class:`~capsule_actors.drivers.sim_world.SimWorld` views. For them to see
+:class:`~capsule_actors.drivers.sim.world.SimWorld` views. For them to see
 the tool where the real (or emulated) robot is, the world follows the
 measured joints (:meth:`SimWorld.follow_measured_joints`): every
 :class:`~capsule_actors.messages.JointState` the serial robot returns is given
@@ -31,12 +31,12 @@ from typing import Any
 
 import anyio
 import numpy as np
+from capsule_actors.drivers.devices_config import DevicePort, DevicesConfig
 from capsule_actors.drivers.serial_iop import IOP_BAUD, IOP_TIMEOUT_S, SerialIOP
 from capsule_actors.drivers.serial_robot import ROBOT_BAUD, ROBOT_TIMEOUT_S, SerialRobot
 from capsule_actors.drivers.serial_switch import SWITCH_BAUD, SWITCH_TIMEOUT_S, SerialSwitch
-from capsule_actors.drivers.sim_world import SimWorld
+from capsule_actors.drivers.sim.world import SimWorld
 
-from capsule_actors.devices_config import DevicePort, DevicesConfig
 from capsule_actors.errors import BadInput, DeviceError, DeviceTimeout
 from capsule_actors.messages import JointCommand, JointState, Pressure
 
@@ -320,7 +320,7 @@ async def _move_to_start(robot: BenchRobot, q0: np.ndarray, stage0: np.ndarray) 
 
 
 async def _prepare_iop(bench: BenchDrivers, scenario: Any) -> None:
-    from capsule_actors.protocols import PA_PER_MMHG
+    from capsule_actors.drivers.protocols import PA_PER_MMHG
 
     iop: SerialIOP = bench.iop
     cfg = bench.devices.devices["iop"]

@@ -40,8 +40,8 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+from capsule_actors.drivers import protocols as p
 
-from capsule_actors import protocols as p
 from capsule_actors.errors import BadInput, FrameError
 from capsule_actors.kinematics import JointLimits
 

@@ -11,9 +11,9 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+from capsule_actors.drivers import protocols as p
 from capsule_actors.drivers.serial_port import LinkStats, ReconnectPolicy, SerialLink
 
-from capsule_actors import protocols as p
 from capsule_actors.errors import DeviceRejected, FrameError
 from capsule_actors.messages import Pressure
 

@@ -38,7 +38,7 @@ MAX_WRITES_PER_FRAME = 100  # partial writes of a <=96-byte frame
 
 
 class Framer(Protocol):
-    """What the link needs from a framer (see :mod:`capsule_actors.protocols`)."""
+    """What the link needs from a framer (see :mod:`capsule_actors.drivers.protocols`)."""
 
     discarded_bytes: int
 

@@ -1,7 +1,7 @@
 """The robot/stage motion controller over a serial port (ASCII line protocol).
 
 Protocol: ``docs/protocols.md`` section "Robot"; frames are built and checked
-by :mod:`capsule_actors.protocols`. Requests carry a sequence number that the
+by :mod:`capsule_actors.drivers.protocols`. Requests carry a sequence number that the
 reply repeats; a valid reply with another number is a late answer to an
 earlier request and is skipped (counted in ``stats.stale_frames``).
 
@@ -14,9 +14,9 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import anyio
+from capsule_actors.drivers import protocols as p
 from capsule_actors.drivers.serial_port import LinkStats, ReconnectPolicy, SerialLink
 
-from capsule_actors import protocols as p
 from capsule_actors.errors import DeviceRejected, FrameError
 from capsule_actors.messages import JointCommand, JointState
 

@@ -1,6 +1,6 @@
 """Tiny forward renderers used by the imaging tests (test-side, not product code).
 
-Independent of ``capsule_actors.vscan_model`` so the algorithms can be tested
+Independent of ``capsule_actors.drivers.sim.vscan_model`` so the algorithms can be tested
 with a known answer even where the optics module is absent.
 """
 
@@ -57,13 +57,13 @@ def render_eye_volume(
     a Gaussian peak per cornea interface, a decaying scattering layer for the
     iris and the (opaque) capsule, each at depth = optical path length from
     the top of the window along the refracted beam; Rayleigh background."""
-    from capsule_actors.eye import (
+    from capsule_actors.drivers.sim.eye import (
         SURFACE_CAPSULE,
         SURFACE_CORNEA_INNER,
         SURFACE_CORNEA_OUTER,
         SURFACE_IRIS,
     )
-    from capsule_actors.optics import layer_profile, peak_profile
+    from capsule_actors.drivers.sim.optics import layer_profile, peak_profile
 
     nx, ny, nz = shape
     dx, dy, dz = voxel_size_m

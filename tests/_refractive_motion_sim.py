@@ -5,7 +5,7 @@ simulated without the actors: d3 steps of 50 um in a given visiting order,
 each a move (its duration as measured on the pig ``--quick`` recording:
 0.14 s + 2.0 s/mm of travel at ``speed_fraction`` 0.1), 0.25 s settle and 30
 tracker distances on the 20 Hz A-scan clock. The target moves with the
-scenario's :class:`~capsule_actors.tissue_motion.TissueMotion` (its component
+scenario's :class:`~capsule_actors.drivers.sim.tissue_motion.TissueMotion` (its component
 along the eye axis, taken as the fibre axis: the sinusoid's full amplitude
 enters), each distance carries Gaussian tracker noise (the paper's 5.6 um).
 Both fits see the same samples: the per-step median line
@@ -26,15 +26,15 @@ from pathlib import Path
 import numpy as np
 from capsule_actors.actors._steps import _passes
 from capsule_actors.actors._steps import _zigzag as zigzag  # noqa: F401 (re-exported to the tests)
+from capsule_actors.drivers.sim.scenario import MotionConfig, load_scenario
+from capsule_actors.drivers.sim.tissue_motion import TissueMotion
 from numpy.typing import NDArray
 
-from capsule_actors.refractive_calibration import (
+from capsule_actors.calibration.refractive_index import (
     STEP_M,
     fit_refractive_index,
     fit_refractive_index_motion,
 )
-from capsule_actors.scenario import MotionConfig, load_scenario
-from capsule_actors.tissue_motion import TissueMotion
 
 PIG = Path(__file__).resolve().parents[1] / "capsule_actors" / "data" / "pig.toml"
 N_GEL = 1.384

@@ -17,7 +17,7 @@ from capsule_actors.messages import (
     SwitchState,
     f32_bytes,
 )
-from capsule_actors.procedure import MotionRequest, SensorConfig, SwitchRequest, f8_bytes
+from capsule_actors.procedure.machine import MotionRequest, SensorConfig, SwitchRequest, f8_bytes
 from capsule_actors.runtime.records import Tick
 
 MS = 1_000_000
@@ -156,7 +156,7 @@ def _lens_ascan(seq, front_m, lens_m, capsule_m=30e-6):
 
 
 def test_tracker_reports_the_capsule_behind_lens_material():
-    from capsule_actors.refraction import LENS_INDEX
+    from capsule_actors.imaging.refraction import LENS_INDEX
 
     tr = Tracker(initial_distance_m=1e-3)
     tr.handle(SensorConfig(stamp_ns=0, refractive_index=1.333, fiber_offset_m=-0.3e-3,
@@ -208,7 +208,7 @@ def test_pc_modelling_images_deeper_while_the_capsule_runs_out_of_the_window():
 
     from capsule_actors.actors._steps import StepContext, pc_modelling
 
-    from capsule_actors.procedure import FitRequest, FitResult, VolumeRequest
+    from capsule_actors.procedure.machine import FitRequest, FitResult, VolumeRequest
 
     ctx = StepContext({"fov_min_m": [0, 0, 10e-3], "fov_max_m": [0, 0, 19.4e-3],
                        "z_actuator_range_m": 40e-3, "cornea_index": 1.38})

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from capsule_actors.procedure import (
+from capsule_actors.procedure.machine import (
     MAX_STEP_ATTEMPTS,
     STEPS,
     initial_state,

@@ -13,7 +13,7 @@ from capsule_actors.messages import (
     SwitchCommand,
     SwitchState,
 )
-from capsule_actors.procedure import ProcedureStatus
+from capsule_actors.procedure.machine import ProcedureStatus
 from capsule_actors.runtime.records import Tick
 from capsule_actors.safety import PA_PER_MMHG
 

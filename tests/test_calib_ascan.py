@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.special import erf
 
-from capsule_actors import ascan
+from capsule_actors.sensing import ascan
 
 SPACING_M = 4.6e-6
 N = 2048

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from capsule_actors.drivers.sim.ascan_model import synthesize_ascan
+from capsule_actors.drivers.sim.scenario import load_scenario, scenario_from_dict
 
-from capsule_actors import experiments as ex
-from capsule_actors.ascan_model import synthesize_ascan
-from capsule_actors.scenario import load_scenario, scenario_from_dict
-from capsule_actors.tracker import TrackerConfig, TrackerState, track
+from capsule_actors.lab import experiments as ex
+from capsule_actors.sensing.tracker import TrackerConfig, TrackerState, track
 
 CUSTOM = {
     "eye": {"capsule_equatorial_diameter_mm": 9.0, "capsule_thickness_mm": 4.6,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capsule_actors.fiber_calibration import fit_fiber_offset, tissue_points
+from capsule_actors.calibration.fiber_offset import fit_fiber_offset, tissue_points
 from capsule_actors.geometry import Ellipsoid
 
 

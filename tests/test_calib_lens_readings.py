@@ -9,8 +9,10 @@ phantom (no lens) nothing changes.
 from __future__ import annotations
 
 import numpy as np
+from capsule_actors.drivers.sim.scenario import MEDIUM_INDEX, load_scenario
 
-from capsule_actors.experiments import (
+from capsule_actors.calibration.fiber_offset import tissue_points
+from capsule_actors.lab.experiments import (
     ExperimentConfig,
     Knowledge,
     _measure,
@@ -18,8 +20,6 @@ from capsule_actors.experiments import (
     _Readings,
     _World,
 )
-from capsule_actors.fiber_calibration import tissue_points
-from capsule_actors.scenario import MEDIUM_INDEX, load_scenario
 
 STANDOFF_M = 1.0e-3
 

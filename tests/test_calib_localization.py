@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capsule_actors.localization import localization_errors
+from capsule_actors.lab.localization import localization_errors
 
 
 def _plane(spacing_m: float = 10e-6) -> np.ndarray:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from capsule_actors.refractive_calibration import (
+from capsule_actors.calibration.refractive_index import (
     fit_refractive_index,
     fit_refractive_index_motion,
     step_positions,
@@ -162,7 +162,7 @@ def test_calibrator_fits_time_stamped_rows_and_still_takes_step_medians() -> Non
     from _refractive_motion_sim import N_GEL, passes, pig_motion
     from capsule_actors.actors.calibrator import Calibrator
 
-    from capsule_actors.procedure import FitRequest, f8_bytes
+    from capsule_actors.procedure.machine import FitRequest, f8_bytes
 
     (s,) = _sweeps(passes(10, 2), pig_motion(), [0])
     cal = Calibrator()

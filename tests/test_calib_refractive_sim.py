@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from capsule_actors.drivers.sim.scenario import MEDIUM_INDEX, load_scenario, scenario_from_dict
 from test_calib_ascan_sim import CUSTOM
 
-from capsule_actors import experiments as ex
-from capsule_actors.scenario import MEDIUM_INDEX, load_scenario, scenario_from_dict
+from capsule_actors.lab import experiments as ex
 
 
 @pytest.mark.parametrize("medium", ["air", "gel", "lens"])

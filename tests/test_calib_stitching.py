@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capsule_actors import experiments
-from capsule_actors.refraction import SpatialCalibration
+from capsule_actors.imaging.refraction import SpatialCalibration
+from capsule_actors.lab import experiments
 
 
 def _cal(ok: bool, truncated: float, tag: float) -> SpatialCalibration:
@@ -43,7 +43,7 @@ def test_deeper_volumes_while_truncated(monkeypatch: pytest.MonkeyPatch, script,
 
     class _Truth:
         def errors(self, pts):
-            from capsule_actors.localization import localization_errors
+            from capsule_actors.lab.localization import localization_errors
             return localization_errors(pts, truth_points_m=pts)
 
     class _Setup:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from test_calib_ascan import SPACING_M, N, synthetic
 
-from capsule_actors.tracker import TrackerConfig, TrackerState, track, track_many
+from capsule_actors.sensing.tracker import TrackerConfig, TrackerState, track, track_many
 
 
 def test_tracks_a_moving_surface_and_converts_with_the_index() -> None:

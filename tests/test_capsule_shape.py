@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from capsule_actors.drivers.sim.capsule_shape import LensCapsule, conic_sag, solve_face
 from scipy.spatial.transform import Rotation
-
-from capsule_actors.capsule_shape import LensCapsule, conic_sag, solve_face
 
 A_M, TP_M, TA_M, RP_M, RA_M, RIM_M = 5e-3, 4.13e-3, 2.87e-3, 5.5e-3, 8e-3, 1e-3
 

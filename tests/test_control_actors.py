@@ -10,7 +10,7 @@ from capsule_actors.actors.controller import Controller
 from capsule_actors.actors.smoother import Smoother
 
 from capsule_actors.messages import Distance, DistanceEstimate, JointState
-from capsule_actors.procedure import MotionRequest, f8_bytes
+from capsule_actors.procedure.machine import MotionRequest, f8_bytes
 from capsule_actors.runtime.records import Tick
 
 MS = 1_000_000

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from capsule_actors.distance_control import (
+from capsule_actors.control.distance_control import (
     DistanceControllerConfig,
     InnerLoop,
     LoopModel,
@@ -23,7 +23,7 @@ from capsule_actors.distance_control import (
     ultimate_gain,
     ziegler_nichols_pi,
 )
-from capsule_actors.smoother import SmootherConfig, SmootherState, smoother_step
+from capsule_actors.sensing.smoother import SmootherConfig, SmootherState, smoother_step
 
 DT_S = 1e-3
 
@@ -164,7 +164,7 @@ def test_rejects_non_finite_input(bad):
 def test_observer_takes_the_feedforward_error_less_the_deadband():
     from dataclasses import replace
 
-    from capsule_actors.distance_control import ff_error_step
+    from capsule_actors.control.distance_control import ff_error_step
 
     cfg = replace(DistanceControllerConfig.default(), structure="observer", observer_gain=0.5,
                   deadband_sigmas=1.0)
@@ -190,7 +190,7 @@ def _latency_loop(structure, latency_s, model_error_m=200e-6, duration_s=6.0, se
     arriving ``latency_s`` after their block. Returns the true distance per ms."""
     from dataclasses import replace
 
-    from capsule_actors.distance_control import ff_error_step
+    from capsule_actors.control.distance_control import ff_error_step
 
     rng = np.random.default_rng(seed)
     cfg = replace(DistanceControllerConfig.default(), structure=structure)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from capsule_actors.smoother import SmootherConfig, SmootherState, smoother_step
+from capsule_actors.sensing.smoother import SmootherConfig, SmootherState, smoother_step
 
 PERIOD_NS = 50_000_000  # 20 Hz A-scans
 

@@ -11,13 +11,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capsule_actors.capsule_model import (
+from capsule_actors.geometry import Ellipsoid, transform_from_euler
+from capsule_actors.imaging.capsule_model import (
     CapsulePrior,
     estimate_pupil,
     fit_capsule_ellipsoid,
     update_capsule_fit,
 )
-from capsule_actors.geometry import Ellipsoid, transform_from_euler
 
 ROT = transform_from_euler([0.1, -0.15, 0.3], [0, 0, 0])[:3, :3]
 TRUE = Ellipsoid(np.array([0.5e-3, -0.3e-3, 16e-3]), np.array([4.0e-3, 4.1e-3, 2.75e-3]), ROT)

@@ -1,11 +1,12 @@
-"""Edge-bias model of the dB display (capsule_actors.oct_display) and its use in segmentation."""
+"""Edge-bias model of the dB display (capsule_actors.imaging.oct_display), used in segmentation."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from capsule_actors.drivers.sim.optics import layer_profile
 
-from capsule_actors.oct_display import (
+from capsule_actors.imaging.oct_display import (
     FWHM_PER_SIGMA,
     DisplayScale,
     display_scale_of,
@@ -13,8 +14,7 @@ from capsule_actors.oct_display import (
     edge_bias_voxels,
     expected_display,
 )
-from capsule_actors.optics import layer_profile
-from capsule_actors.segmentation import segment_vscan
+from capsule_actors.imaging.segmentation import segment_vscan
 
 DZ_M = 9.18e-6
 SCALE = DisplayScale(0.0, 40.0, DZ_M)

@@ -2,7 +2,7 @@
 
 Known answers three ways: points traced with this module's own forward model
 (exact inverse), volumes drawn by a small test renderer from the eye's ray
-tracer, and volumes from ``capsule_actors.vscan_model`` (speckle, dB display).
+tracer, and volumes from ``capsule_actors.drivers.sim.vscan_model`` (speckle, dB display).
 Measured on the default phantom V-scan (seed 0): apparent posterior capsule
 ~334 um RMS from the truth, corrected ~11 um; a tilted gel-filled eye with a
 13 mm window: ~3.3 mm -> ~10 um.
@@ -13,11 +13,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from _imaging_sim import render_eye_volume
+from capsule_actors.drivers.sim.eye import EyeModel, EyeParameters
 from scipy.spatial import cKDTree
 
-from capsule_actors.eye import EyeModel, EyeParameters
 from capsule_actors.geometry import Ellipsoid
-from capsule_actors.refraction import (
+from capsule_actors.imaging.refraction import (
     CorneaModel,
     apparent_points,
     correct_vscan_points,
@@ -27,7 +27,7 @@ from capsule_actors.refraction import (
     simple_depth_correction,
     spatially_calibrate_vscan,
 )
-from capsule_actors.segmentation import segment_vscan
+from capsule_actors.imaging.segmentation import segment_vscan
 
 
 def _tilted_gel_eye() -> EyeModel:
@@ -98,12 +98,12 @@ def test_correction_inverts_the_forward_model_exactly(which: str) -> None:
 
 
 def _outer_points(xy, outer):
-    from capsule_actors.refraction import _entry_points
+    from capsule_actors.imaging.refraction import _entry_points
     return _entry_points(outer, xy, 9.8e-3)
 
 
 def _inner_apparent(xy, outer, inner, n_c):
-    from capsule_actors.refraction import BEAM_DIRECTION, _entry_points, _first_hit
+    from capsule_actors.imaging.refraction import BEAM_DIRECTION, _entry_points, _first_hit
     p1 = _entry_points(outer, xy, 9.8e-3)
     d1 = refract(np.broadcast_to(BEAM_DIRECTION, p1.shape), outer.normal(p1), 1.0, n_c)
     s1 = _first_hit(inner, p1, d1)
@@ -153,12 +153,12 @@ def test_test_renderer_volume_tilted_gel_eye() -> None:
     assert after < 15e-6, f"{before * 1e6:.0f} -> {after * 1e6:.1f} um"
 
 
-vscan_model = pytest.importorskip("capsule_actors.vscan_model")
+vscan_model = pytest.importorskip("capsule_actors.drivers.sim.vscan_model")
 
 
 def _scenario_volume(medium: str, rotation_deg, depth_mm: float, seed: int,
                      lateral_step_um: float = 50.0, eye_overrides=None):
-    from capsule_actors.scenario import load_scenario, scenario_from_dict
+    from capsule_actors.drivers.sim.scenario import load_scenario, scenario_from_dict
     d = load_scenario().to_dict()
     d["eye"].update(eye_overrides or {})
     d["eye"]["medium"] = medium
@@ -220,7 +220,7 @@ def test_pig_eye_scattering_cornea_and_residual_lens() -> None:
     # transparent capsule; a 14.5 mm window reaches it with the cornea in view.
     from pathlib import Path
 
-    from capsule_actors.scenario import load_scenario, scenario_from_dict
+    from capsule_actors.drivers.sim.scenario import load_scenario, scenario_from_dict
     path = Path(__file__).parents[1] / "capsule_actors" / "data" / "pig.toml"
     d = load_scenario(path).to_dict()
     d["eye"]["medium"] = "air"
@@ -268,7 +268,7 @@ def test_lens_material_in_front_of_a_point_is_walked_at_its_index() -> None:
 def _pig_gel_volume(depth_mm: float):
     from pathlib import Path
 
-    from capsule_actors.scenario import load_scenario, scenario_from_dict
+    from capsule_actors.drivers.sim.scenario import load_scenario, scenario_from_dict
     path = Path(__file__).parents[1] / "capsule_actors" / "data" / "pig.toml"
     d = load_scenario(path).to_dict()
     d["transpupillary_oct"]["depth_range_mm"] = depth_mm
@@ -305,7 +305,7 @@ def _spheroid(center_m, equatorial_m: float, axial_m: float) -> Ellipsoid:
 
 
 def test_conic_cornea_is_fitted_where_the_data_need_it_and_sphere_otherwise() -> None:
-    from capsule_actors.refraction import fit_conic_of_revolution
+    from capsule_actors.imaging.refraction import fit_conic_of_revolution
 
     rng = np.random.default_rng(3)
     n_c, n_m = 1.38, 1.0
@@ -351,7 +351,7 @@ def test_posterior_bowl_needs_its_pole_seen_and_surrounded() -> None:
     through the cornea) is not a capsule, whether its fitted apex falls at the
     edge of the field or in the pupil hole; a 6 mm bowl patch is, also with
     its pole 0.6 mm off the patch's middle (a tilted eye)."""
-    from capsule_actors.segmentation import _BOWL_TRACE_PER_M, is_posterior_bowl
+    from capsule_actors.imaging.segmentation import _BOWL_TRACE_PER_M, is_posterior_bowl
 
     g = np.arange(-5e-3, 5e-3 + 1e-9, 1e-4)
     x, y = (a.ravel() for a in np.meshgrid(g, g, indexing="ij"))

@@ -15,13 +15,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capsule_actors.geometry import apply_rotation, apply_transform, transform_from_euler
-from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
-from capsule_actors.registration import (
+from capsule_actors.calibration.registration import (
     calibrate_kinematics,
     choose_registration_poses,
     register_robot_to_oct,
 )
+from capsule_actors.geometry import apply_rotation, apply_transform, transform_from_euler
+from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
 
 TRUE_OCT_FROM_BASE = transform_from_euler(np.deg2rad([178.5, 1.2, -0.8]),
                                           [-5.481e-3, -0.933e-3, 12.867e-3])

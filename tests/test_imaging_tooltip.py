@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from _imaging_sim import render_tool_volume
 
-from capsule_actors.tooltip import detect_tooltip
+from capsule_actors.imaging.tooltip import detect_tooltip
 
 SHAPE = (100, 100, 440)
 VOXEL_M = (50e-6, 50e-6, 9.18e-6)  # default scenario: 50 um lateral step, paper axial pixel
@@ -76,11 +76,12 @@ def test_detection_on_the_optics_renderer() -> None:
     """``vscan_model.render_vscan`` of the tool in air (speckle, dB display, lateral
     PSF smear on the flanks), default scenario OCT, poses from the pose helper.
     Measured (12 poses, seed 3): tip RMS 7.2 um, axis 0.66 mrad."""
-    vscan_model = pytest.importorskip("capsule_actors.vscan_model")
+    vscan_model = pytest.importorskip("capsule_actors.drivers.sim.vscan_model")
+    from capsule_actors.drivers.sim.scenario import load_scenario
+
+    from capsule_actors.calibration.registration import choose_registration_poses
     from capsule_actors.geometry import apply_rotation, apply_transform
     from capsule_actors.kinematics import forward_kinematics
-    from capsule_actors.registration import choose_registration_poses
-    from capsule_actors.scenario import load_scenario
 
     s = load_scenario()
     cfg = vscan_model.VScanConfig.from_scenario(s)

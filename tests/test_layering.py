@@ -7,9 +7,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 FORBIDDEN = ("anyio", "asyncio", "mcap", "serial", "capsule_actors.drivers",
-             "capsule_actors.actors", "capsule_actors.runtime")
+             "capsule_actors.actors", "capsule_actors.runtime", "capsule_actors.lab")
 # Modules of capsule_actors/ that are not pure algorithms.
 NOT_PURE = {"cli.py", "__init__.py", "messages.py", "errors.py", "wiring.py"}
+# The product's domain subpackages (pure, like the base modules).
+PRODUCT_PACKAGES = ("sensing", "imaging", "calibration", "planning", "control", "procedure")
 
 
 def _imports(path: Path) -> set[str]:
@@ -25,7 +27,11 @@ def _imports(path: Path) -> set[str]:
 
 def test_algorithm_modules_are_pure() -> None:
     offenders = []
-    for path in sorted((ROOT / "capsule_actors").glob("*.py")):
+    paths = sorted((ROOT / "capsule_actors").glob("*.py"))
+    for pkg in PRODUCT_PACKAGES:
+        paths += sorted((ROOT / "capsule_actors" / pkg).glob("*.py"))
+    assert len(paths) > 20
+    for path in paths:
         if path.name in NOT_PURE:
             continue
         for name in _imports(path):

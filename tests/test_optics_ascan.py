@@ -2,7 +2,7 @@
 
 The reference edge detector below (zero-phase low-pass, max slope with a
 parabolic sub-sample peak, paper Sec. III-C/D) lives here on purpose: the
-library's tracker (capsule_actors/ascan.py) is written independently.
+library's tracker (capsule_actors/sensing/ascan.py) is written independently.
 """
 
 from __future__ import annotations
@@ -11,19 +11,18 @@ import dataclasses
 
 import numpy as np
 import pytest
-from scipy.optimize import curve_fit
-from scipy.signal import butter, filtfilt
-
-from capsule_actors.ascan_model import (
+from capsule_actors.drivers.sim.ascan_model import (
     AScanConfig,
     decorrelation_time_for_precision,
     speckle_average,
     speckle_looks,
     synthesize_ascan,
 )
-from capsule_actors.eye import EyeModel, EyeParameters
-from capsule_actors.optics import rolloff_factor
-from capsule_actors.scenario import load_scenario
+from capsule_actors.drivers.sim.eye import EyeModel, EyeParameters
+from capsule_actors.drivers.sim.optics import rolloff_factor
+from capsule_actors.drivers.sim.scenario import load_scenario
+from scipy.optimize import curve_fit
+from scipy.signal import butter, filtfilt
 
 APEX_M = np.array([0.0, 0.0, 10e-3])
 DOWN = np.array([0.0, 0.0, 1.0])

@@ -6,9 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
-
-from capsule_actors.eye import (
+from capsule_actors.drivers.sim.eye import (
     SURFACE_CAPSULE,
     SURFACE_CORNEA_INNER,
     SURFACE_CORNEA_OUTER,
@@ -17,7 +15,8 @@ from capsule_actors.eye import (
     EyeModel,
     EyeParameters,
 )
-from capsule_actors.scenario import load_scenario, scenario_from_dict
+from capsule_actors.drivers.sim.scenario import load_scenario, scenario_from_dict
+from scipy.spatial import cKDTree
 
 APEX_M = np.array([0.0, 0.0, 10e-3])
 

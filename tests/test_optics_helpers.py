@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from capsule_actors.optics import (
+from capsule_actors.drivers.sim.optics import (
     FWHM_PER_SIGMA,
     fresnel_reflectance,
     layer_profile,

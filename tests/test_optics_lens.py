@@ -1,6 +1,6 @@
 """A-scans and V-scans of a lens-shaped capsule: the rendered edge is the true surface.
 
-The pig scenario's capsule is a :class:`~capsule_actors.capsule_shape.LensCapsule`;
+The pig scenario's capsule is a :class:`~capsule_actors.drivers.sim.capsule_shape.LensCapsule`;
 its posterior face differs from the nominal spheroid (same equator and
 posterior pole) by ~55 um at 2.5 mm from the axis, so matching the lens and
 not the spheroid shows the renderers use the true surface.
@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from capsule_actors.drivers.sim.ascan_model import AScanConfig, synthesize_ascan
+from capsule_actors.drivers.sim.capsule_shape import LensCapsule
+from capsule_actors.drivers.sim.eye import SURFACE_CAPSULE, EyeModel
+from capsule_actors.drivers.sim.scenario import scenario_from_dict
+from capsule_actors.drivers.sim.vscan_model import VScanConfig, render_vscan
 
-from capsule_actors.ascan_model import AScanConfig, synthesize_ascan
-from capsule_actors.capsule_shape import LensCapsule
-from capsule_actors.eye import SURFACE_CAPSULE, EyeModel
-from capsule_actors.scenario import scenario_from_dict
-from capsule_actors.vscan_model import VScanConfig, render_vscan
 from tests.test_optics_ascan import detect_edge_m
 
 

@@ -6,8 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-
-from capsule_actors.eye import (
+from capsule_actors.drivers.sim.eye import (
     SURFACE_CAPSULE,
     SURFACE_IRIS,
     SURFACE_RESIDUAL_LENS,
@@ -15,8 +14,8 @@ from capsule_actors.eye import (
     EyeModel,
     EyeParameters,
 )
-from capsule_actors.scenario import load_scenario
-from capsule_actors.vscan_model import (
+from capsule_actors.drivers.sim.scenario import load_scenario
+from capsule_actors.drivers.sim.vscan_model import (
     ToolGeometry,
     VScanConfig,
     beam_subrays,

@@ -9,7 +9,9 @@ import pytest
 from scipy.spatial import cKDTree
 from test_planning_scene import make_scene
 
-from capsule_actors.cleaning import (
+from capsule_actors.geometry import Ellipsoid, apply_transform
+from capsule_actors.kinematics import forward_kinematics
+from capsule_actors.planning.cleaning import (
     CleaningConfig,
     footprints,
     measure_coverage,
@@ -17,9 +19,7 @@ from capsule_actors.cleaning import (
     segment_speeds,
     trace_region,
 )
-from capsule_actors.geometry import Ellipsoid, apply_transform
-from capsule_actors.kinematics import forward_kinematics
-from capsule_actors.waypoints import STATUS_OK, WaypointConfig, classify_aims
+from capsule_actors.planning.waypoints import STATUS_OK, WaypointConfig, classify_aims
 
 WCFG = WaypointConfig(np.deg2rad(3.0))
 

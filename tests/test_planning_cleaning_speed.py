@@ -7,13 +7,13 @@ import math
 
 import numpy as np
 import pytest
+from capsule_actors.drivers.sim.scenario import load_scenario
 
-from capsule_actors import cleaning_speed as cs
-from capsule_actors.cleaning import CleaningConfig, plan_cleaning
 from capsule_actors.geometry import Ellipsoid
-from capsule_actors.mapping import scene_from_scenario
-from capsule_actors.scenario import load_scenario
-from capsule_actors.waypoints import WaypointConfig
+from capsule_actors.lab import cleaning_speed as cs
+from capsule_actors.lab.mapping import scene_from_scenario
+from capsule_actors.planning.cleaning import CleaningConfig, plan_cleaning
+from capsule_actors.planning.waypoints import WaypointConfig
 
 WINDOW = (0.3, 0.32)  # a stretch of the phantom sweep (fractions of its duration)
 

@@ -6,15 +6,15 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from capsule_actors.drivers.sim.scenario import load_scenario
 
-from capsule_actors.mapping import (
+from capsule_actors.lab.mapping import (
     refit_with_mapping,
     scene_from_scenario,
     simulate_mapping,
 )
-from capsule_actors.scenario import load_scenario
-from capsule_actors.tour import joint_costs, solve_local
-from capsule_actors.waypoints import REGION_EQUATORIAL, WaypointConfig, generate_waypoints
+from capsule_actors.planning.tour import joint_costs, solve_local
+from capsule_actors.planning.waypoints import REGION_EQUATORIAL, WaypointConfig, generate_waypoints
 
 
 @pytest.fixture(scope="module")

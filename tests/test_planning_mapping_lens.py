@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from capsule_actors.drivers.sim.capsule_shape import LensCapsule
+from capsule_actors.drivers.sim.scenario import load_scenario
 
-from capsule_actors.capsule_shape import LensCapsule
-from capsule_actors.mapping import MappingResult, refit_with_mapping, scene_from_scenario
-from capsule_actors.scenario import load_scenario
-from capsule_actors.waypoints import REGION_EQUATORIAL
+from capsule_actors.lab.mapping import MappingResult, refit_with_mapping, scene_from_scenario
+from capsule_actors.planning.waypoints import REGION_EQUATORIAL
 
 N_POINTS = 80  # about the equatorial waypoints found at alpha = 5 deg
 PIG = Path(__file__).resolve().parents[1] / "capsule_actors" / "data" / "pig.toml"
@@ -63,8 +63,8 @@ def test_refit_with_equatorial_points_reduces_the_equatorial_modelling_error(see
 
 @pytest.fixture(scope="module")
 def pig_scan():
-    from capsule_actors.tour import joint_costs, solve_local
-    from capsule_actors.waypoints import WaypointConfig, generate_waypoints
+    from capsule_actors.planning.tour import joint_costs, solve_local
+    from capsule_actors.planning.waypoints import WaypointConfig, generate_waypoints
 
     s = load_scenario(PIG)
     scene, world = scene_from_scenario(s)
@@ -75,10 +75,11 @@ def pig_scan():
 
 
 def test_layer_edges_find_the_capsule_behind_the_residual_lens(pig_scan) -> None:
-    from capsule_actors.ascan_model import synthesize_ascan
-    from capsule_actors.eye import SURFACE_CAPSULE, SURFACE_RESIDUAL_LENS
-    from capsule_actors.mapping import _fiber_rays, layer_edges
-    from capsule_actors.tracker import TrackerState, track
+    from capsule_actors.drivers.sim.ascan_model import synthesize_ascan
+    from capsule_actors.drivers.sim.eye import SURFACE_CAPSULE, SURFACE_RESIDUAL_LENS
+
+    from capsule_actors.lab.mapping import _fiber_rays, layer_edges
+    from capsule_actors.sensing.tracker import TrackerState, track
 
     _, scene, world, q, _ = pig_scan
     faces, axes = _fiber_rays(q[:8], world.params, world.oct_from_base, scene.stage_m,
@@ -108,7 +109,7 @@ def test_layer_edges_find_the_capsule_behind_the_residual_lens(pig_scan) -> None
 
 
 def test_pig_scan_localises_the_capsule_not_the_lens_front(pig_scan) -> None:
-    from capsule_actors.mapping import simulate_mapping
+    from capsule_actors.lab.mapping import simulate_mapping
 
     s, scene, world, q, region = pig_scan
     q, region = q[:40], region[:40]

@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import numpy as np
 from capsule_actors.actors._steps import StepContext, _calibrate
+from capsule_actors.drivers.sim.scenario import load_scenario
 
+from capsule_actors.calibration.registration import choose_registration_poses, register_robot_to_oct
 from capsule_actors.geometry import apply_rotation, apply_transform
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
 from capsule_actors.messages import JointState
-from capsule_actors.registration import choose_registration_poses, register_robot_to_oct
-from capsule_actors.scenario import load_scenario
 
 
 def _setup(n_poses: int, seed: int):

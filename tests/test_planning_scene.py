@@ -21,7 +21,7 @@ from capsule_actors.geometry import (
     transform_from_euler,
 )
 from capsule_actors.kinematics import JointLimits, KinematicParams
-from capsule_actors.waypoints import PupilAperture
+from capsule_actors.planning.waypoints import PupilAperture
 
 STAGE_M = np.array([0.002, -0.001, 0.0015])
 

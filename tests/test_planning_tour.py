@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from test_planning_scene import make_scene
 
-from capsule_actors import tour as T
-from capsule_actors.waypoints import WaypointConfig, generate_waypoints
+from capsule_actors.planning import tour as T
+from capsule_actors.planning.waypoints import WaypointConfig, generate_waypoints
 
 
 def _random_instance(rng: np.random.Generator, n: int) -> np.ndarray:

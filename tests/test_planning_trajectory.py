@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from capsule_actors.kinematics import JointLimits
-from capsule_actors.trajectory import JointTrajectory, point_to_point, time_path
+from capsule_actors.planning.trajectory import JointTrajectory, point_to_point, time_path
 
 
 def _arc(n: int = 400) -> np.ndarray:

@@ -15,7 +15,7 @@ from capsule_actors.kinematics import (
     forward_kinematics,
     inverse_kinematics,
 )
-from capsule_actors.waypoints import (
+from capsule_actors.planning.waypoints import (
     REGION_EQUATORIAL,
     REGION_PUPILLARY,
     STATUS_LIMITS,
@@ -141,7 +141,7 @@ def test_capsule_out_of_reach_gives_an_empty_plan() -> None:
 
 
 def test_clearance_excludes_tips_close_to_the_wall_and_reports_them() -> None:
-    from capsule_actors.waypoints import STATUS_CLEARANCE
+    from capsule_actors.planning.waypoints import STATUS_CLEARANCE
 
     _, loose = _wp(2.0)
     s, tight = _wp(2.0, min_clearance_m=0.3e-3)

@@ -18,11 +18,11 @@ from pathlib import Path
 import anyio
 import pytest
 import serial
+from capsule_actors.drivers.protocols import to_wire
 from capsule_actors.drivers.serial_switch import SerialSwitch
 
 from capsule_actors.cli import main
 from capsule_actors.errors import DeviceDisconnected
-from capsule_actors.protocols import to_wire
 from capsule_actors.runtime.demo import build_demo_graph
 from capsule_actors.runtime.graph import GraphError
 from capsule_actors.runtime.kernel import MAX_RUN_DURATION_S, simulate

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from capsule_actors.drivers.devices_config import load_devices
 from capsule_actors.drivers.emulators import Fault, PtyEmulator, RobotServer, make_emulator
 
 from capsule_actors.cli import main
-from capsule_actors.devices_config import load_devices
 from capsule_actors.errors import BadInput
 from capsule_actors.runtime.replay import read_recording, verify_recording
 
@@ -317,9 +317,8 @@ def test_example_devices_file_is_valid() -> None:
 def test_bench_drivers_replace_only_the_named_devices(tmp_path: Path) -> None:
     from capsule_actors.drivers.bench_devices import BenchRobot, bench_drivers
     from capsule_actors.drivers.serial_iop import SerialIOP
-    from capsule_actors.drivers.sim_world import SimWorld
-
-    from capsule_actors.scenario import load_scenario
+    from capsule_actors.drivers.sim.scenario import load_scenario
+    from capsule_actors.drivers.sim.world import SimWorld
 
     path = tmp_path / "devices.toml"
     path.write_text('[iop]\nport = "/dev/ttyUSB7"\nbaud = 38400\n', encoding="utf-8")

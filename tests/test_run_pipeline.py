@@ -6,10 +6,10 @@ and the measured figures are sane against the simulator's hidden truth."""
 from __future__ import annotations
 
 import pytest
+from capsule_actors.drivers.sim.scenario import load_scenario
 
 from capsule_actors.commands.run import available_steps, simulate_procedure
 from capsule_actors.runtime import read_recording, verify_recording
-from capsule_actors.scenario import load_scenario
 
 TINY = {"registration_poses": 4, "refractive_steps": 6, "fiber_poses": 4, "scan_alpha_deg": 8.0,
         "scan_max_waypoints": 6, "cleaning_max_s": 3.0,

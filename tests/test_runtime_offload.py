@@ -12,9 +12,11 @@ from pathlib import Path
 
 import anyio
 import numpy as np
-from capsule_actors.drivers.sim_transpupillary_oct import _render, _render_off_loop
+from capsule_actors.drivers.sim.eye import EyeModel
+from capsule_actors.drivers.sim.scenario import load_scenario
+from capsule_actors.drivers.sim.transpupillary_oct import _render, _render_off_loop
+from capsule_actors.drivers.sim.vscan_model import VScanConfig
 
-from capsule_actors.eye import EyeModel
 from capsule_actors.messages import Message
 from capsule_actors.runtime import Graph, SourceContext, run_graph, simulate
 from capsule_actors.runtime.clock import run_virtual, run_wall
@@ -22,8 +24,6 @@ from capsule_actors.runtime.demo import Sample, Scaled
 from capsule_actors.runtime.offload import on_virtual_loop, run_heavy
 from capsule_actors.runtime.reading import read_recording
 from capsule_actors.runtime.replay import verify_recording
-from capsule_actors.scenario import load_scenario
-from capsule_actors.vscan_model import VScanConfig
 
 MAIN = threading.main_thread()
 

@@ -24,7 +24,7 @@ from capsule_actors.messages import (
     Message,
     SafetyEvent,
 )
-from capsule_actors.procedure import ProcedureStatus
+from capsule_actors.procedure.machine import ProcedureStatus
 from capsule_actors.runtime import Drop, Graph, GraphError, SourceContext, simulate
 from capsule_actors.runtime.codec import decode
 from capsule_actors.runtime.demo import Sample, Scaled
@@ -285,9 +285,9 @@ def test_supervisor_holds_on_an_ascan_drop_only_while_guarded() -> None:
 
 
 def test_the_capsule_wiring_routes_safety_drops_to_the_supervisor() -> None:
-    from capsule_actors.drivers.sim_world import SimWorld
+    from capsule_actors.drivers.sim.scenario import load_scenario
+    from capsule_actors.drivers.sim.world import SimWorld
 
-    from capsule_actors.scenario import load_scenario
     from capsule_actors.wiring import OVERFLOW_EDGES, Monitor, RunOptions, build_graph
 
     scenario = load_scenario(None)

@@ -1,4 +1,4 @@
-"""The outward equatorial scan (capsule_actors.scan_outward): the order goes
+"""The outward equatorial scan (capsule_actors.planning.scan_outward): the order goes
 outward band by band, and the per-waypoint stand-off correction predicts a
 known model error (an ellipsoid scaled about the posterior pole, so the model
 is right where the V-scan saw and too large outward, as on the pig) and keeps
@@ -11,7 +11,7 @@ import pytest
 
 from capsule_actors.geometry import Ellipsoid
 from capsule_actors.kinematics import JointLimits
-from capsule_actors.scan_outward import (
+from capsule_actors.planning.scan_outward import (
     OutwardScan,
     corrected_pose,
     default_band_width_m,
@@ -22,7 +22,7 @@ from capsule_actors.scan_outward import (
     predict_offset,
     transit_poses,
 )
-from capsule_actors.tour import joint_costs, solve_local
+from capsule_actors.planning.tour import joint_costs, solve_local
 
 ALPHA_RAD = np.deg2rad(3.0)
 RCM_M = np.array([0.0, 0.0, -8e-3])  # the shaft pivots 8 mm in front of the bag's centre

@@ -7,18 +7,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from capsule_actors.errors import ScenarioError
-from capsule_actors.eye import EyeModel
-from capsule_actors.faults import parse_inject
-from capsule_actors.geometry import Ellipsoid, apply_transform, invert_transform
-from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
-from capsule_actors.scenario import (
+from capsule_actors.drivers.sim.eye import EyeModel
+from capsule_actors.drivers.sim.faults import parse_inject
+from capsule_actors.drivers.sim.scenario import (
     MEDIUM_INDEX,
     PA_PER_MMHG,
     load_scenario,
     scenario_from_dict,
 )
+
+from capsule_actors.errors import ScenarioError
+from capsule_actors.geometry import Ellipsoid, apply_transform, invert_transform
+from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
 
 DATA = Path(__file__).resolve().parents[1] / "capsule_actors" / "data"
 
@@ -290,8 +290,8 @@ def test_iris_hides_the_equator_and_clears_the_capsule() -> None:
 
 
 def test_every_key_and_fault_kind_is_documented() -> None:
-    from capsule_actors.faults import FAULT_KINDS
-    from capsule_actors.scenario import _SECTIONS
+    from capsule_actors.drivers.sim.faults import FAULT_KINDS
+    from capsule_actors.drivers.sim.scenario import _SECTIONS
 
     doc = (DATA.parents[1] / "docs" / "scenario.md").read_text(encoding="utf-8")
     missing = [f"{section}.{key.name}" for section, (_cls, keys) in _SECTIONS.items()
@@ -306,7 +306,7 @@ def test_every_key_and_fault_kind_is_documented() -> None:
 
 def test_every_valid_scenario_builds_the_optics_eye() -> None:
     """Scenario cross-checks cover the eye model's own validation (no traceback later)."""
-    from capsule_actors.eye import EyeModel
+    from capsule_actors.drivers.sim.eye import EyeModel
 
     for table in ({}, {"eye": {"kind": "pig"}},
                   {"eye": {"residual_lens_thickness_um": 1300.0, "medium": "bss"}},

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from capsule_actors.drivers.sim.capsule_shape import LensCapsule
+from capsule_actors.drivers.sim.eye import EyeModel
+from capsule_actors.drivers.sim.scenario import load_scenario, scenario_from_dict
 
-from capsule_actors.capsule_shape import LensCapsule
 from capsule_actors.errors import ScenarioError
-from capsule_actors.eye import EyeModel
 from capsule_actors.geometry import Ellipsoid
-from capsule_actors.scenario import load_scenario, scenario_from_dict
 
 
 def test_phantom_is_an_ellipsoid_and_pig_a_lens() -> None:

@@ -7,10 +7,10 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from capsule_actors.drivers.sim.faults import FAULT_KINDS, parse_inject
+from capsule_actors.drivers.sim.scenario import load_scenario, scenario_from_dict
 
 from capsule_actors.cli import main
-from capsule_actors.faults import FAULT_KINDS, parse_inject
-from capsule_actors.scenario import load_scenario, scenario_from_dict
 
 
 def test_show_prints_a_scenario_that_loads_back(capsys: pytest.CaptureFixture[str]) -> None:

@@ -1,12 +1,12 @@
-"""Pure frame encode / parse / checksum / resync (capsule_actors.protocols)."""
+"""Pure frame encode / parse / checksum / resync (capsule_actors.drivers.protocols)."""
 
 from __future__ import annotations
 
 import math
 
 import pytest
+from capsule_actors.drivers import protocols as p
 
-from capsule_actors import protocols as p
 from capsule_actors.errors import FrameError
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import anyio
 import numpy as np
 import pytest
+from capsule_actors.drivers import protocols as p
 from capsule_actors.drivers.emulators import (
     GARBAGE_BYTES,
     Fault,
@@ -19,7 +20,6 @@ from capsule_actors.drivers.emulators import (
 from capsule_actors.drivers.serial_port import ReconnectPolicy
 from capsule_actors.drivers.serial_robot import SerialRobot
 
-from capsule_actors import protocols as p
 from capsule_actors.errors import DeviceDisconnected, DeviceRejected, DeviceTimeout, FrameError
 from capsule_actors.messages import JointCommand
 

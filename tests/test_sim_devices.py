@@ -15,14 +15,19 @@ from capsule_actors.drivers.base import (
     OpticalSwitchDriver,
     TranspupillaryOCTDriver,
 )
-from capsule_actors.drivers.sim_world import SimWorld
+from capsule_actors.drivers.sim.faults import parse_inject
+from capsule_actors.drivers.sim.scenario import (
+    PA_PER_MMHG,
+    Scenario,
+    load_scenario,
+    scenario_from_dict,
+)
+from capsule_actors.drivers.sim.tissue_motion import TissueMotion
+from capsule_actors.drivers.sim.world import SimWorld
 
 from capsule_actors.errors import DeviceRejected, DeviceTimeout
-from capsule_actors.faults import parse_inject
 from capsule_actors.messages import JointCommand, f32_array
 from capsule_actors.runtime.clock import VirtualClock, run_virtual
-from capsule_actors.scenario import PA_PER_MMHG, Scenario, load_scenario, scenario_from_dict
-from capsule_actors.tissue_motion import TissueMotion
 
 
 def _in_world(scenario: Scenario, body: Callable[[SimWorld, VirtualClock], Awaitable[Any]]) -> Any:

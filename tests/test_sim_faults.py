@@ -10,13 +10,13 @@ from typing import Any
 import anyio
 import numpy as np
 import pytest
-from capsule_actors.drivers.sim_world import SimWorld
+from capsule_actors.drivers.sim.faults import FAULT_KINDS, FaultSchedule, FaultSpec, parse_inject
+from capsule_actors.drivers.sim.scenario import PA_PER_MMHG, Scenario, load_scenario
+from capsule_actors.drivers.sim.world import SimWorld
 
 from capsule_actors.errors import BadInput, DeviceDisconnected
-from capsule_actors.faults import FAULT_KINDS, FaultSchedule, FaultSpec, parse_inject
 from capsule_actors.messages import JointCommand, f32_array
 from capsule_actors.runtime.clock import VirtualClock, run_virtual
-from capsule_actors.scenario import PA_PER_MMHG, Scenario, load_scenario
 
 POSE = np.array([np.deg2rad(-50.0), np.deg2rad(10.0), 6e-3, 0.0])
 
@@ -62,7 +62,7 @@ def test_parse_inject_rejects_bad_text_in_one_line(text: str, message: str) -> N
 
 
 def test_every_kind_round_trips_through_inject_and_table() -> None:
-    from capsule_actors.faults import make_fault
+    from capsule_actors.drivers.sim.faults import make_fault
 
     for name in FAULT_KINDS:
         f = parse_inject(f"{name}@1.25:0.75")

@@ -6,9 +6,8 @@ import math
 
 import numpy as np
 import pytest
-
-from capsule_actors.iop_model import IOPModel
-from capsule_actors.tissue_motion import GRID_S, HISTORY_SAMPLES, TissueMotion
+from capsule_actors.drivers.sim.iop_model import IOPModel
+from capsule_actors.drivers.sim.tissue_motion import GRID_S, HISTORY_SAMPLES, TissueMotion
 
 
 def test_iop_model_rejects_bad_arguments_and_time_reversal() -> None:

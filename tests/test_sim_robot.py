@@ -9,14 +9,14 @@ import anyio
 import numpy as np
 import pytest
 from capsule_actors.drivers.base import RobotDriver
-from capsule_actors.drivers.sim_world import SimWorld
+from capsule_actors.drivers.sim.faults import parse_inject
+from capsule_actors.drivers.sim.scenario import Scenario, load_scenario
+from capsule_actors.drivers.sim.world import SimWorld
 
 from capsule_actors.errors import DeviceDisconnected, DeviceRejected
-from capsule_actors.faults import parse_inject
 from capsule_actors.kinematics import forward_kinematics, inverse_kinematics
 from capsule_actors.messages import JointCommand, JointState
 from capsule_actors.runtime.clock import VirtualClock, run_virtual
-from capsule_actors.scenario import Scenario, load_scenario
 
 
 def _in_world(scenario: Scenario, body: Callable[[SimWorld, VirtualClock], Awaitable[Any]]) -> Any:

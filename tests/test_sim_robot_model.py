@@ -6,14 +6,14 @@ import math
 
 import numpy as np
 import pytest
-
-from capsule_actors.kinematics import JointLimits
-from capsule_actors.robot_model import (
+from capsule_actors.drivers.sim.robot_model import (
     ArmModel,
     closed_loop_gain,
     design_servo,
     quantize,
 )
+
+from capsule_actors.kinematics import JointLimits
 
 RATE_HZ = 1000.0
 BANDWIDTH_HZ = 18.0  # paper Sec. VI-C

@@ -5,13 +5,13 @@ from __future__ import annotations
 import anyio
 import numpy as np
 import pytest
-from capsule_actors.drivers.sim_world import SimWorld
+from capsule_actors.drivers.sim.faults import parse_inject
+from capsule_actors.drivers.sim.scenario import Scenario, scenario_from_dict
+from capsule_actors.drivers.sim.world import SimWorld
 
 from capsule_actors.errors import DeviceDisconnected, DeviceRejected
-from capsule_actors.faults import parse_inject
 from capsule_actors.messages import JointCommand, Volume
 from capsule_actors.runtime.clock import VirtualClock, run_virtual
-from capsule_actors.scenario import Scenario, scenario_from_dict
 
 # A coarse grid keeps the render cheap: 31 x 31 A-scans over the pupil.
 SMALL = {"transpupillary_oct": {"field_of_view_mm": [6.0, 6.0], "lateral_step_um": 200.0}}

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from capsule_actors.drivers.sim_world import EYE_OUT_OF_VIEW_M, SimWorld
+from capsule_actors.drivers.sim.eye import SURFACE_NONE
+from capsule_actors.drivers.sim.scenario import load_scenario
+from capsule_actors.drivers.sim.world import EYE_OUT_OF_VIEW_M, SimWorld
 
-from capsule_actors.eye import SURFACE_NONE
-from capsule_actors.scenario import load_scenario
 from capsule_actors.wiring import Monitor, preop_world
 
 

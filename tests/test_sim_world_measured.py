@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from capsule_actors.drivers.sim_world import SimWorld
+from capsule_actors.drivers.sim.scenario import load_scenario
+from capsule_actors.drivers.sim.world import SimWorld
 
 from capsule_actors.kinematics import forward_kinematics
 from capsule_actors.messages import JointState
-from capsule_actors.scenario import load_scenario
 
 NS = 1_000_000_000
 

@@ -23,7 +23,7 @@ import msgspec
 
 from capsule_actors.errors import BadInput
 from capsule_actors.messages import Message, OperatorCommand, SafetyEvent, SwitchState
-from capsule_actors.procedure import FitResult, MotionStatus, ProcedureStatus, StepReport
+from capsule_actors.procedure.machine import FitResult, MotionStatus, ProcedureStatus, StepReport
 from capsule_actors.runtime.codec import decode, schema_name, type_from_schema_name
 from capsule_actors.runtime.reading import RecordedMessage, Recording
 from capsule_actors.runtime.records import Drop, SupervisionEvent

@@ -2,7 +2,7 @@
 
 On one scenario the cleaning sweep is planned as ``capsule-actors plan`` does
 (alpha 3 deg, calibrated links, axial correction, the corrected speed and
-cap), then played through :func:`capsule_actors.cleaning_speed.simulate_standoff`
+cap), then played through :func:`capsule_actors.lab.cleaning_speed.simulate_standoff`
 three times per feed-forward shift, with the same seed: open loop (no
 correction), the PI (``structure="pi"``) and the observer (the default).
 Printed: true mean / RMS |d - 1 mm| and the minimum distance, and each closed
@@ -50,27 +50,27 @@ def _parse_floats(text: str, name: str) -> list[float]:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from capsule_actors import cleaning_speed as cs
-    from capsule_actors.cleaning import (
-        CORRECTED_SENSITIVITY_RATE_PER_S,
-        CORRECTED_SURFACE_SPEED_M_S,
-        CleaningConfig,
-        plan_cleaning,
-        time_sweep,
-    )
     from capsule_actors.commands.plan import _alpha_record, plan_alpha
-    from capsule_actors.distance_control import (
+    from capsule_actors.control.distance_control import (
         DistanceControllerConfig,
         PIState,
         ff_error_step,
         pi_step,
         reset_to,
     )
+    from capsule_actors.drivers.sim.scenario import load_scenario
     from capsule_actors.errors import BadInput
-    from capsule_actors.mapping import axial_correction, scene_from_scenario
-    from capsule_actors.scenario import load_scenario
-    from capsule_actors.trajectory import JointTrajectory
-    from capsule_actors.waypoints import WaypointConfig
+    from capsule_actors.lab import cleaning_speed as cs
+    from capsule_actors.lab.mapping import axial_correction, scene_from_scenario
+    from capsule_actors.planning.cleaning import (
+        CORRECTED_SENSITIVITY_RATE_PER_S,
+        CORRECTED_SURFACE_SPEED_M_S,
+        CleaningConfig,
+        plan_cleaning,
+        time_sweep,
+    )
+    from capsule_actors.planning.trajectory import JointTrajectory
+    from capsule_actors.planning.waypoints import WaypointConfig
 
     shifts = _parse_floats(args.shift_um, "--shift-um")
     if any(abs(s) > MAX_SHIFT_UM for s in shifts) or len(shifts) > 8:

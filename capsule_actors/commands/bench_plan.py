@@ -50,8 +50,8 @@ def add_target(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _bench_alpha(scene: Any, alpha_deg: float, args: argparse.Namespace) -> dict[str, Any]:
-    from capsule_actors import tour as tour_mod
     from capsule_actors.commands.plan import TOUR_TIME_LIMIT_S, plan_alpha
+    from capsule_actors.planning import tour as tour_mod
 
     res = plan_alpha(scene, alpha_deg, TOUR_TIME_LIMIT_S)
     costs, tour = res["costs"], res["tour"]
@@ -95,8 +95,8 @@ def _bench_small(scene: Any, rng: Any) -> dict[str, Any]:
     """Planner tour vs Held-Karp on random <= 12-waypoint subsets of the alpha = 3 grid."""
     import numpy as np
 
-    from capsule_actors import tour as tour_mod
-    from capsule_actors.waypoints import WaypointConfig, generate_waypoints
+    from capsule_actors.planning import tour as tour_mod
+    from capsule_actors.planning.waypoints import WaypointConfig, generate_waypoints
 
     wp = generate_waypoints(scene.capsule, scene.pupil, scene.oct_from_base, scene.params,
                             scene.limits, WaypointConfig(math.radians(3.0)), scene.stage_m)
@@ -115,7 +115,7 @@ def _bench_small(scene: Any, rng: Any) -> dict[str, Any]:
 
 def _bench_cleaning(scene: Any, world: Any, scenario: Any) -> dict[str, Any]:
     from capsule_actors.commands.plan import TOUR_TIME_LIMIT_S, _clean_record, plan_alpha
-    from capsule_actors.mapping import refit_with_mapping, simulate_mapping
+    from capsule_actors.lab.mapping import refit_with_mapping, simulate_mapping
 
     res = plan_alpha(scene, 3.0, TOUR_TIME_LIMIT_S)
     m = simulate_mapping(scene, world, res["q"], res["region"], scenario.rng("planning.ascan"))
@@ -135,9 +135,9 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from capsule_actors.commands.plan import parse_alphas
+    from capsule_actors.drivers.sim.scenario import load_scenario
     from capsule_actors.errors import BadInput, ScenarioError
-    from capsule_actors.mapping import scene_from_scenario
-    from capsule_actors.scenario import load_scenario
+    from capsule_actors.lab.mapping import scene_from_scenario
 
     alphas = parse_alphas(None, args.alpha_sweep)
     if not (math.isfinite(args.ref_time) and 0.05 <= args.ref_time <= 600):

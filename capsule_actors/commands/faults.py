@@ -25,7 +25,7 @@ def _range(lo: float, hi: float) -> str:
 
 def catalogue() -> list[dict[str, Any]]:
     """The fault kinds as JSON-able dicts."""
-    from capsule_actors.faults import FAULT_KINDS
+    from capsule_actors.drivers.sim.faults import FAULT_KINDS
 
     out = []
     for kind in FAULT_KINDS.values():

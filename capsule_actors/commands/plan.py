@@ -73,7 +73,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 def parse_alphas(alpha: str | None, sweep: str | None) -> list[float]:
     """Alpha values in degrees from the CLI strings; raises BadInput with one line."""
     from capsule_actors.errors import BadInput
-    from capsule_actors.waypoints import ALPHA_MAX_RAD, ALPHA_MIN_RAD
+    from capsule_actors.planning.waypoints import ALPHA_MAX_RAD, ALPHA_MIN_RAD
 
     text = sweep if sweep is not None else (alpha if alpha is not None else
                                             str(DEFAULT_ALPHA_DEG))
@@ -100,9 +100,9 @@ def parse_alphas(alpha: str | None, sweep: str | None) -> list[float]:
 
 def plan_alpha(scene: Any, alpha_deg: float, time_limit_s: float) -> dict[str, Any]:
     """Waypoints and tour for one alpha; timings measured here (the edge)."""
-    from capsule_actors import tour as tour_mod
     from capsule_actors.errors import BadInput
-    from capsule_actors.waypoints import WaypointConfig, generate_waypoints
+    from capsule_actors.planning import tour as tour_mod
+    from capsule_actors.planning.waypoints import WaypointConfig, generate_waypoints
 
     t0 = time.perf_counter()
     wp = generate_waypoints(scene.capsule, scene.pupil, scene.oct_from_base, scene.params,
@@ -146,10 +146,10 @@ def _alpha_record(scene: Any, world: Any, res: dict[str, Any], do_map: bool,
                   bound: bool, rng_factory: Any, scenario: Any) -> tuple[dict[str, Any], Any]:
     import numpy as np
 
-    from capsule_actors import tour as tour_mod
-    from capsule_actors.mapping import eye_motion, refit_with_mapping, simulate_mapping
-    from capsule_actors.trajectory import point_to_point
-    from capsule_actors.waypoints import REGION_EQUATORIAL, REGION_PUPILLARY
+    from capsule_actors.lab.mapping import eye_motion, refit_with_mapping, simulate_mapping
+    from capsule_actors.planning import tour as tour_mod
+    from capsule_actors.planning.trajectory import point_to_point
+    from capsule_actors.planning.waypoints import REGION_EQUATORIAL, REGION_PUPILLARY
 
     wp, tour = res["waypoints"], res["tour"]
     scan, arrival = point_to_point(scene.start_q, res["q"], scene.limits, dwell_s=SCAN_DWELL_S)
@@ -234,7 +234,7 @@ def parse_speeds(text: str) -> list[float]:
 
 def _speed_curve_record(scenario: Any, world: Any, scene: Any, plan: Any, cfg: Any,
                         speeds_m_s: list[float]) -> dict[str, Any]:
-    from capsule_actors import cleaning_speed as cs
+    from capsule_actors.lab import cleaning_speed as cs
 
     plant = cs.LoopPlant.from_scenario(scenario, world)
     curve = cs.speed_curve(plan.path_q, plan.path_target_in_oct_m, speeds_m_s, plant,
@@ -263,13 +263,13 @@ def _clean_record(scene: Any, mapped: Any, alpha_deg: float, speed_m_s: float | 
                   curve: tuple[Any, Any, list[float]] | None = None,
                   correct: bool = True, sensitivity_rate: float | None = -1.0
                   ) -> dict[str, Any]:
-    from capsule_actors.cleaning import CleaningConfig, plan_cleaning
-    from capsule_actors.mapping import axial_correction
-    from capsule_actors.waypoints import WaypointConfig
+    from capsule_actors.lab.mapping import axial_correction
+    from capsule_actors.planning.cleaning import CleaningConfig, plan_cleaning
+    from capsule_actors.planning.waypoints import WaypointConfig
 
     model, q_scan, mapping = mapped
     corr = axial_correction(scene, q_scan, mapping, model) if correct else None
-    from capsule_actors.cleaning import (
+    from capsule_actors.planning.cleaning import (
         CORRECTED_SENSITIVITY_RATE_PER_S,
         CORRECTED_SURFACE_SPEED_M_S,
     )
@@ -349,9 +349,9 @@ WEIGHTS_DOC = {
 
 def run(args: argparse.Namespace) -> int:
     from capsule_actors.commands._output import check_new_file, write_new_text
+    from capsule_actors.drivers.sim.scenario import load_scenario
     from capsule_actors.errors import BadInput, ScenarioError
-    from capsule_actors.mapping import scene_from_scenario
-    from capsule_actors.scenario import load_scenario
+    from capsule_actors.lab.mapping import scene_from_scenario
 
     alphas = parse_alphas(args.alpha, args.alpha_sweep)
     if not (math.isfinite(args.time_limit) and 0.01 <= args.time_limit <= 600):

@@ -1,6 +1,6 @@
 """``capsule-actors reproduce``: the paper's experiments on the simulated eye.
 
-Runs every experiment of :mod:`capsule_actors.experiments` over N seeds and
+Runs every experiment of :mod:`capsule_actors.lab.experiments` over N seeds and
 prints our value beside the paper's, with the project's targets and an
 honest PASS/MISS for each. ``--json`` writes the same numbers in SI under the
 stable keys documented in the README (section "reproduce JSON"); ``--report``
@@ -119,8 +119,8 @@ def _json_ready(obj: Any) -> Any:
 
 def _run_one(scenario_path: str | None, seed: int, quick: bool) -> dict[str, Any]:
     """One seed in a worker process (module-level so it pickles)."""
-    from capsule_actors import experiments
-    from capsule_actors.scenario import load_scenario
+    from capsule_actors.drivers.sim.scenario import load_scenario
+    from capsule_actors.lab import experiments
 
     config = experiments.ExperimentConfig.quick() if quick else experiments.ExperimentConfig()
     return experiments.run_seed(load_scenario(scenario_path, seed=seed), config)
@@ -133,10 +133,10 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from capsule_actors import experiments
     from capsule_actors.commands._output import check_new_file, check_output_dir, write_new_text
+    from capsule_actors.drivers.sim.scenario import load_scenario
     from capsule_actors.errors import BadInput
-    from capsule_actors.scenario import load_scenario
+    from capsule_actors.lab import experiments
 
     if not 1 <= args.seeds <= MAX_SEEDS:
         raise BadInput(f"--seeds: expected 1..{MAX_SEEDS}, got {args.seeds}")

@@ -25,14 +25,16 @@ from typing import Any
 
 # Modules each step's algorithm lives in; a step whose module is missing is skipped.
 STEP_MODULES: dict[str, tuple[str, ...]] = {
-    "registration": ("capsule_actors.tooltip", "capsule_actors.registration"),
-    "refractive_calibration": ("capsule_actors.tracker", "capsule_actors.refractive_calibration"),
-    "pc_modelling": ("capsule_actors.segmentation", "capsule_actors.refraction",
-                     "capsule_actors.capsule_model"),
-    "fiber_offset": ("capsule_actors.fiber_calibration", "capsule_actors.waypoints"),
-    "equatorial_scan": ("capsule_actors.waypoints", "capsule_actors.tour"),
-    "model_update": ("capsule_actors.capsule_model",),
-    "cleaning": ("capsule_actors.cleaning", "capsule_actors.trajectory"),
+    "registration": ("capsule_actors.imaging.tooltip", "capsule_actors.calibration.registration"),
+    "refractive_calibration": ("capsule_actors.sensing.tracker",
+                               "capsule_actors.calibration.refractive_index"),
+    "pc_modelling": ("capsule_actors.imaging.segmentation", "capsule_actors.imaging.refraction",
+                     "capsule_actors.imaging.capsule_model"),
+    "fiber_offset": ("capsule_actors.calibration.fiber_offset",
+                     "capsule_actors.planning.waypoints"),
+    "equatorial_scan": ("capsule_actors.planning.waypoints", "capsule_actors.planning.tour"),
+    "model_update": ("capsule_actors.imaging.capsule_model",),
+    "cleaning": ("capsule_actors.planning.cleaning", "capsule_actors.planning.trajectory"),
 }
 PAPER_TRACKING_WITH_CONTROL_UM = 47.0  # paper Sec. VI-D
 PAPER_TRACKING_WITHOUT_CONTROL_UM = 763.0
@@ -103,10 +105,10 @@ def _out_path(args: argparse.Namespace, seed: int) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    from capsule_actors.drivers.sim.faults import parse_inject
+    from capsule_actors.drivers.sim.scenario import load_scenario
     from capsule_actors.errors import BadInput, UnsafeRun
-    from capsule_actors.faults import parse_inject
-    from capsule_actors.procedure import STEPS
-    from capsule_actors.scenario import load_scenario
+    from capsule_actors.procedure.machine import STEPS
 
     if not (math.isfinite(args.duration) and args.duration > 0):
         raise BadInput(f"--duration: expected seconds > 0, got {args.duration!r}")
@@ -152,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _load_devices(path: str | None, faults: list[Any]) -> Any:
     """The ``--devices`` file (None without it); faults may target simulated devices only."""
-    from capsule_actors.devices_config import load_devices
+    from capsule_actors.drivers.devices_config import load_devices
     from capsule_actors.errors import BadInput
 
     if path is None:
@@ -173,13 +175,13 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
                        devices: Any = None) -> dict[str, Any]:
     """Run the procedure on the simulated world; return the measured summary.
 
-    ``devices`` (a :class:`~capsule_actors.devices_config.DevicesConfig`, wall
+    ``devices`` (a :class:`~capsule_actors.drivers.devices_config.DevicesConfig`, wall
     clock only): the devices it names are the serial drivers
     (:mod:`capsule_actors.drivers.bench_devices`), the rest simulated.
     """
     import anyio
 
-    from capsule_actors.drivers.sim_world import SimWorld
+    from capsule_actors.drivers.sim.world import SimWorld
     from capsule_actors.errors import CapsuleError
     from capsule_actors.runtime.clock import VirtualClock, WallClock, run_virtual, run_wall
     from capsule_actors.runtime.graph import GraphError
@@ -374,7 +376,7 @@ def summarise(scenario: Any, monitor: Any, world: Any, result: Any, wall_s: floa
               out: Path | None) -> dict[str, Any]:
     from collections import Counter
 
-    from capsule_actors.procedure import STEPS
+    from capsule_actors.procedure.machine import STEPS
 
     status = monitor.status
     figures = _figures(monitor)
@@ -503,7 +505,7 @@ class _Progress:
     def _render(self) -> Any:
         from rich.table import Table
 
-        from capsule_actors.procedure import STEPS
+        from capsule_actors.procedure.machine import STEPS
 
         st = self.monitor.status
         table = Table(title="procedure", expand=False)

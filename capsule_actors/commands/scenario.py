@@ -53,8 +53,8 @@ def resolve(path: str | None, seed: int | None, inject: list[str]) -> Any:
     """
     from importlib import resources
 
-    from capsule_actors.faults import parse_inject
-    from capsule_actors.scenario import EYE_KINDS, load_scenario
+    from capsule_actors.drivers.sim.faults import parse_inject
+    from capsule_actors.drivers.sim.scenario import EYE_KINDS, load_scenario
 
     faults = tuple(parse_inject(text) for text in inject)
     if path in EYE_KINDS:

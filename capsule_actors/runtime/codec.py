@@ -37,7 +37,7 @@ TRUSTED_MODULE_PREFIX = "capsule_actors"
 # product, the runtime and its demos is in the table.
 MESSAGE_MODULES: tuple[str, ...] = (
     "capsule_actors.messages",
-    "capsule_actors.procedure",
+    "capsule_actors.procedure.machine",
     "capsule_actors.runtime.records",
     "capsule_actors.runtime.demo",
     "capsule_actors.runtime.bench",

@@ -9,7 +9,7 @@ result would arrive at a load-dependent simulated instant). So virtual-time
 runs stay deterministic and byte-identical for a seed, and live runs keep the
 loop responsive. The work must only touch its arguments (no shared state
 that loop tasks change meanwhile). Work that holds the GIL for long needs a
-worker process instead (the simulated V-scan: drivers/sim_transpupillary_oct.py).
+worker process instead (the simulated V-scan: drivers/sim/transpupillary_oct.py).
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ the stand-off: every nominal aim ``(theta1, theta2)`` whose ray from the RCM
 passes the pupil, meets the capsule inside the bag below the iris with an
 acceptable incidence, and whose tooltip (pulled back by the stand-off) has a
 joint solution inside the limits -- the same test as the scanning waypoints
-(:func:`capsule_actors.waypoints.classify_aims`), traced on a fine grid. It
+(:func:`capsule_actors.planning.waypoints.classify_aims`), traced on a fine grid. It
 holds both the pupillary region and the equatorial region the scan mapped.
 
 Since a 1 mm stand-off along the axis leaves the tooltip much closer to the
@@ -46,9 +46,9 @@ Parameters (stated, with their reasons):
   changes faster than ``sensitivity_rate_per_s`` along the path
   (:func:`segment_speeds`): both the fastest values at which the closed
   distance loop kept the stand-off safe on the built-in scenarios
-  (:mod:`capsule_actors.cleaning_speed`, curves in docs/planning.md); the
+  (:mod:`capsule_actors.lab.cleaning_speed`, curves in docs/planning.md); the
   joint speeds (``d3`` minus the PI's reserve) and accelerations
-  (:data:`capsule_actors.trajectory.DEFAULT_ACCEL`) bound it as well.
+  (:data:`capsule_actors.planning.trajectory.DEFAULT_ACCEL`) bound it as well.
 
 Coverage is measured, not assumed: the mapped region is sampled on the fine
 aim grid, each sample weighted by the capsule area it stands for
@@ -70,8 +70,13 @@ from scipy.spatial import cKDTree
 
 from capsule_actors.geometry import Ellipsoid, apply_rotation, apply_transform, invert_transform
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
-from capsule_actors.trajectory import DEFAULT_ACCEL, DEFAULT_RATE_HZ, JointTrajectory, time_path
-from capsule_actors.waypoints import (
+from capsule_actors.planning.trajectory import (
+    DEFAULT_ACCEL,
+    DEFAULT_RATE_HZ,
+    JointTrajectory,
+    time_path,
+)
+from capsule_actors.planning.waypoints import (
     STATUS_OK,
     PupilAperture,
     WaypointConfig,
@@ -481,7 +486,7 @@ def plan_cleaning(
     ``axial_correction`` (optional): maps aims ``(m, 2)`` ``(theta1, theta2)``
     to a ``d3`` offset (m) added to the model's insertion -- the measured
     minus modelled tissue distance of the scan
-    (:class:`capsule_actors.mapping.AxialCorrection`), so the feed-forward
+    (:class:`capsule_actors.lab.mapping.AxialCorrection`), so the feed-forward
     holds the stand-off to the tissue the scan saw. Samples the offset
     pushes out of the joint limits leave the region (eroded like any other).
 
@@ -541,7 +546,7 @@ def time_sweep(q_path: ArrayLike, surface_points_m: ArrayLike, limits: JointLimi
                ) -> JointTrajectory:
     """Time the sweep: surface speed (per segment, :func:`segment_speeds`, when the
     incidence is given), joint speeds (d3 less the PI's reserve), joint
-    accelerations and rest-to-rest ramps (:func:`capsule_actors.trajectory.time_path`)."""
+    accelerations and rest-to-rest ramps (:func:`capsule_actors.planning.trajectory.time_path`)."""
     vel = limits.velocity.copy()
     if not config.d3_velocity_reserve_m_s < vel[2]:
         raise ValueError(f"d3_velocity_reserve_m_s: {config.d3_velocity_reserve_m_s} leaves "

@@ -8,7 +8,7 @@ replay reproduces every output exactly.
 Per A-scan (paper Sec. III-C, Fig. 8):
 
 1. low-pass the signal with a zero-phase Butterworth filter and
-   differentiate it (:mod:`capsule_actors.ascan`);
+   differentiate it (:mod:`capsule_actors.sensing.ascan`);
 2. threshold = mean of the last 20 % of the raw signal (noise beyond the
    working distance) x ``gain``;
 3. search window: centred on the previous distance, half-width
@@ -34,7 +34,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from capsule_actors import ascan
+from capsule_actors.sensing import ascan
 
 Method = Literal["edge", "threshold", "none"]
 
@@ -47,7 +47,7 @@ class TrackerConfig:
     ----------
     refractive_index : float
         Group index of the medium in front of the fibre; physical distance =
-        optical / index (calibrate it with :mod:`capsule_actors.refractive_calibration`).
+        optical / index (calibrate it with :mod:`capsule_actors.calibration.refractive_index`).
     gain : float
         Threshold = noise floor x gain (paper: "empirically determined gain").
     tail_fraction : float
@@ -61,7 +61,7 @@ class TrackerConfig:
     edge_half_width_m : float
         Half-width of the edge window around the threshold estimate.
     cutoff_length_m, filter_order
-        Zero-phase low-pass (see :func:`capsule_actors.ascan.low_pass`).
+        Zero-phase low-pass (see :func:`capsule_actors.sensing.ascan.low_pass`).
     """
 
     refractive_index: float = 1.0

@@ -7,7 +7,7 @@ These are the *forward* pieces (what light does): vector Snell refraction
 (paper Eq. 2), unpolarised Fresnel reflectance, ray intersections with the
 primitive surfaces of the simulated eye, and the axial intensity profiles an
 OCT A-line shows for a thin interface and for a scattering layer. The
-*correction* of distorted volumes lives in :mod:`capsule_actors.refraction`.
+*correction* of distorted volumes lives in :mod:`capsule_actors.imaging.refraction`.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Simulated transpupillary OCT (TranspupillaryOCTDriver): V-scans of the true scene.
 
 One volume takes ``1 / volume_rate_hz`` (paper: ~10 Hz). It is rendered by the
-optics forward model (:func:`capsule_actors.vscan_model.render_vscan`) at the
+optics forward model (:func:`capsule_actors.drivers.sim.vscan_model.render_vscan`) at the
 acquisition's mid-time, with the eye displaced by tissue motion and the tool
 at its *true* pose. The engine only reads the transpupillary path while the
 optical switch sits on channel 2 for the whole acquisition; otherwise the
@@ -27,14 +27,14 @@ import anyio
 import anyio.to_process
 import anyio.to_thread
 import numpy as np
-from capsule_actors.drivers.sim_truth import VolumeTruth
+from capsule_actors.drivers.sim.truth import VolumeTruth
 
 from capsule_actors.errors import DeviceError, DeviceRejected
 from capsule_actors.messages import Volume
 from capsule_actors.runtime.offload import on_virtual_loop
 
 if TYPE_CHECKING:
-    from capsule_actors.drivers.sim_world import SimWorld
+    from capsule_actors.drivers.sim.world import SimWorld
 
 DEVICE = "transpupillary_oct"
 CHANNEL = 2
@@ -51,7 +51,7 @@ def _render(eye: Any, tool: Any, config: Any, z_actuator_m: float, rng: np.rando
 
     Module-level and picklable both ways, so it can run in a worker process.
     """
-    from capsule_actors.vscan_model import render_vscan
+    from capsule_actors.drivers.sim.vscan_model import render_vscan
 
     data = render_vscan(eye, tool, config, z_actuator_m, rng)
     voxels = np.ascontiguousarray(data.voxels, dtype=np.uint8)
@@ -135,7 +135,7 @@ class SimTranspupillaryOCT:
 
     async def open(self) -> None:
         """Check the link and build the renderer's configuration."""
-        from capsule_actors.vscan_model import VScanConfig
+        from capsule_actors.drivers.sim.vscan_model import VScanConfig
 
         self._world.check_link(DEVICE)
         self._config = VScanConfig.from_scenario(self._world.scenario)
@@ -146,7 +146,7 @@ class SimTranspupillaryOCT:
 
     async def acquire_volume(self) -> Volume:
         """Take one V-scan over the configured field of view."""
-        from capsule_actors.vscan_model import ToolGeometry
+        from capsule_actors.drivers.sim.vscan_model import ToolGeometry
 
         assert self._open, "SimTranspupillaryOCT: open() first"
         w = self._world

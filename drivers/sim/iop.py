@@ -10,12 +10,13 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
+from capsule_actors.drivers.sim.iop_model import MAX_TARGET_PA
+
 from capsule_actors.errors import DeviceRejected
-from capsule_actors.iop_model import MAX_TARGET_PA
 from capsule_actors.messages import Pressure
 
 if TYPE_CHECKING:
-    from capsule_actors.drivers.sim_world import SimWorld
+    from capsule_actors.drivers.sim.world import SimWorld
 
 DEVICE = "iop"
 

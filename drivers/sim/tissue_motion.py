@@ -21,9 +21,8 @@ import math
 from collections import deque
 
 import numpy as np
+from capsule_actors.drivers.sim.scenario import MotionConfig
 from numpy.typing import ArrayLike, NDArray
-
-from capsule_actors.scenario import MotionConfig
 
 GRID_S = 0.01  # drift grid: 100 Hz, well above any plausible drift bandwidth
 HISTORY_SAMPLES = 4096  # ~41 s of look-back for late consumers

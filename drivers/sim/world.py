@@ -6,11 +6,11 @@ errors and base pose, the eye with tissue motion, the optical switch, the
 IOP), and the fault schedule. The five simulated drivers are views of it::
 
     world = SimWorld.from_scenario(scenario, now_ns)
-    world.robot                # RobotDriver          (drivers/sim_robot.py)
-    world.intraocular_oct      # IntraocularOCTDriver (drivers/sim_intraocular_oct.py)
-    world.transpupillary_oct   # TranspupillaryOCTDriver (drivers/sim_transpupillary_oct.py)
-    world.switch               # OpticalSwitchDriver  (drivers/sim_switch.py)
-    world.iop                  # IOPDriver            (drivers/sim_iop.py)
+    world.robot                # RobotDriver          (drivers/sim/robot.py)
+    world.intraocular_oct      # IntraocularOCTDriver (drivers/sim/intraocular_oct.py)
+    world.transpupillary_oct   # TranspupillaryOCTDriver (drivers/sim/transpupillary_oct.py)
+    world.switch               # OpticalSwitchDriver  (drivers/sim/switch.py)
+    world.iop                  # IOPDriver            (drivers/sim/iop.py)
 
 Time: ``now_ns`` is injected (the runtime's clock); waiting uses
 ``anyio.sleep``, which runs on the virtual clock under the runtime's virtual
@@ -34,24 +34,24 @@ from typing import Any, TypeVar
 
 import anyio
 import numpy as np
-from capsule_actors.drivers.sim_intraocular_oct import SimIntraocularOCT
-from capsule_actors.drivers.sim_iop import SimIOP
-from capsule_actors.drivers.sim_robot import SimRobot
-from capsule_actors.drivers.sim_switch import SimSwitch
-from capsule_actors.drivers.sim_transpupillary_oct import SimTranspupillaryOCT
-from capsule_actors.drivers.sim_truth import AScanTruth, VolumeTruth
+from capsule_actors.drivers.sim.eye import SURFACE_NAMES, SURFACE_NONE, EyeModel
+from capsule_actors.drivers.sim.faults import FaultSchedule, FaultSpec
+from capsule_actors.drivers.sim.intraocular_oct import SimIntraocularOCT
+from capsule_actors.drivers.sim.iop import SimIOP
+from capsule_actors.drivers.sim.iop_model import IOPModel
+from capsule_actors.drivers.sim.robot import SimRobot
+from capsule_actors.drivers.sim.robot_model import ArmModel, design_servo
+from capsule_actors.drivers.sim.scenario import Scenario
+from capsule_actors.drivers.sim.switch import SimSwitch
+from capsule_actors.drivers.sim.tissue_motion import TissueMotion
+from capsule_actors.drivers.sim.transpupillary_oct import SimTranspupillaryOCT
+from capsule_actors.drivers.sim.truth import AScanTruth, VolumeTruth
 from numpy.typing import NDArray
 
 from capsule_actors.errors import DeviceDisconnected
-from capsule_actors.eye import SURFACE_NAMES, SURFACE_NONE, EyeModel
-from capsule_actors.faults import FaultSchedule, FaultSpec
 from capsule_actors.geometry import apply_rotation
-from capsule_actors.iop_model import IOPModel
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
 from capsule_actors.messages import JointState
-from capsule_actors.robot_model import ArmModel, design_servo
-from capsule_actors.scenario import Scenario
-from capsule_actors.tissue_motion import TissueMotion
 
 NS_PER_S = 1_000_000_000
 POSE_HISTORY_PERIOD_STEPS = 5  # keep the true joints every 5 loop periods (5 ms at 1 kHz)
@@ -89,7 +89,7 @@ class SimWorld:
     now_ns : callable returning int nanoseconds
         The run's clock; ``now_ns()`` at construction is fault time zero.
     eye : optional
-        The true :class:`capsule_actors.eye.EyeModel`; built from the
+        The true :class:`capsule_actors.drivers.sim.eye.EyeModel`; built from the
         scenario when omitted.
     """
 

@@ -1,18 +1,18 @@
 """Simulated equatorial mapping: scan the waypoints, localise the capsule, refit (Sec. V, VI).
 
-Two roles are kept apart, as in :mod:`capsule_actors.experiments`:
+Two roles are kept apart, as in :mod:`capsule_actors.lab.experiments`:
 
 * the **planner** (:class:`PlanningScene`) knows the transpupillary capsule
   fit, the pupil, the registration ``oct_from_base``, the nominal link
   parameters, the joint limits and the current pose;
 * the **world** (:class:`MappingWorld`) is the hidden truth of a scenario:
-  the true eye (:class:`~capsule_actors.eye.EyeModel`), the true link
+  the true eye (:class:`~capsule_actors.drivers.sim.eye.EyeModel`), the true link
   parameters, the true fibre offset ``d_tip``. It synthesises the A-scan at
   every waypoint from the *true* tool pose
-  (:func:`~capsule_actors.ascan_model.synthesize_ascan`) and is the
+  (:func:`~capsule_actors.drivers.sim.ascan_model.synthesize_ascan`) and is the
   evaluator.
 
-At each waypoint the window-search tracker (:mod:`capsule_actors.tracker`)
+At each waypoint the window-search tracker (:mod:`capsule_actors.sensing.tracker`)
 is started at the distance the model predicts (+-0.5 mm) and run over
 A-scans until three find the tissue (the procedure's protocol); where the
 structure found is lens material lining the bag, its last layer is the
@@ -20,7 +20,7 @@ capsule (:func:`layer_edges`). The capsule point is then estimated with
 the paper's Eq. (tissueEst): ``p = tip + z (d_tip + d)`` from the planner's
 forward kinematics and registration. Its localisation error is the
 Euclidean distance to the true capsule surface
-(:attr:`~capsule_actors.eye.EyeModel.capsule_surface`: the ellipsoid, or the
+(:attr:`~capsule_actors.drivers.sim.eye.EyeModel.capsule_surface`: the ellipsoid, or the
 lens shape of the pig scenario) -- the exact closest point, i.e. the paper's
 nearest ground-truth point in the limit of a dense V-scan.
 
@@ -35,8 +35,8 @@ What is simulated and what is assumed (see docs/planning.md):
   pre-operative registration (:func:`simulate_registration`): the tooltip
   and axis at ``REGISTRATION_POSES`` poses of the true arm, detected with the
   tooltip detector's measured error, then the imaging engineer's
-  :func:`~capsule_actors.registration.register_robot_to_oct` and
-  :func:`~capsule_actors.registration.calibrate_kinematics` (the joint fit
+  :func:`~capsule_actors.calibration.registration.register_robot_to_oct` and
+  :func:`~capsule_actors.calibration.registration.calibrate_kinematics` (the joint fit
   of the registration and the identifiable link parameters), as the
   procedure's registration step does. ``kinematics="nominal"`` keeps the
   nominal links and the registration fitted with them (the old behaviour,
@@ -54,20 +54,20 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from capsule_actors import ascan
-from capsule_actors.ascan_model import AScanConfig, synthesize_ascan
-from capsule_actors.capsule_model import (
+from capsule_actors.drivers.sim.ascan_model import AScanConfig, synthesize_ascan
+from capsule_actors.drivers.sim.eye import EyeModel
+from capsule_actors.geometry import Ellipsoid, apply_rotation, apply_transform
+from capsule_actors.imaging.capsule_model import (
     CapsuleFit,
     CapsulePrior,
     fit_capsule_ellipsoid,
     update_capsule_fit,
 )
-from capsule_actors.eye import EyeModel
-from capsule_actors.geometry import Ellipsoid, apply_rotation, apply_transform
+from capsule_actors.imaging.refraction import LENS_INDEX
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
-from capsule_actors.refraction import LENS_INDEX
-from capsule_actors.tracker import TrackerConfig, TrackerState, track
-from capsule_actors.waypoints import REGION_EQUATORIAL, REGION_PUPILLARY, PupilAperture
+from capsule_actors.planning.waypoints import REGION_EQUATORIAL, REGION_PUPILLARY, PupilAperture
+from capsule_actors.sensing import ascan
+from capsule_actors.sensing.tracker import TrackerConfig, TrackerState, track
 
 VSCAN_SIGMA_M = 42e-6  # paper Table III: RMS error after spatial calibration
 VSCAN_SPACING_M = 0.1e-3  # 100 um between transpupillary capsule points (V-scan step 50 um)
@@ -187,7 +187,7 @@ def simulate_registration(scenario: Any, rng: np.random.Generator,
                           n_poses: int = REGISTRATION_POSES) -> SimulatedRegistration:
     """Pre-operative registration (and kinematic calibration) of a scenario's arm.
 
-    Poses from :func:`~capsule_actors.registration.choose_registration_poses`
+    Poses from :func:`~capsule_actors.calibration.registration.choose_registration_poses`
     on the true arm (where the operator jogs it) in the transpupillary field
     of view; each detection is the true tooltip and axis plus the detector's
     measured error; the fits see the commanded joints and the nominal links.
@@ -197,7 +197,7 @@ def simulate_registration(scenario: Any, rng: np.random.Generator,
     ValueError
         When pose selection or a fit fails, or ``kinematics`` is unknown.
     """
-    from capsule_actors.registration import (
+    from capsule_actors.calibration.registration import (
         calibrate_kinematics,
         choose_registration_poses,
         register_robot_to_oct,
@@ -291,7 +291,7 @@ def eye_motion(scenario: Any, eye: EyeModel, rng: np.random.Generator
                ) -> Callable[[float], NDArray[np.float64]] | None:
     """The scenario's tissue motion as the eye's displacement (OCT frame) at a time;
     None when the eye is still."""
-    from capsule_actors.tissue_motion import TissueMotion
+    from capsule_actors.drivers.sim.tissue_motion import TissueMotion
 
     m = scenario.motion
     motion = TissueMotion(float(m.amplitude_m), float(m.frequency_hz),
@@ -366,7 +366,7 @@ class LayerEdges:
     def capsule_distance_m(self, hint_optical_m: float, medium_index: float) -> float:
         """Physical distance to the capsule for the tracker find at ``hint_optical_m``:
         the medium walked at ``medium_index``, a leading lens layer at
-        :data:`~capsule_actors.refraction.LENS_INDEX`."""
+        :data:`~capsule_actors.imaging.refraction.LENS_INDEX`."""
         d = hint_optical_m / medium_index
         if self.lens_led:
             d += max(self.last_m - hint_optical_m, 0.0) / LENS_INDEX

@@ -25,7 +25,7 @@ posterior capsule (the iris and the anterior capsule lie in front of it) and
 the largest other piece is returned as the iris, for the pupil estimate.
 
 All positions are *apparent* (depth = optical path length): correct them with
-:mod:`capsule_actors.refraction`.
+:mod:`capsule_actors.imaging.refraction`.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from capsule_actors.oct_display import DisplayScale, display_to_level_db, edge_bias_voxels
+from capsule_actors.imaging.oct_display import DisplayScale, display_to_level_db, edge_bias_voxels
 
 _NOISE_SIGMAS = 5.0
 # Structures kept per A-scan: cornea (2), a few speckle blips, the chamber layer.
@@ -89,7 +89,7 @@ class VScanSegmentation:
     ``chamber_pieces`` are all large jump-free pieces of the chamber layer
     (posterior capsule, iris, anterior capsule ...), deepest first, for a
     caller that can tell them apart better after refraction correction
-    (:func:`capsule_actors.refraction.spatially_calibrate_vscan`).
+    (:func:`capsule_actors.imaging.refraction.spatially_calibrate_vscan`).
     """
 
     ok: bool
@@ -185,7 +185,7 @@ def _debias(prof: NDArray[np.float32], rows: NDArray[np.int64], pos: NDArray[np.
             display: DisplayScale, dz_m: float, smoothing_voxels: float,
             falling: bool = False) -> NDArray[np.float64]:
     """Edge positions (voxels) corrected by the display's edge-bias model
-    (:func:`capsule_actors.oct_display.edge_bias_voxels`), levels read off ``prof``."""
+    (:func:`capsule_actors.imaging.oct_display.edge_bias_voxels`), levels read off ``prof``."""
     if pos.size == 0:
         return pos
     nz = prof.shape[1]
@@ -388,7 +388,7 @@ def segment_vscan(
         How the volume's values were drawn (dB range, axial PSF; carried by
         :class:`capsule_actors.messages.Volume`). Given, every rising and
         falling edge is corrected by the model of the bias the dB display
-        puts on it (:mod:`capsule_actors.oct_display`: ~0.4-1.5 voxel ahead
+        puts on it (:mod:`capsule_actors.imaging.oct_display`: ~0.4-1.5 voxel ahead
         of the surface otherwise); None keeps the uncorrected edges.
 
     Returns
@@ -672,7 +672,7 @@ def truncated_fraction(layer: LayerPoints) -> float:
     lens material: the front seen is then another surface), or be an opaque
     layer whose decaying tail the window cuts off (the phantom's capsule near
     the window's bottom). One A-scan cannot tell the two apart; a caller that
-    can image deeper should (:func:`capsule_actors.experiments.spatial_calibration`).
+    can image deeper should (:func:`capsule_actors.lab.experiments.spatial_calibration`).
     """
     if layer.truncated is None or layer.n_points == 0:
         return 0.0

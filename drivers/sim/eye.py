@@ -24,7 +24,7 @@ Surfaces (eye frame)
   the limbus;
 * capsule (``capsule_shape``): ``"ellipsoid"``, the ellipsoid ``(D/2, D/2,
   T/2)`` centred at ``z = capsule_equator_depth_m``; or ``"lens"``, a
-  :class:`~capsule_actors.capsule_shape.LensCapsule` (posterior and anterior
+  :class:`~capsule_actors.drivers.sim.capsule_shape.LensCapsule` (posterior and anterior
   conics joined by a rounded equator of largest radius D/2 in the plane
   ``z = capsule_equator_depth_m``, poles ``T * (1 - anterior_fraction)``
   behind and ``T * anterior_fraction`` in front of it). Modelled where
@@ -50,11 +50,16 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
+from capsule_actors.drivers.sim.capsule_shape import LensCapsule
+from capsule_actors.drivers.sim.optics import (
+    fresnel_reflectance,
+    plane_intersect,
+    refract,
+    sphere_intersect,
+)
 from numpy.typing import ArrayLike, NDArray
 
-from capsule_actors.capsule_shape import LensCapsule
 from capsule_actors.geometry import Ellipsoid, apply_rotation, apply_transform, transform_from_euler
-from capsule_actors.optics import fresnel_reflectance, plane_intersect, refract, sphere_intersect
 
 # Surface codes used in traces; index into SURFACE_NAMES.
 SURFACE_NONE = 0
@@ -312,7 +317,7 @@ class EyeModel:
     Attributes set at construction: ``parameters`` (anatomy, eye frame),
     ``oct_from_eye`` (4x4), ``tissue`` (optics). Derived, OCT frame:
     ``capsule_surface`` (the true capsule: :class:`Ellipsoid` or
-    :class:`~capsule_actors.capsule_shape.LensCapsule`; use it for every
+    :class:`~capsule_actors.drivers.sim.capsule_shape.LensCapsule`; use it for every
     truth evaluation), ``capsule`` (the nominal :class:`Ellipsoid`: the
     truth itself for the ellipsoid shape, for the lens the spheroid with the
     same equator and posterior pole), ``cornea_outer_center_m``,
@@ -399,7 +404,7 @@ class EyeModel:
 
     @classmethod
     def from_scenario(cls, scenario: Any) -> EyeModel:
-        """Build the true eye from ``scenario.eye`` (see ``capsule_actors.scenario``)."""
+        """Build the true eye from ``scenario.eye`` (``capsule_actors.drivers.sim.scenario``)."""
         e = scenario.eye
         params = EyeParameters(
             kind=str(e.kind),
@@ -855,7 +860,7 @@ class EventBackscatter:
     All arrays ``(N,)``; zero amplitude where a ray has no such event. Depths
     are optical path from the ray origin. Three components, each convolved
     with the axial PSF: a scattering *layer* (step times exponential decay,
-    :func:`~capsule_actors.optics.layer_profile`), a thin *diffuse* surface
+    :func:`~capsule_actors.drivers.sim.optics.layer_profile`), a thin *diffuse* surface
     peak and a *specular* (mirror, Fresnel) peak seen only near normal
     incidence. Amplitudes are relative to the reference reflector and include
     the round-trip Fresnel transmission of the interfaces crossed before.

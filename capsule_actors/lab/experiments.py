@@ -1,15 +1,15 @@
 """The paper's calibration and localisation experiments, run on the simulated eye.
 
-Pure: every runner takes a :class:`~capsule_actors.scenario.Scenario` (the
+Pure: every runner takes a :class:`~capsule_actors.drivers.sim.scenario.Scenario` (the
 simulated world, including its hidden truth) and draws randomness only from
 the scenario's named, seeded streams. The runners play both roles of a
 bench experiment, kept apart:
 
-* the **world** (``_World``): the true eye (:class:`~capsule_actors.eye.EyeModel`),
+* the **world** (``_World``): the true eye (:class:`~capsule_actors.drivers.sim.eye.EyeModel`),
   the true link parameters, the true ``oct_from_base``, the true fibre offset
   ``d_tip`` and the true medium index. It synthesises A-scans
-  (:func:`~capsule_actors.ascan_model.synthesize_ascan`) and V-scans
-  (:func:`~capsule_actors.vscan_model.render_vscan`) and reports encoder
+  (:func:`~capsule_actors.drivers.sim.ascan_model.synthesize_ascan`) and V-scans
+  (:func:`~capsule_actors.drivers.sim.vscan_model.render_vscan`) and reports encoder
   readings, and it is the *evaluator*: errors are measured against it;
 * the **algorithm**: sees only A-scan samples, V-scan voxels, encoder readings,
   nominal kinematics and design values, and the results of earlier steps
@@ -44,42 +44,42 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from capsule_actors import ascan
-from capsule_actors.ascan_model import AScanConfig, synthesize_ascan
-from capsule_actors.capsule_model import (
+from capsule_actors.calibration.fiber_offset import fit_fiber_offset, tissue_points
+from capsule_actors.calibration.refractive_index import fit_refractive_index, step_positions
+from capsule_actors.calibration.registration import (
+    calibrate_kinematics,
+    choose_registration_poses,
+    register_robot_to_oct,
+)
+from capsule_actors.drivers.sim.ascan_model import AScanConfig, synthesize_ascan
+from capsule_actors.drivers.sim.eye import EyeModel
+from capsule_actors.drivers.sim.scenario import MEDIUM_INDEX
+from capsule_actors.drivers.sim.vscan_model import ToolGeometry, VScanConfig, render_vscan
+from capsule_actors.geometry import apply_transform, invert_transform
+from capsule_actors.imaging.capsule_model import (
     CapsulePrior,
     estimate_pupil,
     fit_capsule_ellipsoid,
 )
-from capsule_actors.eye import EyeModel
-from capsule_actors.fiber_calibration import fit_fiber_offset, tissue_points
-from capsule_actors.geometry import apply_transform, invert_transform
+from capsule_actors.imaging.refraction import LENS_INDEX, spatially_calibrate_vscan
+from capsule_actors.imaging.tooltip import detect_tooltip
 from capsule_actors.kinematics import (
     JointLimits,
     KinematicParams,
     forward_kinematics,
     inverse_kinematics,
 )
-from capsule_actors.localization import LocalizationErrors, localization_errors
-from capsule_actors.mapping import capsule_resolved, layer_edges
-from capsule_actors.refraction import LENS_INDEX, spatially_calibrate_vscan
-from capsule_actors.refractive_calibration import fit_refractive_index, step_positions
-from capsule_actors.registration import (
-    calibrate_kinematics,
-    choose_registration_poses,
-    register_robot_to_oct,
-)
-from capsule_actors.scenario import MEDIUM_INDEX
-from capsule_actors.tooltip import detect_tooltip
-from capsule_actors.tracker import TrackerConfig, TrackerState, track
-from capsule_actors.vscan_model import ToolGeometry, VScanConfig, render_vscan
-from capsule_actors.waypoints import (
+from capsule_actors.lab.localization import LocalizationErrors, localization_errors
+from capsule_actors.lab.mapping import capsule_resolved, layer_edges
+from capsule_actors.planning.waypoints import (
     REGION_PUPILLARY,
     PupilAperture,
     WaypointConfig,
     Waypoints,
     generate_waypoints,
 )
+from capsule_actors.sensing import ascan
+from capsule_actors.sensing.tracker import TrackerConfig, TrackerState, track
 
 MEDIA: tuple[str, ...] = ("air", "gel", "water", "bss", "lens", "vitreous")
 # Paper values (SI). Table I distance models, Sec. III-B precision.
@@ -422,9 +422,9 @@ class _Readings:
     optical distance to the structure it follows (NaN where it found
     nothing); ``lens_optical_m``: the optical length of residual lens material
     between that front and the capsule behind it (0 where the structure has
-    one layer, :func:`~capsule_actors.mapping.layer_edges`); ``capsule``:
+    one layer, :func:`~capsule_actors.lab.mapping.layer_edges`); ``capsule``:
     whether the reading is a capsule distance
-    (:func:`~capsule_actors.mapping.capsule_resolved`); ``q_true``: the true
+    (:func:`~capsule_actors.lab.mapping.capsule_resolved`); ``q_true``: the true
     joints (evaluation only).
     """
 
@@ -612,7 +612,7 @@ def register(world: _World, setup: _Setup, config: ExperimentConfig,
 
     The robot visits ``registration_poses`` poses in the OCT field of view
     (chosen with the true arm: where the operator jogs it), each V-scan of
-    the tool alone (no eye, as in :mod:`capsule_actors.tooltip`) gives the
+    the tool alone (no eye, as in :mod:`capsule_actors.imaging.tooltip`) gives the
     detected tooltip and axis; with the encoder readings and the nominal arm
     the imaging engineer's :func:`register_robot_to_oct` and
     :func:`calibrate_kinematics` estimate ``oct_from_base`` and the link

@@ -38,14 +38,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from capsule_actors.drivers.sim.capsule_shape import solve_face
+from capsule_actors.drivers.sim.faults import MAX_FAULTS, FaultSpec, make_fault
+from capsule_actors.drivers.tomlfile import read_toml_file
 from numpy.typing import NDArray
 
-from capsule_actors.capsule_shape import solve_face
 from capsule_actors.errors import ScenarioError
-from capsule_actors.faults import MAX_FAULTS, FaultSpec, make_fault
 from capsule_actors.geometry import transform_from_euler
 from capsule_actors.kinematics import KinematicParams
-from capsule_actors.tomlfile import read_toml_file
 
 PA_PER_MMHG = 133.322387415  # conventional millimetre of mercury (same as protocols.py)
 EYE_KINDS: tuple[str, ...] = ("phantom", "pig")
@@ -103,7 +103,7 @@ class EyeConfig:
     poles ``T (1 - f)`` behind / ``T f`` in front of the equatorial plane,
     ``f = capsule_anterior_fraction``) joined by a rounded equator of radius
     ``capsule_equator_rounding_m`` whose largest diameter is D, in the plane
-    ``z = capsule_equator_depth_m`` (:mod:`capsule_actors.capsule_shape`);
+    ``z = capsule_equator_depth_m`` (:mod:`capsule_actors.drivers.sim.capsule_shape`);
     the cornea is bounded by
     two spheres (front apex at 0, back apex at ``cornea_thickness_m``) out to
     the limbus; the iris is an opaque annulus (pupil to limbus) whose front

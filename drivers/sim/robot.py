@@ -1,6 +1,6 @@
 """Simulated RCM arm + XYZ stage (RobotDriver) on the world's inner-loop model.
 
-Joint set-points go to the motor PID model (:mod:`capsule_actors.robot_model`)
+Joint set-points go to the motor PID model (:mod:`capsule_actors.drivers.sim.robot_model`)
 of the true arm; readings are the quantised encoders. As on the real
 controller (``docs/protocols.md``), ``following_error_m`` is the d3 axis's
 profile-minus-actual error (signed) and ``fault`` names ``FOLLOWING`` when any
@@ -19,13 +19,13 @@ import math
 from typing import TYPE_CHECKING
 
 import numpy as np
+from capsule_actors.drivers.sim.robot_model import STAGE_TRAVEL_M
 
 from capsule_actors.errors import DeviceRejected
 from capsule_actors.messages import JointCommand, JointState
-from capsule_actors.robot_model import STAGE_TRAVEL_M
 
 if TYPE_CHECKING:
-    from capsule_actors.drivers.sim_world import SimWorld
+    from capsule_actors.drivers.sim.world import SimWorld
 
 DEVICE = "robot"
 MIN_LEVER_M = 5e-3  # angle errors are reported at the tip, at least 5 mm from the RCM

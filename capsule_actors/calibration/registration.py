@@ -1,7 +1,7 @@
 """Robot-OCT coordinate registration and kinematic calibration (paper, Sec. III-A).
 
 The tooltip is detected in OCT volumes at N robot poses
-(:func:`capsule_actors.tooltip.detect_tooltip`) and predicted by the forward
+(:func:`capsule_actors.imaging.tooltip.detect_tooltip`) and predicted by the forward
 kinematics in the base frame. The registration ``oct_from_base`` minimises the
 paper's Eq. (error definition) summed over the poses,
 

@@ -38,7 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
 from capsule_actors.geometry import Ellipsoid
-from capsule_actors.oct_display import DisplayScale
+from capsule_actors.imaging.oct_display import DisplayScale
 
 BEAM_DIRECTION = np.array([0.0, 0.0, 1.0])
 # A sphere needs 4 points; a fit from a handful is too fragile to trust.
@@ -522,7 +522,7 @@ class SpatialCalibration:
     capsule_apparent_m: NDArray[np.float64]
     iris_points_m: NDArray[np.float64]
     # Fraction of the capsule's A-scans whose structure runs out of the
-    # window (:func:`capsule_actors.segmentation.truncated_fraction`): above a
+    # window (:func:`capsule_actors.imaging.segmentation.truncated_fraction`): above a
     # few per cent, image deeper and compare.
     capsule_truncated_fraction: float = 0.0
 
@@ -544,7 +544,7 @@ def _hessian_trace(points_m: NDArray[np.float64]) -> float:
 def _classify_pieces(pieces: list[NDArray[np.float64]]
                      ) -> tuple[NDArray[np.float64] | None, NDArray[np.float64] | None]:
     """(posterior capsule, iris) among corrected chamber pieces, or None."""
-    from capsule_actors.segmentation import is_posterior_bowl
+    from capsule_actors.imaging.segmentation import is_posterior_bowl
 
     big = [p for p in pieces if p.shape[0] >= 10]
     traces = [_hessian_trace(p) for p in big]
@@ -573,7 +573,7 @@ def spatially_calibrate_vscan(
     Parameters
     ----------
     volume_voxels, voxel_size_m, origin_m
-        The V-scan as in :func:`capsule_actors.segmentation.segment_vscan`.
+        The V-scan as in :func:`capsule_actors.imaging.segmentation.segment_vscan`.
     cornea_index : float
         Known cornea index (paper: 1.38 human, 1.45 acrylic).
     medium_index : float
@@ -583,12 +583,12 @@ def spatially_calibrate_vscan(
         (a pig eye's residual lens; paper Table II: 1.40).
     display : DisplayScale, optional
         The volume's display scale: edges are then corrected for the dB
-        display's bias (:func:`capsule_actors.segmentation.segment_vscan`).
+        display's bias (:func:`capsule_actors.imaging.segmentation.segment_vscan`).
     conic_cornea : bool
         Fit conics of revolution to the cornea where the data support them
         (:func:`fit_cornea`); False: spheres only.
     """
-    from capsule_actors.segmentation import segment_vscan, truncated_fraction
+    from capsule_actors.imaging.segmentation import segment_vscan, truncated_fraction
 
     _check_index("cornea_index", cornea_index)
     _check_index("medium_index", medium_index)

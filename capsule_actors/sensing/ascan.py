@@ -16,12 +16,12 @@ surface:
   model the paper selects (Table I: 7 um RMS).
 
 All detectors search a half-open index window ``[start, stop)`` so the
-window-search tracker (:mod:`capsule_actors.tracker`) can reuse them, locate
+window-search tracker (:mod:`capsule_actors.sensing.tracker`) can reuse them, locate
 the feature to a fraction of a sample (linear interpolation for a crossing,
 a parabola through the three samples around a maximum) and return a
 :class:`Detection` that says whether they found anything. Distances returned
 here are optical; dividing by the medium's refractive index gives the
-physical distance (:mod:`capsule_actors.tracker` does that).
+physical distance (:mod:`capsule_actors.sensing.tracker` does that).
 """
 
 from __future__ import annotations

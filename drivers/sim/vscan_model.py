@@ -6,7 +6,7 @@ Physics (paper Sec. II-B, IV-B):
   ``+z`` at its galvo position ``(x, y)``;
 * each A-scan is traced through the true scene with vector Snell refraction
   at the outer and inner cornea surfaces (and at the residual-lens surface),
-  :meth:`~capsule_actors.eye.EyeModel.trace`; it stops at an opaque surface
+  :meth:`~capsule_actors.drivers.sim.eye.EyeModel.trace`; it stops at an opaque surface
   (iris, phantom capsule, metal tool), which therefore casts a shadow;
 * the OCT plots every interface at lateral position = the galvo position
   (not where the refracted beam really is) and depth = accumulated optical
@@ -15,7 +15,7 @@ Physics (paper Sec. II-B, IV-B):
   (Sec. IV-B, Eq. 3) has to undo. Only depths inside ``[z_actuator_m,
   z_actuator_m + depth_range_m)`` are seen;
 * every hit contributes its backscatter profile
-  (:func:`~capsule_actors.eye.event_backscatter`) convolved with the axial
+  (:func:`~capsule_actors.drivers.sim.eye.event_backscatter`) convolved with the axial
   PSF (FWHM ``axial_resolution_m``, 9.18 um) and the depth spread of the
   lateral PSF (``lateral_resolution_m``, 25 um) over tilted surfaces, scaled
   by round-trip Fresnel losses, the SNR and the depth roll-off;
@@ -36,9 +36,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
-
-from capsule_actors.eye import (
+from capsule_actors.drivers.sim.eye import (
     SURFACE_NONE,
     SURFACE_TOOL,
     EyeModel,
@@ -46,8 +44,7 @@ from capsule_actors.eye import (
     TissueOptics,
     event_backscatter,
 )
-from capsule_actors.oct_display import DisplayScale
-from capsule_actors.optics import (
+from capsule_actors.drivers.sim.optics import (
     FWHM_PER_SIGMA,
     cylinder_intersect,
     layer_profile,
@@ -55,6 +52,9 @@ from capsule_actors.optics import (
     plane_intersect,
     rolloff_factor,
 )
+from numpy.typing import ArrayLike, NDArray
+
+from capsule_actors.imaging.oct_display import DisplayScale
 
 MAX_VOXELS = 128 * 1024 * 1024  # same cap as the scenario loader
 MAX_WINDOW_SAMPLES = 512  # longest splatted profile (4.7 mm at 9.18 um)
@@ -485,7 +485,7 @@ def _group_splat(ev: Any, sel: NDArray, rel: NDArray, n_k: int, config: VScanCon
 
     The edge region (the first ~12 sigma) gets the full PSF-convolved
     profiles; below it an opaque layer is the pure exponential tail of
-    :func:`~capsule_actors.optics.layer_profile` (``Phi = 1`` there), which is
+    :func:`~capsule_actors.drivers.sim.optics.layer_profile` (``Phi = 1`` there), which is
     much cheaper to evaluate.
     """
     dz = config.axial_pixel_m

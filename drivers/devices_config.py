@@ -28,8 +28,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from capsule_actors.drivers.tomlfile import read_toml_file
+
 from capsule_actors.errors import BadInput
-from capsule_actors.tomlfile import read_toml_file
 
 REAL_DEVICES = ("robot", "switch", "iop")  # the devices a serial driver exists for
 SIMULATED_ONLY = ("intraocular_oct", "transpupillary_oct")  # no vendor SDK here

@@ -35,9 +35,7 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
-
-from capsule_actors.eye import (
+from capsule_actors.drivers.sim.eye import (
     SURFACE_CORNEA_INNER,
     SURFACE_CORNEA_OUTER,
     SURFACE_NAMES,
@@ -46,7 +44,13 @@ from capsule_actors.eye import (
     RayTrace,
     event_backscatter,
 )
-from capsule_actors.optics import FWHM_PER_SIGMA, layer_profile, peak_profile, rolloff_factor
+from capsule_actors.drivers.sim.optics import (
+    FWHM_PER_SIGMA,
+    layer_profile,
+    peak_profile,
+    rolloff_factor,
+)
+from numpy.typing import ArrayLike, NDArray
 
 # Public surface kinds of an A-scan (both cornea surfaces report "cornea").
 ASCAN_SURFACE_KINDS = ("capsule", "iris", "cornea", "residual_lens", "none")
@@ -187,7 +191,7 @@ def mean_ascan_profile(
     """Noise-free mean intensity (noise-floor units) along one traced ray.
 
     Sums the layer, diffuse and specular contributions
-    (:func:`~capsule_actors.eye.event_backscatter`) of every event of ``ray``
+    (:func:`~capsule_actors.drivers.sim.eye.event_backscatter`) of every event of ``ray``
     at the sample depths ``k * sample_spacing_m``, times the SNR gain and the
     depth roll-off.
     """

@@ -3,26 +3,26 @@
 The cleaning trajectory's insertion ``d3`` is feed-forward from the capsule
 *model*; the true capsule differs from it by the mapping error, the true arm
 from the nominal one by its link errors, and the eye moves (pulsation,
-drift). The outer PI distance loop (:mod:`capsule_actors.distance_control`)
+drift). The outer PI distance loop (:mod:`capsule_actors.control.distance_control`)
 corrects ``d3`` from A-scans, but it corrects with a rise time of ~1 s: the
 faster the tool sweeps over the tissue, the faster the feed-forward error
 changes under it and the less of it the loop removes. This module measures
 that, instead of assuming a speed:
 
-* the timed sweep (:func:`capsule_actors.trajectory.time_path` at a given
+* the timed sweep (:func:`capsule_actors.planning.trajectory.time_path` at a given
   surface speed) is played at 100 Hz into the inner-loop model
-  (:class:`capsule_actors.robot_model.ArmModel`, 1 kHz PID, 18 Hz
+  (:class:`capsule_actors.drivers.sim.robot_model.ArmModel`, 1 kHz PID, 18 Hz
   bandwidth, encoder quantisation) exactly as the controller actor does
   (feed-forward + the correction spread at its rate limit; the correction from
   the feed-forward-error observer on each new estimate, or with
   ``structure="pi"`` the PI at 10 Hz, on estimates younger than 200 ms that
   passed the smoother's gate);
 * every 50 ms (100 lines at 2 kHz) an A-scan is synthesised on the *true*
-  eye (:func:`capsule_actors.ascan_model.synthesize_ascan`) from the true
+  eye (:func:`capsule_actors.drivers.sim.ascan_model.synthesize_ascan`) from the true
   fibre pose at the middle of the averaging block (the arm's actual joints,
   true links and registration, the eye displaced by the tissue motion),
-  tracked by the window-search tracker (:func:`capsule_actors.tracker.track`)
-  and smoothed (:func:`capsule_actors.smoother.smoother_step`, ``d3`` input
+  tracked by the window-search tracker (:func:`capsule_actors.sensing.tracker.track`)
+  and smoothed (:func:`capsule_actors.sensing.smoother.smoother_step`, ``d3`` input
   and the same sweep allowance as the smoother actor);
 * the stand-off is the hidden truth: tooltip to the first tissue surface on
   the true tool axis, every 10 ms.
@@ -50,9 +50,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from capsule_actors.ascan_model import synthesize_ascan
-from capsule_actors.cleaning import CleaningConfig, time_sweep
-from capsule_actors.distance_control import (
+from capsule_actors.control.distance_control import (
     SETPOINT_M,
     DistanceControllerConfig,
     PIState,
@@ -60,14 +58,16 @@ from capsule_actors.distance_control import (
     pi_step,
     reset_to,
 )
+from capsule_actors.drivers.sim.ascan_model import synthesize_ascan
+from capsule_actors.drivers.sim.robot_model import ArmModel, ServoDesign, design_servo
+from capsule_actors.drivers.sim.tissue_motion import TissueMotion
 from capsule_actors.geometry import apply_rotation, apply_transform
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
-from capsule_actors.mapping import MappingWorld
-from capsule_actors.robot_model import ArmModel, ServoDesign, design_servo
-from capsule_actors.smoother import SmootherConfig, SmootherState, smoother_step
-from capsule_actors.tissue_motion import TissueMotion
-from capsule_actors.tracker import TrackerState, track
-from capsule_actors.trajectory import JointTrajectory
+from capsule_actors.lab.mapping import MappingWorld
+from capsule_actors.planning.cleaning import CleaningConfig, time_sweep
+from capsule_actors.planning.trajectory import JointTrajectory
+from capsule_actors.sensing.smoother import SmootherConfig, SmootherState, smoother_step
+from capsule_actors.sensing.tracker import TrackerState, track
 
 TICK_S = 0.01  # the controller's 100 Hz set-point tick (actors/controller.py)
 PI_EVERY_TICKS = 10  # 10 Hz outer loop
@@ -352,7 +352,7 @@ def run_speed(
     """Time the path at ``speed_m_s`` and run the closed loop over it (or over ``window``).
 
     ``q_path`` (m, 4) and ``surface_points_m`` (m, 3) are the dense sweep and
-    its capsule-model footprints (:class:`capsule_actors.cleaning.CleaningPlan`
+    its capsule-model footprints (:class:`capsule_actors.planning.cleaning.CleaningPlan`
     ``path_q``, and the model targets). ``window_s`` ``(t0, t1)`` simulates
     only that part of the timed sweep (with ``lead_in_s`` of converged hold
     before it); None simulates all of it, from rest, with no lead-in.

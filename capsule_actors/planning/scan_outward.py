@@ -11,7 +11,7 @@ of tissue. So:
   :func:`outward_order`): the waypoints are visited in bands of increasing
   lateral distance (perpendicular to the pupil axis) of their planned target
   from the footprint of the measured V-scan cloud; inside each band a short
-  open path (:func:`capsule_actors.tour.solve_local`) from where the
+  open path (:func:`capsule_actors.planning.tour.solve_local`) from where the
   previous band ended. Deterministic (no wall-clock solver).
 * **Correction** (:func:`predict_offset`, :func:`corrected_pose`,
   :class:`OutwardScan`): before each waypoint the model's error along the
@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from capsule_actors.kinematics import JointLimits
-from capsule_actors.tour import JOINT_WEIGHTS, Tour, joint_costs, path_cost, solve_local
+from capsule_actors.planning.tour import JOINT_WEIGHTS, Tour, joint_costs, path_cost, solve_local
 
 # Neighbours in aim space: the grid is alpha apart, so 2 alpha takes in the
 # 8-neighbourhood (diagonals at 1.41 alpha) and the ring one band in.

@@ -4,7 +4,7 @@ The engine averages ``lines_averaged`` lines at ``line_rate_hz`` into one
 A-scan block (paper: 100 lines -> ~20 Hz). Blocks tile time from the world's
 start; block ``k`` covers ``[k P, (k+1) P)`` with ``P = lines / rate`` and is
 delivered at its end. Each block is synthesised by the optics forward model
-(:func:`capsule_actors.ascan_model.synthesize_ascan`) along the true fibre
+(:func:`capsule_actors.drivers.sim.ascan_model.synthesize_ascan`) along the true fibre
 axis at the block's mid-time (the noise-free profile is averaged over
 sub-times when the surface moves during the block: motion blur). Fibre face =
 true tooltip + ``fiber_offset_m`` along the tool axis (paper Eq. 4), mapped to
@@ -30,24 +30,24 @@ from typing import TYPE_CHECKING
 
 import anyio
 import numpy as np
-from capsule_actors.drivers.sim_truth import AScanTruth
-from numpy.typing import NDArray
-
-from capsule_actors.ascan_model import (
+from capsule_actors.drivers.sim.ascan_model import (
     AScanConfig,
     AScanSynthesis,
     mean_ascan_profile,
     speckle_average,
     synthesize_ascan,
 )
+from capsule_actors.drivers.sim.eye import EyeModel
+from capsule_actors.drivers.sim.faults import FaultSpec
+from capsule_actors.drivers.sim.optics import FWHM_PER_SIGMA, layer_profile, rolloff_factor
+from capsule_actors.drivers.sim.truth import AScanTruth
+from numpy.typing import NDArray
+
 from capsule_actors.errors import DeviceTimeout
-from capsule_actors.eye import EyeModel
-from capsule_actors.faults import FaultSpec
 from capsule_actors.messages import AScanBlock, f32_bytes
-from capsule_actors.optics import FWHM_PER_SIGMA, layer_profile, rolloff_factor
 
 if TYPE_CHECKING:
-    from capsule_actors.drivers.sim_world import SimWorld
+    from capsule_actors.drivers.sim.world import SimWorld
 
 DEVICE = "intraocular_oct"
 CHANNEL = 1

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 from capsule_actors.errors import DeviceRejected, DeviceTimeout
 
 if TYPE_CHECKING:
-    from capsule_actors.drivers.sim_world import SimWorld
+    from capsule_actors.drivers.sim.world import SimWorld
 
 DEVICE = "switch"
 N_CHANNELS = 2

@@ -1,0 +1,1 @@
+"""The product's control: the distance loop over the motor loop."""

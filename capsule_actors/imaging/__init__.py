@@ -1,0 +1,1 @@
+"""The product's imaging: V-scan display, segmentation, refraction, tooltip, capsule model."""

@@ -1,0 +1,1 @@
+"""The lab: offline studies (paper experiments, mapping, loop speed) apart from the product."""

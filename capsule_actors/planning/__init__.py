@@ -1,0 +1,1 @@
+"""The product's planning: waypoints, TSP tours, the cleaning sweep, timed trajectories."""

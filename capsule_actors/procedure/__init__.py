@@ -1,0 +1,1 @@
+"""The product's procedure: its state machine and messages."""

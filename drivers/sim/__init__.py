@@ -1,0 +1,1 @@
+"""The simulated world and its hidden truth: scenario, faults, eye, forward models, devices."""
