@@ -7,7 +7,12 @@ Inputs
     ``switch_command`` / ``switch_state``; ``procedure_status``
     (ProcedureStatus: arms the distance interlocks); ``safety_tick`` (Tick,
     100 Hz, for the deadlines); ``overflow`` (Drop: the runtime's overflow
-    events, :meth:`Graph.overflow_topic`; the wiring selects which edges).
+    events, :meth:`Graph.overflow_topic`; the wiring selects which edges);
+    ``operator`` (OperatorCommand; the service's graphs only): ``hold`` holds
+    the arm where it is (only withdrawal passes) until ``resume``, with no
+    hold timeout; ``retract`` / ``abort`` back the tool out along the shaft.
+    They are requests this actor executes: it stays the only producer of
+    ``robot_command``, and a fault stays latched whatever the operator says.
 Outputs
     ``robot_command`` (JointCommand): forwarded commands, the supervisor's own
     ``supervisor:hold`` and ``supervisor:retract``; ``safety_event``
@@ -43,6 +48,7 @@ from capsule_actors.messages import (
     JointCommand,
     JointState,
     Message,
+    OperatorCommand,
     Pressure,
     SafetyEvent,
     SwitchCommand,
@@ -78,7 +84,7 @@ HOLD_ON_DROP_TOPICS = ("ascan_raw", "ascan")
 
 class Supervisor:
     accepts = (JointCommand, JointState, Distance, DistanceEstimate, Pressure, SwitchCommand,
-               SwitchState, ProcedureStatus, Tick, Drop)
+               SwitchState, ProcedureStatus, Tick, Drop, OperatorCommand)
 
     def __init__(self, following_error_max_m: float = 200e-6, iop_target_pa: float | None = None,
                  switch_echo_timeout_s: float = 0.1,
@@ -116,6 +122,7 @@ class Supervisor:
         self.overflow_fault: Finding | None = None  # latched: a safety input was lost
         self.last_path_drop: Drop | None = None  # latest drop on the distance path
         self.drops_seen = 0
+        self.operator_hold = False  # the operator's hold: until resume, no timeout
 
     # ------------------------------------------------------------ dispatch
 
@@ -132,6 +139,8 @@ class Supervisor:
     def _handle(self, msg: Message, now_ns: int) -> list[tuple[str, Message]]:
         if isinstance(msg, JointCommand):
             return self._gate(msg, now_ns)
+        if isinstance(msg, OperatorCommand):
+            return self._operator(msg, now_ns)
         if isinstance(msg, JointState):
             if self.js is not None and encoder_frozen(self.js, msg, self.last_sent,
                                                       self.limits):
@@ -165,6 +174,24 @@ class Supervisor:
             self.eye_in_place = msg.eye_in_place
             return []
         return self._evaluate(now_ns)
+
+    def _operator(self, msg: OperatorCommand, now_ns: int) -> list[tuple[str, Message]]:
+        out: list[tuple[str, Message]] = []
+        if msg.command in ("hold", "pause"):
+            self.operator_hold = True
+        elif msg.command == "resume":
+            self.operator_hold = False
+        elif msg.command in ("retract", "abort") and not self.faulted:
+            self.operator_hold = False
+            out.append(("safety_event", SafetyEvent(
+                stamp_ns=now_ns, level="retract", reason="operator_retract",
+                detail=f"operator {msg.command}{': ' + msg.argument if msg.argument else ''}")))
+            if self.js is not None:
+                out.append(("robot_command", retract_command(self.js, self.limits, now_ns)))
+            self.retract_until_ns = now_ns + round(self.limits.retract_hold_s * 1e9)
+            self.holding = True
+            self.hold_since_ns = now_ns
+        return out + self._evaluate(now_ns)
 
     def _on_drop(self, drop: Drop) -> None:
         self.drops_seen += 1
@@ -253,6 +280,13 @@ class Supervisor:
                 out.append(("robot_command", retract_command(self.js, self.limits, now_ns)))
                 self.retract_until_ns = now_ns + round(self.limits.retract_hold_s * 1e9)
                 self.hold_since_ns = now_ns
+            return out
+        if self.operator_hold:
+            if not self.holding and self.js is not None:
+                out.append(("robot_command", hold_command(self.js, now_ns)))
+                self.last_forwarded = None
+                self.hold_since_ns = now_ns
+            self.holding = self.js is not None or self.holding
             return out
         if self.holding and now_ns >= self.retract_until_ns:
             self.holding = False

@@ -11,6 +11,7 @@
   iop -pressure-> supervisor -safety_event-> controller, procedure, monitor
   (kernel) -overflow-> supervisor   drops on its safety inputs and the A-scan path
   operator -operator-> procedure -procedure_status-> supervisor, monitor
+  operator -operator-> supervisor   (the service only: operator hold / retract)
 
 The supervisor is the only producer of ``robot_command``: nothing else can
 move the arm. :func:`build_graph` declares it for any set of drivers that
@@ -131,6 +132,9 @@ class Monitor:
     # Sim only, for evaluation: [start_ns, end_ns] spans during which the
     # equatorial scan had the distance interlocks armed (end -1: still open).
     scan_spans: list[list[int]] = field(default_factory=list)
+    # The service (capsule_actors.service): the operator's commands, a receive
+    # stream of OperatorCommand built by the service; None: the simulated operator.
+    operator_commands: Any = None
 
     def count_error(self, device: str) -> None:
         self.device_errors[device] = self.device_errors.get(device, 0) + 1
@@ -149,6 +153,9 @@ class RunOptions:
     preop_in_air: bool = True  # registration before the eye is placed (simulation)
     compare_open_loop: bool = False  # repeat the sweep without the distance loop
     overrides: tuple[tuple[str, Any], ...] = ()  # procedure config keys (tests: tiny runs)
+    # The service's graphs: the supervisor hears the operator (hold / retract are
+    # requests it executes). Off for batch runs, whose recordings stay as they were.
+    operator_to_supervisor: bool = False
 
 
 def procedure_config(scenario: Any, options: RunOptions) -> dict[str, Any]:
@@ -234,7 +241,8 @@ def build_graph(scenario: Any, drivers: Any, options: RunOptions, monitor: Monit
     g.actor("supervisor", f"{m}.supervisor:Supervisor", capacity=SUPERVISOR_CAPACITY,
             inputs={"motion_command": "block", **dict.fromkeys(SUPERVISOR_SAFETY_INPUTS, "fault"),
                     "procedure_status": "block", "safety_tick": "drop_oldest",
-                    "overflow": "fault"},
+                    "overflow": "fault",
+                    **({"operator": "block"} if options.operator_to_supervisor else {})},
             outputs={"robot_command": JointCommand, "safety_event": SafetyEvent},
             config={"following_error_max_m": scenario.robot.following_error_limit_m,
                     "iop_target_pa": scenario.iop.target_pa,
@@ -280,7 +288,9 @@ def _drivers(g: Graph, d: Any, monitor: Monitor) -> None:
              outputs={"volume": Volume}, inputs={"volume_request": "block"},
              capacity=VOLUME_CAPACITY)
     g.driver("iop", _iop_driver(d.iop, monitor), outputs={"pressure": Pressure})
-    g.driver("operator", _operator_driver(monitor), outputs={"operator": OperatorCommand},
+    operator = (_operator_driver(monitor) if monitor.operator_commands is None
+                else _service_operator_driver(monitor))
+    g.driver("operator", operator, outputs={"operator": OperatorCommand},
              inputs={"procedure_status": "block"}, capacity=OPERATOR_CAPACITY)
     g.driver("monitor", _monitor_driver(monitor), capacity=MONITOR_CAPACITY,
              inputs={"safety_event": "block", "step_report": "block",
@@ -465,6 +475,28 @@ def _operator_driver(monitor: Monitor):
                 monitor.place_eye()
                 monitor.place_eye = None
                 await ctx.publish(OperatorCommand(stamp_ns=ctx.now_ns(), command="eye_placed"))
+    return run
+
+
+def _service_operator_driver(monitor: Monitor):
+    """The service's operator: publishes what the operator socket sends
+    (``monitor.operator_commands``), and places the simulated eye like the
+    simulated operator does."""
+    async def statuses(ctx: Any) -> None:
+        for _ in range(MAX_LOOPS):
+            status = await ctx.receive()
+            if status.detail == AWAITING_EYE and monitor.place_eye is not None:
+                monitor.place_eye()
+                monitor.place_eye = None
+                await ctx.publish(OperatorCommand(stamp_ns=ctx.now_ns(), command="eye_placed"))
+
+    async def run(ctx: Any) -> None:
+        async with anyio.create_task_group() as tg:
+            tg.start_soon(statuses, ctx)
+            async for command, argument in monitor.operator_commands:
+                await ctx.publish(OperatorCommand(stamp_ns=ctx.now_ns(), command=command,
+                                                  argument=argument))
+            tg.cancel_scope.cancel()  # the service closed the stream: this graph is ending
     return run
 
 

@@ -86,3 +86,23 @@ def test_fault_aborts_and_operator_commands():
 def test_unknown_step_rejected():
     with pytest.raises(ValueError, match="unknown"):
         initial_state({"teleport"})
+
+
+def test_operator_hold_is_not_resumed_by_a_supervisor_clear():
+    state = operator(initial_state(set(STEPS)), "start")
+    held = operator(state, "hold")
+    assert (held.phase, held.operator_hold) == ("paused", True)
+    assert safety(held, "clear").phase == "paused"
+    resumed = operator(held, "resume")
+    assert (resumed.phase, resumed.operator_hold) == ("running", False)
+    # a supervisor retract still pauses and its clear still restarts the step
+    assert safety(safety(resumed, "retract"), "clear").phase == "running"
+
+
+def test_operator_retract_ends_the_procedure():
+    state = operator(initial_state(set(STEPS)), "start")
+    for command in ("retract", "abort"):
+        done = operator(operator(state, "hold"), command)
+        assert done.phase == "aborted"
+        assert done.abort_reason == f"operator {command}"
+        assert done.step_state("registration") == "failed"

@@ -213,3 +213,43 @@ def test_no_iop_interlock_in_air_and_a_grace_when_the_eye_arrives():
     assert [e for _, e in seen if e[1] == "iop_stale"] == []
     seen = _run_without_pressure(sup, t + 1410 * MS, t + 1600 * MS)
     assert ("warn", "iop_stale") in [e for _, e in seen]
+
+
+def _op(command, t=0):
+    from capsule_actors.messages import OperatorCommand
+
+    return OperatorCommand(stamp_ns=t, command=command)
+
+
+def test_operator_hold_holds_without_timeout_until_resume():
+    sup = _ready()
+    out = list(sup.handle(_op("hold", 10 * MS), 10 * MS))
+    assert [m.source for tp, m in out if tp == "robot_command"] == ["supervisor:hold"]
+    # deeper motion refused, withdrawal passes; no hold timeout turns it into a retract
+    assert "robot_command" not in _topics(sup.handle(_cmd(20 * MS, d3=5.01e-3), 20 * MS))
+    for k in range(1, 600):  # 6 s, twice hold_max_s
+        tk = 20 * MS + k * 10 * MS
+        sup.handle(_js(tk), tk)
+        if k % 10 == 0:
+            sup.handle(Pressure(stamp_ns=tk, iop_pa=15 * PA_PER_MMHG), tk)
+        assert _events(_tick(sup, tk)) == [], tk
+    out = list(sup.handle(_op("resume", tk), tk))
+    assert ("info", "clear") in _events(out)
+    assert "robot_command" in _topics(sup.handle(_cmd(tk + 10 * MS, d3=5.01e-3), tk + 10 * MS))
+
+
+def test_operator_retract_backs_out_and_a_fault_stays_latched():
+    sup = _ready()
+    out = list(sup.handle(_op("retract", 10 * MS), 10 * MS))
+    assert ("retract", "operator_retract") in _events(out)
+    cmds = [m for tp, m in out if tp == "robot_command"]
+    assert [c.source for c in cmds] == ["supervisor:retract"]
+    assert cmds[0].d3_m < 5e-3
+    assert "robot_command" not in _topics(sup.handle(_cmd(20 * MS, d3=5e-3), 20 * MS))
+    faulted = _ready()
+    faulted.handle(_js(10 * MS, following_error_m=500e-6), 10 * MS)
+    _tick(faulted, 10 * MS)
+    assert faulted.faulted
+    for command in ("resume", "retract", "hold"):
+        assert list(faulted.handle(_op(command, 20 * MS), 20 * MS)) == []
+    assert faulted.faulted

@@ -61,6 +61,7 @@ class ProcedureState:
     current: int = -1
     attempts: int = 0
     abort_reason: str = ""
+    operator_hold: bool = False  # paused by the operator: only the operator resumes
 
     @property
     def current_step(self) -> str | None:
@@ -142,7 +143,7 @@ def safety(state: ProcedureState, level: str, reason: str = "") -> ProcedureStat
         return replace(state, phase="aborted", abort_reason=f"safety fault: {reason}")
     if level == "retract" and state.phase == "running":
         return replace(state, phase="paused")
-    if level == "clear" and state.phase == "paused":
+    if level == "clear" and state.phase == "paused" and not state.operator_hold:
         if state.attempts >= MAX_STEP_ATTEMPTS:
             state = _set(state, state.current, "failed", f"interrupted {state.attempts} times")
             return replace(state, phase="aborted",
@@ -152,16 +153,20 @@ def safety(state: ProcedureState, level: str, reason: str = "") -> ProcedureStat
 
 
 def operator(state: ProcedureState, command: str) -> ProcedureState:
+    """``start``; ``pause``/``hold`` (the operator's hold: a supervisor clear does
+    not resume it); ``resume``; ``abort``/``retract`` (the supervisor backs the
+    tool out; the procedure ends either way)."""
     if command == "start":
         return start(state)
-    if command == "abort" and not state.finished:
+    if command in ("abort", "retract") and not state.finished:
+        why = f"operator {command}"
         if state.current_step is not None:
-            state = _set(state, state.current, "failed", "operator abort")
-        return replace(state, phase="aborted", abort_reason="operator abort")
-    if command == "pause" and state.phase == "running":
-        return replace(state, phase="paused")
+            state = _set(state, state.current, "failed", why)
+        return replace(state, phase="aborted", abort_reason=why, operator_hold=False)
+    if command in ("pause", "hold") and state.phase in ("running", "paused"):
+        return replace(state, phase="paused", operator_hold=True)
     if command == "resume" and state.phase == "paused":
-        return replace(state, phase="running", attempts=state.attempts + 1)
+        return replace(state, phase="running", attempts=state.attempts + 1, operator_hold=False)
     return state
 
 
