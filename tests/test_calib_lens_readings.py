@@ -9,6 +9,7 @@ phantom (no lens) nothing changes.
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from capsule_actors.drivers.sim.scenario import MEDIUM_INDEX, load_scenario
 
 from capsule_actors.calibration.fiber_offset import tissue_points
@@ -24,7 +25,8 @@ from capsule_actors.lab.experiments import (
 STANDOFF_M = 1.0e-3
 
 
-def _read(scenario_path: str | None, medium: str) -> tuple[_World, _Readings, Knowledge]:
+def _read(scenario_path: str | None, medium: str, seed: int = 3
+          ) -> tuple[_World, _Readings, Knowledge]:
     scn = load_scenario(scenario_path)
     n = float(MEDIUM_INDEX[medium])
     world = _World.from_scenario(scn).with_medium(medium, n)
@@ -38,7 +40,7 @@ def _read(scenario_path: str | None, medium: str) -> tuple[_World, _Readings, Kn
     know = Knowledge(kin=world.kin_true, oct_from_base=world.oct_from_base_true,
                      stage_m=world.stage_m, refractive_index=n)
     seen = _measure(world, know, np.array(qs), STANDOFF_M, ExperimentConfig.quick(),
-                    np.random.default_rng(3))
+                    np.random.default_rng(seed))
     return world, seen, know
 
 
@@ -47,8 +49,11 @@ def _surface_error_m(world: _World, seen: _Readings, d: np.ndarray) -> np.ndarra
     return np.abs(world.eye.capsule_surface.signed_distance(pts))
 
 
-def test_pig_readings_land_on_the_capsule_not_the_lens_front() -> None:
-    world, seen, know = _read("capsule_actors/data/pig.toml", "gel")
+# Seeds 5 and 11 each have a pose where one of its three scans lost the capsule
+# peak to speckle; averaged in as 0 um of lens it read 135-144 um.
+@pytest.mark.parametrize("seed", [3, 5, 11])
+def test_pig_readings_land_on_the_capsule_not_the_lens_front(seed: int) -> None:
+    world, seen, know = _read("capsule_actors/data/pig.toml", "gel", seed)
     assert seen.capsule.all()
     lens = seen.lens_optical_m
     # 150 um of lens at 1.40 is 210 um of optical path (longer at incidence).

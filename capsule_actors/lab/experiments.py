@@ -480,9 +480,13 @@ def _measure(world: _World, know: Knowledge, q_plan: NDArray[np.float64],
             found.append((hint, max(layers.last_m - hint, 0.0) if behind else 0.0, behind))
         if found:
             last = np.array(found[-n_scans:])
+            behind = last[:, 2] > 0.5
             front[i] = float(np.mean(last[:, 0]))
-            lens[i] = float(np.mean(last[:, 1]))
-            led[i] = 2 * int(last[:, 2].sum()) > last.shape[0]
+            led[i] = 2 * int(behind.sum()) > last.shape[0]
+            # The lens's thickness from the scans that resolved the capsule
+            # behind it: a speckle fade of the capsule peak (1 scan in ~6 on
+            # the pig) says nothing about the lens, it must not count as 0 um.
+            lens[i] = float(np.mean(last[behind, 1])) if led[i] else 0.0
     capsule = capsule_resolved(np.isfinite(front), led)
     return _Readings(tips, axes, front, lens, capsule, np.array(q_true))
 
