@@ -287,20 +287,42 @@ def _tampered(tmp_path: Path, actor: str, factory: str | None, config: object) -
     ("os:system", {"command": "touch {marker}"}),
     ("subprocess:Popen", {"args": "touch {marker}", "shell": True}),
     ("subprocess:call", {"args": "touch {marker}", "shell": True}),
+    # module attributes of trusted modules: the old check passed these on the prefix
+    ("capsule_actors.runtime.kernel:subprocess.run", {"args": ["touch", "{marker}"]}),
+    ("capsule_actors.runtime.recorder:subprocess.Popen", {"args": ["touch", "{marker}"]}),
+    ("capsule_actors.runtime.recorder:os.system", {"command": "touch {marker}"}),
+    ("capsule_actors.runtime.graph:importlib.import_module", {"name": "antigravity"}),
+    ("capsule_actors.runtime.codec:importlib.import_module", {"name": "this"}),
+    # classes and functions of the project that are not actor factories
+    ("capsule_actors.runtime.recorder:Recorder", {"path": "{marker}"}),
+    ("capsule_actors.runtime._writer:main", {"argv": ["{marker}"]}),
+    ("capsule_actors.runtime._writer:McapChunkWriter", {"stream": None}),
+    ("capsule_actors.runtime.reading:recover_recording", {"src": "x", "dst": "{marker}"}),
     ("pathlib:Path.touch", {"self": "{marker}"}),
     ("antigravity:geohash", {}),  # not imported: a recording never makes us import a module
+    ("capsule_actors.actors.tracker:Tracker.__init__", {}),
+    ("capsule_actors.actors.tracker:Tracker ", {}),
 ])
+@pytest.mark.parametrize("verify", [False, True])
 def test_replay_refuses_untrusted_factories(factory: str, config: dict[str, object],
-                                            tmp_path: Path,
+                                            verify: bool, tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
-    # A recording is data: before the fix `replay` called os.system(command=...) from it.
+    # A recording is data: `replay` once called subprocess.run(args=...) from it.
+    import sys
+
     marker = tmp_path / "ran"
-    config = {k: v.format(marker=marker) if isinstance(v, str) else v for k, v in config.items()}
+    config = {k: (v.format(marker=marker) if isinstance(v, str)
+                  else [x.format(marker=marker) for x in v] if isinstance(v, list) else v)
+              for k, v in config.items()}
     path = _tampered(tmp_path, "accumulator", factory, config)
-    code, err = _cli(["replay", "--verify", str(path)], capsys)
+    before = set(sys.modules)
+    code, err = _cli(["replay", *(["--verify"] if verify else []), str(path)], capsys)
     _assert_one_line(code, err, 2)
     assert "not trusted" in err
+    assert repr(factory) in err  # the line names the factory
     assert not marker.exists()
+    named = {factory.partition(":")[0], "antigravity", "this"}
+    assert not {m for m in named - before if m in sys.modules}  # nothing the file named
 
 
 @pytest.mark.parametrize("config", [{"bogus": 1}, [1, 2], "x"])
@@ -316,3 +338,13 @@ def test_replay_still_trusts_the_projects_factories(tmp_path: Path,
                                                     capsys: pytest.CaptureFixture[str]) -> None:
     path = _tampered(tmp_path, "accumulator", None, {})
     assert _cli(["replay", "--verify", str(path)], capsys)[0] == 0
+
+
+@pytest.mark.parametrize("config", [{"gain": "2.0"}, {"gain": [1]}, {"fail_at_seq": 1.5},
+                                    {"gain": 1.0, "shell": True}])
+def test_replay_checks_configs_against_the_typed_signature(
+        config: object, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = _tampered(tmp_path, "scaler", None, config)
+    code, err = _cli(["replay", str(path)], capsys)
+    _assert_one_line(code, err, 2)
+    assert "typed config" in err

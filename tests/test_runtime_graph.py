@@ -151,7 +151,7 @@ def test_a_driver_with_inputs_and_outputs_closes_a_loop(tmp_path) -> None:  # ty
     assert result.published == {"cmd": 3, "state": 3, "status": 3}
     from capsule_actors.runtime import verify_recording
 
-    assert verify_recording(tmp_path / "loop.mcap").consumed == {"echo": 3}
+    assert verify_recording(tmp_path / "loop.mcap", factories=[make_echo]).consumed == {"echo": 3}
 
 
 def test_driver_wiring_is_validated() -> None:
@@ -166,3 +166,14 @@ def test_driver_wiring_is_validated() -> None:
     graph.driver("robot", nothing, inputs={"sample": "block"})
     with pytest.raises(GraphError, match="'robot': inbox capacity is required"):
         graph.validate()
+
+
+def test_the_project_factory_table_resolves_with_typed_configs() -> None:
+    from capsule_actors.runtime.graph import PROJECT_FACTORIES, project_factories
+
+    table = project_factories()
+    assert sorted(table) == sorted(PROJECT_FACTORIES)
+    supervisor = table["capsule_actors.actors.supervisor:Supervisor"]
+    assert supervisor.validated_config({"hold_on_drop_topics": ["ascan"]})
+    with pytest.raises(GraphError, match="typed config"):
+        supervisor.validated_config({"hold_on_drop_topics": "ascan"})

@@ -103,7 +103,8 @@ def test_offloaded_actor_runs_in_a_thread_live_and_inline_simulated(tmp_path: Pa
     _live(tmp_path / "w.mcap")
     assert WHERE == ["worker"] * 5
     assert _values(tmp_path / "v.mcap") == _values(tmp_path / "w.mcap") == [0, 2, 4, 6, 8]
-    verify_recording(tmp_path / "w.mcap")  # replay (inline) gives the thread's outputs
+    # replay (inline) gives the thread's outputs
+    verify_recording(tmp_path / "w.mcap", factories=[make_doubler])
 
 
 def test_vscan_render_in_a_worker_process_gives_the_inline_bytes() -> None:

@@ -91,7 +91,8 @@ def test_fault_policy_drop_is_heard_instead_of_ending_the_run(tmp_path: Path) ->
     assert [(h.seq, h.value_m) for h in heard] == [(BURST - 1, BURST - CAPACITY)]
     superseded = [d for d in _topic(path, "_rt/drops", Drop) if d.topic == "overflow"]
     assert len(superseded) == BURST - CAPACITY - 1
-    verify_recording(path)  # the taker's consumption of overflow events replays
+    # the taker's consumption of overflow events replays
+    verify_recording(path, factories=[make_taker])
 
 
 async def mixed_source(ctx: SourceContext) -> None:
@@ -117,7 +118,7 @@ def test_drop_oldest_while_an_overflow_event_is_queued(tmp_path: Path) -> None:
     assert result.drops == {"sample->taker": 1, "latest->taker": 1, "overflow->taker": 0}
     assert [s.seq for s in _topic(path, "seen", Scaled)] == list(range(1, CAPACITY + 1))
     assert len(_topic(path, "heard", Scaled)) == 2  # both drops heard
-    verify_recording(path)
+    verify_recording(path, factories=[make_taker])
 
 
 def test_without_an_overflow_topic_fault_still_raises(tmp_path: Path) -> None:
@@ -220,7 +221,7 @@ def test_joint_state_burst_makes_the_supervisor_retract_and_fault(tmp_path: Path
     assert [c.source for c in commands] == ["supervisor:retract"]
     assert commands[0].d3_m == pytest.approx(5e-3 - 2e-3)  # backed out along the shaft
     assert commands[0].stamp_ns == BURST_AT_NS
-    report = verify_recording(path)
+    report = verify_recording(path, factories=[make_supervisor])
     assert report.consumed["supervisor"] > 0
     assert report.outputs_compared["supervisor"] == 2
 

@@ -29,9 +29,6 @@ SCHEMA_ENCODING = "jsonschema"
 # Largest payload we will decode; a length beyond this is a corrupt record,
 # not a message (a 1024-sample A-scan is ~4.2 kB; a volume slice < 4 MB).
 MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
-# Modules a recording may name as the home of a message type. Anything else
-# must already be imported (a recording must not make us import arbitrary code).
-TRUSTED_MODULE_PREFIX = "capsule_actors"
 # The project's modules that define message types: imported (a fixed list, never
 # a name from a file) before a schema name is looked up, so every type of the
 # product, the runtime and its demos is in the table.

@@ -10,11 +10,10 @@ raises :class:`GraphError` before anything runs.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import json
-import os
-import sys
-import sysconfig
+import operator
 import types
 from collections.abc import Awaitable, Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -22,7 +21,7 @@ from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 from capsule_actors.errors import ScenarioError
 from capsule_actors.messages import Message
-from capsule_actors.runtime.codec import TRUSTED_MODULE_PREFIX, schema_name
+from capsule_actors.runtime.codec import schema_name
 from capsule_actors.runtime.records import RUNTIME_TOPIC_PREFIX, Drop, Tick
 
 if TYPE_CHECKING:
@@ -375,42 +374,126 @@ def resolve_factory(ref: str) -> Callable[..., Actor]:
     return obj
 
 
-def resolve_recorded_factory(ref: str) -> Callable[..., Actor]:
-    """:func:`resolve_factory` for a name read from a file (a recording): trusted code only.
+# The project's actor factories, the only ones a recording may name. Replay looks a
+# recorded "module:qualname" up in this table and nowhere else: it imports these fixed
+# modules (never a name read from a file) and takes one attribute of each.
+PROJECT_FACTORIES: tuple[str, ...] = (
+    "capsule_actors.actors.acquisition:Acquisition",
+    "capsule_actors.actors.tracker:Tracker",
+    "capsule_actors.actors.smoother:Smoother",
+    "capsule_actors.actors.controller:Controller",
+    "capsule_actors.actors.supervisor:Supervisor",
+    "capsule_actors.actors.procedure:Procedure",
+    "capsule_actors.actors.calibrator:Calibrator",
+    "capsule_actors.actors.modeler:Modeler",
+    "capsule_actors.actors.planner:Planner",
+    "capsule_actors.runtime.demo:make_scaler",
+    "capsule_actors.runtime.demo:make_accumulator",
+    "capsule_actors.runtime.bench:make_passthrough",
+)
+
+
+@dataclass(frozen=True)
+class RecordableFactory:
+    """A factory replay may call, with the typed config its signature declares."""
+
+    ref: str
+    factory: Callable[..., Actor]
+    config_type: type  # msgspec Struct built from the signature (unknown keys refused)
+
+    def validated_config(self, config: Any) -> dict[str, Any]:
+        """``config`` checked against the factory's typed parameters; GraphError if not."""
+        import msgspec
+
+        if config is None:
+            config = {}
+        if not isinstance(config, dict):
+            raise GraphError(f"factory {self.ref!r}: recorded config is not an object")
+        try:
+            msgspec.convert(config, self.config_type, strict=True)
+        except msgspec.ValidationError as exc:
+            raise GraphError(f"factory {self.ref!r}: recorded config does not fit its "
+                             f"typed config: {exc}") from exc
+        return dict(config)
+
+
+def recordable_factory(factory: Callable[..., Actor]) -> RecordableFactory:
+    """The table entry of ``factory`` (a module-level function or actor class)."""
+    import inspect
+    import typing
+
+    import msgspec
+
+    ref = factory_ref(factory)
+    is_actor_class = (isinstance(factory, type) and hasattr(factory, "handle")
+                      and hasattr(factory, "accepts"))
+    if not (is_actor_class or isinstance(factory, types.FunctionType)):
+        raise GraphError(f"factory {ref!r} is neither a Python function nor an actor class")
+    target = factory.__init__ if isinstance(factory, type) else factory  # type: ignore[misc]
+    hints = typing.get_type_hints(target)
+    fields: list[Any] = []
+    for name, param in inspect.signature(factory).parameters.items():
+        if param.kind not in (param.POSITIONAL_OR_KEYWORD, param.KEYWORD_ONLY):
+            raise GraphError(f"factory {ref!r}: parameter {name!r} is not a plain keyword")
+        kind = _json_type(hints.get(name, Any))
+        fields.append((name, kind) if param.default is param.empty
+                      else (name, kind, param.default))
+    config_type = msgspec.defstruct(f"{factory.__qualname__}Config", fields,
+                                    forbid_unknown_fields=True)
+    return RecordableFactory(ref, factory, config_type)
+
+
+def _json_type(kind: Any) -> Any:
+    """A parameter type as JSON gives it: tuples arrive as lists."""
+    import typing
+
+    origin = typing.get_origin(kind)
+    if origin is tuple:
+        args = typing.get_args(kind)
+        return list[args[0]] if len(args) == 2 and args[1] is Ellipsis else list[Any]
+    if origin in (types.UnionType, typing.Union):
+        members = list(dict.fromkeys(_json_type(a) for a in typing.get_args(kind)))
+        return functools.reduce(operator.or_, members)
+    return kind
+
+
+@functools.cache
+def project_factories() -> dict[str, RecordableFactory]:
+    """:data:`PROJECT_FACTORIES` resolved: recorded name -> factory and typed config."""
+    table: dict[str, RecordableFactory] = {}
+    for ref in PROJECT_FACTORIES:
+        module_name, _, attribute = ref.partition(":")
+        assert "." not in attribute, ref  # one attribute, no walk
+        factory = getattr(importlib.import_module(module_name), attribute)
+        entry = recordable_factory(factory)
+        assert entry.ref == ref, (entry.ref, ref)
+        table[ref] = entry
+    return table
+
+
+def resolve_recorded_factory(ref: str, extra: Iterable[Callable[..., Actor]] = ()
+                             ) -> RecordableFactory:
+    """The factory a recording names, looked up in the project's table (or ``extra``).
 
     A recording is data: its graph may name any ``module:qualname``, and calling
-    ``os:system`` or ``subprocess:Popen`` with the recorded config would run a
-    command. Trusted: modules under ``capsule_actors``, and modules the program
-    has already imported from outside the standard library and installed
-    packages (the caller's own actors, e.g. a test module). The resolved object
-    must be a Python function or a class with ``handle`` and ``accepts``.
+    ``subprocess:run`` with the recorded config would run a command. Nothing
+    named by the file is imported, walked or called: ``ref`` is a key into
+    :func:`project_factories` plus the ``extra`` factories the calling program
+    passes itself (e.g. a test module's actors).
 
     Raises
     ------
     GraphError
-        The factory is not trusted or does not resolve (a bad file: exit 2).
+        ``ref`` is not in the table (a bad file: exit 2).
     """
-    module_name = ref.partition(":")[0]
-    if not _trusted_factory_module(module_name):
-        raise GraphError(f"factory {ref!r}: module {module_name!r} is not trusted "
-                         f"(only {TRUSTED_MODULE_PREFIX}.* or already imported actor modules)")
-    obj = resolve_factory(ref)
-    is_actor_class = isinstance(obj, type) and hasattr(obj, "handle") and hasattr(obj, "accepts")
-    if not (is_actor_class or isinstance(obj, types.FunctionType)):
-        raise GraphError(f"factory {ref!r} is neither a Python function nor an actor class")
-    return obj
-
-
-def _trusted_factory_module(module_name: str) -> bool:
-    if module_name == TRUSTED_MODULE_PREFIX or module_name.startswith(TRUSTED_MODULE_PREFIX + "."):
-        return True
-    module = sys.modules.get(module_name)
-    path = getattr(module, "__file__", None)
-    if module is None or not path:
-        return False  # never import a new module on a file's say-so; builtins have no file
-    library_dirs = {sysconfig.get_path(k) for k in ("stdlib", "platstdlib", "purelib", "platlib")}
-    resolved = os.path.realpath(path)
-    return not any(d and resolved.startswith(os.path.realpath(d) + os.sep) for d in library_dirs)
+    entry = project_factories().get(ref)
+    if entry is None:
+        extras = {e.ref: e for e in map(recordable_factory, extra)}
+        entry = extras.get(ref)
+    if entry is None:
+        raise GraphError(f"factory {ref[:200]!r} is not one of the project's actor factories "
+                         "(not trusted: replay calls only those)")
+    return entry
 
 
 def _check_capacity(name: str, capacity: int | None) -> None:

@@ -12,9 +12,8 @@ time is reported. A file salvaged by ``recover`` is compared up to its end.
 from __future__ import annotations
 
 import heapq
-import inspect
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,7 @@ from typing import Any
 from capsule_actors.errors import DecodeError, RecordingError, VerificationFailed
 from capsule_actors.messages import Message
 from capsule_actors.runtime.codec import decode, encode, type_from_schema_name
-from capsule_actors.runtime.graph import resolve_recorded_factory
+from capsule_actors.runtime.graph import Actor, RecordableFactory, resolve_recorded_factory
 from capsule_actors.runtime.kernel import _Topic, collect_outputs
 from capsule_actors.runtime.reading import (
     RECOVERED_METADATA,
@@ -72,12 +71,13 @@ class _ActorReplay:
 
     def __init__(self, name: str, spec: dict[str, Any], outputs: list[RecordedMessage],
                  failures: dict[int, SupervisionEvent],
-                 out_types: dict[str, type[Message]], recovered: bool) -> None:
+                 out_types: dict[str, type[Message]], recovered: bool,
+                 factory: RecordableFactory, config: dict[str, Any]) -> None:
         self.recovered = recovered
         self.out_topics = {t: _Topic(t, m, name) for t, m in out_types.items()}
         self.name = name
-        self.factory = resolve_recorded_factory(str(spec.get("factory", "")))
-        self.config = _recorded_config(name, spec.get("config"), self.factory)
+        self.factory = factory.factory
+        self.config = config
         self.instance = self.factory(**self.config)
         self.outputs = outputs
         self.next_output = 0
@@ -139,38 +139,21 @@ class _ActorReplay:
         self.divergence = Divergence(self.name, topic, seq, log_time_ns, cseq, detail)
 
 
-def _recorded_config(name: str, config: Any, factory: Callable[..., Any]) -> dict[str, Any]:
-    """The recorded config of actor ``name``, checked against its factory's signature.
-
-    A config the factory cannot take means the recording does not fit this
-    code (like a schema version change): a bad file, not a bug.
-    """
-    if config is None:
-        config = {}
-    if not isinstance(config, dict):
-        raise RecordingError(f"actor {name!r}: recorded config is not an object")
-    try:
-        inspect.signature(factory).bind(**config)
-    except TypeError as exc:
-        raise RecordingError(f"actor {name!r}: recorded config does not fit its factory: "
-                             f"{exc}") from exc
-    except ValueError:
-        pass  # no introspectable signature: the call itself will tell
-    return dict(config)
-
-
 def verify_recording(path: str | Path, *, speed: float | None = None,
                      sleep: Callable[[float], None] = time.sleep,
-                     monotonic: Callable[[], float] = time.monotonic) -> ReplayReport:
+                     monotonic: Callable[[], float] = time.monotonic,
+                     factories: Iterable[Callable[..., Actor]] = ()) -> ReplayReport:
     """Replay and compare; raise :class:`VerificationFailed` on the first divergence.
 
     ``speed`` paces the replay at ``speed`` x recorded time (None: as fast as
-    possible). Raises :class:`RecordingError`/:class:`DecodeError` on a bad file.
+    possible). ``factories``: actor factories of the calling program that the
+    recording may name besides the project's (:func:`resolve_recorded_factory`).
+    Raises :class:`RecordingError`/:class:`DecodeError`/:class:`GraphError` on a bad file.
     """
     if speed is not None and not speed > 0:
         raise ValueError(f"speed must be > 0, got {speed}")
     report = replay_recording(read_recording(path), speed=speed, sleep=sleep,
-                              monotonic=monotonic)
+                              monotonic=monotonic, factories=factories)
     if report.divergence is not None:
         raise VerificationFailed(report.divergence.describe())
     return report
@@ -178,17 +161,23 @@ def verify_recording(path: str | Path, *, speed: float | None = None,
 
 def replay_recording(rec: Recording, *, speed: float | None = None,
                      sleep: Callable[[float], None] = time.sleep,
-                     monotonic: Callable[[], float] = time.monotonic) -> ReplayReport:
-    """Replay every actor of ``rec``; the report carries the earliest divergence, if any."""
+                     monotonic: Callable[[], float] = time.monotonic,
+                     factories: Iterable[Callable[..., Actor]] = ()) -> ReplayReport:
+    """Replay every actor of ``rec``; the report carries the earliest divergence, if any.
+
+    Every recorded factory and config is checked (:func:`_checked_factories`)
+    before any message is read or any actor built.
+    """
     graph = rec.graph()
     actors_spec = graph.get("actors")
     if not isinstance(actors_spec, dict):
         raise RecordingError(f"{rec.path}: graph metadata has no actors")
+    checked = _checked_factories(actors_spec, tuple(factories))
     by_topic = _index_by_topic(rec)
     types = {ch.topic: type_from_schema_name(rec.schemas[ch.schema_id].name)
              for ch in rec.channels.values()}
     recovered = RECOVERED_METADATA in rec.metadata
-    replays, queues = _build_replays(rec, actors_spec, types, recovered)
+    replays, queues = _build_replays(rec, actors_spec, types, recovered, checked)
     report = ReplayReport()
     start_wall = monotonic()
     first_ns: int | None = None
@@ -219,6 +208,18 @@ def replay_recording(rec: Recording, *, speed: float | None = None,
     return report
 
 
+def _checked_factories(actors_spec: dict[str, Any], extra: tuple[Callable[..., Actor], ...]
+                       ) -> dict[str, tuple[RecordableFactory, dict[str, Any]]]:
+    """Each actor's factory from the table and its config checked against its types."""
+    checked: dict[str, tuple[RecordableFactory, dict[str, Any]]] = {}
+    for name, spec in actors_spec.items():
+        if not isinstance(spec, dict):
+            raise RecordingError(f"actor {name!r}: recorded spec is not an object")
+        entry = resolve_recorded_factory(str(spec.get("factory", "")), extra)
+        checked[name] = (entry, entry.validated_config(spec.get("config")))
+    return checked
+
+
 def _index_by_topic(rec: Recording) -> dict[str, dict[int, RecordedMessage]]:
     by_topic: dict[str, dict[int, RecordedMessage]] = {}
     for msg in rec.messages:
@@ -230,7 +231,8 @@ def _index_by_topic(rec: Recording) -> dict[str, dict[int, RecordedMessage]]:
 
 
 def _build_replays(rec: Recording, actors_spec: dict[str, Any],
-                   types: dict[str, type[Message]], recovered: bool
+                   types: dict[str, type[Message]], recovered: bool,
+                   checked: dict[str, tuple[RecordableFactory, dict[str, Any]]]
                    ) -> tuple[dict[str, _ActorReplay], dict[str, list[tuple[Consumed, int]]]]:
     producers = {t: str(info.get("producer")) for t, info in rec.graph().get("topics", {}).items()}
     outputs: dict[str, list[RecordedMessage]] = {name: [] for name in actors_spec}
@@ -258,7 +260,7 @@ def _build_replays(rec: Recording, actors_spec: dict[str, Any],
     for name, spec in actors_spec.items():
         out_types = {t: types[t] for t in spec.get("outputs", []) if t in types}
         replays[name] = _ActorReplay(name, spec, outputs[name], failures[name], out_types,
-                                     recovered)
+                                     recovered, *checked[name])
     return replays, consumed
 
 
