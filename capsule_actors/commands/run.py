@@ -3,7 +3,9 @@
 Exit codes: 0 the procedure completed; 1 the supervisor faulted (unsafe run)
 or the procedure aborted; 2 bad input (scenario, fault spec, output path).
 The recording is closed on every path (errors, faults, Ctrl-C) by the
-runtime; it replays with ``capsule-actors replay FILE --verify``.
+runtime; it replays with ``capsule-actors replay FILE --verify``. SIGINT
+(Ctrl-C) or SIGTERM stops the graph: the file gets its end-of-run metadata
+and footer, then the command exits 130 or 143.
 
 ``--devices FILE.toml``: a bench dry run (docs/lab.md) with the serial robot,
 switch and IOP the file names, the OCTs simulated against the virtual eye,
@@ -18,6 +20,7 @@ import gc
 import importlib
 import json
 import math
+import signal
 import sys
 import time
 from pathlib import Path
@@ -138,6 +141,11 @@ def run(args: argparse.Namespace) -> int:
         print_summary(outcome)
     if error is not None:
         raise error
+    signum = outcome["stopped_by_signal"]
+    if signum is not None:  # the graph stopped and the recording is finished
+        print(f"capsule-actors run: stopped by {signal.Signals(signum).name} "
+              f"(recording {out} finished)", file=sys.stderr)
+        return 128 + signum
     if outcome["faulted"]:
         raise UnsafeRun(f"supervisor fault: {outcome['fault_reason']} (recording {out})")
     if outcome["phase"] in ("running", "paused", "idle"):
@@ -217,7 +225,8 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
         wall0 = time.monotonic()
         try:
             box["result"] = await run_graph(graph, duration_s=duration_s, record=out,
-                                            clock=clock, stop=monitor.stop)
+                                            clock=clock, stop=monitor.stop,
+                                            stop_on_signals=True)
         except CapsuleError as exc:  # the recording is closed; summarise, then report it
             if isinstance(exc, GraphError):
                 raise
@@ -255,6 +264,8 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
             display.stop()
     summary = summarise(scenario, monitor, box["world"], box.get("result"), box["wall_s"], out)
     summary["error"] = box.get("error")
+    result = box.get("result")
+    summary["stopped_by_signal"] = None if result is None else result.stopped_by_signal
     if "bench" in box:
         summary["devices"] = {"real": box["bench"].describe(), "links": box["bench"].report(),
                               "setup": box["bench"].notes}

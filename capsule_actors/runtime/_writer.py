@@ -14,6 +14,7 @@ summary and footer: ``capsule-actors recover`` salvages every complete chunk.
 from __future__ import annotations
 
 import os
+import signal
 import struct
 import sys
 import zlib
@@ -373,6 +374,10 @@ def serve(inp: BinaryIO, out: BinaryIO) -> int:
 
 def main(argv: list[str]) -> int:
     assert len(argv) in (1, 3), "usage: python -P _writer.py OUT.mcap [--nice N]"
+    # The recorder starts us with these blocked; ignoring them too means a stray
+    # SIGINT to the process group never tears the file (the parent finishes it).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     if len(argv) == 3:
         assert argv[1] == "--nice", argv
         os.nice(int(argv[2]))  # live runs: the control loop gets the CPU first

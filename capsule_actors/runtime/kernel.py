@@ -13,6 +13,7 @@ once on its topic's channel (MCAP ``sequence`` = the topic's counter).
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import zlib
 from collections import deque
@@ -66,6 +67,7 @@ class RunResult:
     drops: dict[str, int]
     restarts: dict[str, int]
     recorder: RecorderStats | None
+    stopped_by_signal: int | None = None  # SIGINT/SIGTERM ended the run (stop_on_signals)
 
 
 class _Inbox:
@@ -544,8 +546,13 @@ def run_metadata(graph: Graph, clock: Clock, start_ns: int) -> dict[str, str]:
 
 async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Path | None = None,
                     clock: Clock | None = None, recorder_full_policy: str | None = None,
-                    flush_interval_s: float = 0.1, stop: anyio.Event | None = None) -> RunResult:
+                    flush_interval_s: float = 0.1, stop: anyio.Event | None = None,
+                    stop_on_signals: bool = False) -> RunResult:
     """Run ``graph`` for ``duration_s`` of clock time (None: until ``stop`` is set or cancelled).
+
+    ``stop_on_signals`` (main thread only): SIGINT or SIGTERM stops the graph
+    like ``stop``; the recording gets its end-of-run metadata and footer, and
+    ``RunResult.stopped_by_signal`` names the signal (the CLI exits 128 + it).
 
     Must run under the asyncio backend (use :func:`simulate` / :func:`run_live`).
     With ``record`` (a path that must not exist) every message goes to MCAP.
@@ -561,6 +568,7 @@ async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Pat
                          f"got {duration_s}")
     kernel = _Kernel(graph, clock, None)
     kernel.build()  # a bad graph fails here, before any file is created
+    signals: list[int] | None = [] if stop_on_signals else None
     recorder = None
     if record is not None:
         policy = recorder_full_policy or ("block" if clock.virtual else "drop")
@@ -569,7 +577,7 @@ async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Pat
     try:
         if recorder is not None:
             kernel.attach_recorder(recorder)
-        await _run_tasks(kernel, duration_s, stop)
+        await _run_tasks(kernel, duration_s, stop, signals)
     finally:
         stats = None
         if recorder is not None:
@@ -577,12 +585,16 @@ async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Pat
             recorder.add_metadata(RUN_END_METADATA, {
                 "end_ns": str(clock.now_ns()), "published": json.dumps(result.published),
                 "drops": json.dumps(result.drops), "restarts": json.dumps(result.restarts),
-                "recorder_dropped_messages": str(recorder.stats.dropped_messages)})
+                "recorder_dropped_messages": str(recorder.stats.dropped_messages),
+                **({"stopped_by_signal": signal.Signals(signals[0]).name} if signals else {})})
             stats = recorder.close()
-    return kernel.result(stats)
+    result = kernel.result(stats)
+    result.stopped_by_signal = signals[0] if signals else None
+    return result
 
 
-async def _run_tasks(kernel: _Kernel, duration_s: float | None, stop: anyio.Event | None) -> None:
+async def _run_tasks(kernel: _Kernel, duration_s: float | None, stop: anyio.Event | None,
+                     signals: list[int] | None) -> None:
     try:
         async with anyio.create_task_group() as tg:
             for state in kernel.actors.values():
@@ -605,6 +617,8 @@ async def _run_tasks(kernel: _Kernel, duration_s: float | None, stop: anyio.Even
                     tg.start_soon(kernel.recorder.run_drainer, name="recorder-drain")
             if stop is not None:
                 tg.start_soon(_stop_on, stop, tg.cancel_scope, name="stop")
+            if signals is not None:
+                await tg.start(_stop_on_signals, signals, tg.cancel_scope, name="signals")
             if duration_s is not None:
                 await kernel.clock.sleep_until(kernel.start_ns + round(duration_s * 1e9))
                 tg.cancel_scope.cancel()
@@ -618,6 +632,17 @@ async def _run_tasks(kernel: _Kernel, duration_s: float | None, stop: anyio.Even
 async def _stop_on(stop: anyio.Event, scope: anyio.CancelScope) -> None:
     await stop.wait()
     scope.cancel()
+
+
+async def _stop_on_signals(seen: list[int], scope: anyio.CancelScope, *,
+                           task_status: Any = anyio.TASK_STATUS_IGNORED) -> None:
+    """Cancel ``scope`` on the first SIGINT/SIGTERM; note it in ``seen``."""
+    with anyio.open_signal_receiver(signal.SIGINT, signal.SIGTERM) as received:
+        task_status.started()
+        async for signum in received:
+            seen.append(int(signum))
+            scope.cancel()
+            return
 
 
 def _first_capsule_error(group: BaseExceptionGroup) -> CapsuleError | None:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import os
 import select
+import signal
 import struct
 import subprocess
 import sys
@@ -66,6 +67,7 @@ WRITER_EXIT_TIMEOUT_S = 60.0
 STALL_POLL_S = 0.1
 STALL_POLLS_MAX = 300  # 30 s without the writer taking a byte: give it up as dead
 MAX_CHANNELS = 65_535  # MCAP channel ids are u16
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 assert BATCH_BYTES < BUFFER_LIMIT_BYTES
 assert BATCH_BYTES < _writer.MAX_FRAME_BYTES
 
@@ -179,9 +181,16 @@ class Recorder:
         # imports only mcap/zstandard/msgspec, not this package, and starts fast.
         assert 0 <= writer_nice <= 19, writer_nice
         nice = ["--nice", str(writer_nice)] if writer_nice else []
-        self._proc = subprocess.Popen(
-            [sys.executable, "-P", _writer.__file__, str(self.path), *nice],
-            stdin=subprocess.PIPE, bufsize=0)
+        # SIGINT/SIGTERM are for the main process, which stops the graph and
+        # finishes the file: the writer starts with them blocked (and ignores them),
+        # so Ctrl-C to the terminal's process group cannot tear the file.
+        old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-P", _writer.__file__, str(self.path), *nice],
+                stdin=subprocess.PIPE, bufsize=0)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
         assert self._proc.stdin is not None
         self._fd = self._proc.stdin.fileno()
         with contextlib.suppress(OSError, AttributeError):
