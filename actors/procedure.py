@@ -12,7 +12,7 @@ Outputs
     ``step_report``.
 State
     The pure :class:`capsule_actors.procedure.machine.ProcedureState`, the running
-    step's script (a generator, see :mod:`capsule_actors.actors._steps`), the
+    step's script (a generator, see :mod:`capsule_actors.actors.steps`), the
     results of finished steps (registration, index, model, ...).
 Timing budget
     Event dispatch is microseconds; the step scripts do light numpy work
@@ -31,7 +31,7 @@ import json
 from collections.abc import Generator, Iterable
 from typing import Any
 
-from capsule_actors.actors import _steps
+from capsule_actors.actors import steps
 
 from capsule_actors.messages import (
     Distance,
@@ -66,7 +66,7 @@ class Procedure:
         self.config = dict(config or {})
         available = set(self.config.get("available_steps", STEPS))
         self.state: ProcedureState = initial_state(available, set(self.config.get("skip", ())))
-        self.ctx = _steps.StepContext(self.config)
+        self.ctx = steps.StepContext(self.config)
         self.script: Generator[Any, Any, Any] | None = None
         self.waiting: Any = None
         self.progress_ns = 0
@@ -138,7 +138,7 @@ class Procedure:
     def _begin(self, step: str | None) -> None:
         assert step is not None
         self.ctx.reset_step()
-        self.script = _steps.SCRIPTS[step](self.ctx)
+        self.script = steps.SCRIPTS[step](self.ctx)
         self.progress_ns = self.ctx.now_ns
         self._advance(None)
 
@@ -146,7 +146,7 @@ class Procedure:
         if self.waiting is None:
             return
         result = self.ctx.satisfies(self.waiting, msg)
-        if result is not _steps.NOT_YET:
+        if result is not steps.NOT_YET:
             self._advance(result)
 
     def _advance(self, value: Any) -> None:
@@ -161,7 +161,7 @@ class Procedure:
                 return
             self.progress_ns = self.ctx.now_ns
             value = self.ctx.immediate(self.waiting)
-            if value is _steps.NOT_YET:
+            if value is steps.NOT_YET:
                 return
         raise AssertionError("step script did not wait in 100000 resumptions")
 

@@ -34,7 +34,7 @@ import anyio
 import msgspec
 import numpy as np
 
-from capsule_actors.actors._steps import AWAITING_EYE, OPEN_LOOP
+from capsule_actors.actors.steps import AWAITING_EYE, OPEN_LOOP
 from capsule_actors.errors import DeviceError
 from capsule_actors.messages import (
     AScanBlock,

@@ -1,6 +1,6 @@
 """Monte-Carlo study of the refractive-index sweep under tissue motion (test helper).
 
-The procedure's step 1 (``actors/_steps.py: refractive_calibration``) is
+The procedure's step 1 (``actors/steps/refractive.py: refractive_calibration``) is
 simulated without the actors: d3 steps of 50 um in a given visiting order,
 each a move (its duration as measured on the pig ``--quick`` recording:
 0.14 s + 2.0 s/mm of travel at ``speed_fraction`` 0.1), 0.25 s settle and 30
@@ -24,8 +24,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from capsule_actors.actors._steps import _passes
-from capsule_actors.actors._steps import _zigzag as zigzag  # noqa: F401 (re-exported to the tests)
+from capsule_actors.actors.steps.refractive import _passes
+from capsule_actors.actors.steps.refractive import _zigzag as zigzag  # noqa: F401 (re-exported to the tests)
 from capsule_actors.drivers.sim.scenario import MotionConfig, load_scenario
 from capsule_actors.drivers.sim.tissue_motion import TissueMotion
 from numpy.typing import NDArray

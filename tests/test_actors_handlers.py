@@ -171,16 +171,16 @@ def test_tracker_reports_the_capsule_behind_lens_material():
 
 
 def test_capsule_distances_drop_unresolved_lens_fronts():
-    from capsule_actors.actors._steps import ROW_CAPSULE, ROW_LENS_LED, _capsule_distances
+    from capsule_actors.actors.steps.poses import ROW_CAPSULE, ROW_LENS_LED, capsule_distances
 
     rows = np.zeros((5, ROW_LENS_LED + 1))
     rows[:, ROW_CAPSULE] = [1.1e-3, 1.2e-3, 1.0e-3, np.nan, 1.15e-3]
     rows[:, ROW_LENS_LED] = [1, 1, 0, 0, 1]
-    d, ok = _capsule_distances(rows)
+    d, ok = capsule_distances(rows)
     assert ok.tolist() == [True, True, False, False, True]  # lens lines the bag
     assert np.array_equal(d[ok], [1.1e-3, 1.2e-3, 1.15e-3])
     rows[:, ROW_LENS_LED] = [0, 0, 0, 0, 1]
-    assert _capsule_distances(rows)[1].tolist() == [True, True, True, False, True]
+    assert capsule_distances(rows)[1].tolist() == [True, True, True, False, True]
 
 
 def test_modeler_stitches_deeper_volumes_in_depth():
@@ -206,7 +206,8 @@ def test_modeler_stitches_deeper_volumes_in_depth():
 def test_pc_modelling_images_deeper_while_the_capsule_runs_out_of_the_window():
     import json
 
-    from capsule_actors.actors._steps import StepContext, pc_modelling
+    from capsule_actors.actors.steps import StepContext
+    from capsule_actors.actors.steps.pc_modelling import pc_modelling
 
     from capsule_actors.procedure.machine import FitRequest, FitResult, VolumeRequest
 

@@ -1,11 +1,12 @@
 """The procedure's registration step calibrates the kinematics and every later
-step uses them (actors/_steps.py ``_calibrate``): measured on a simulated arm
+step uses them (actors/steps/registration.py ``_calibrate``): measured on a simulated arm
 with the scenario's hidden link errors."""
 
 from __future__ import annotations
 
 import numpy as np
-from capsule_actors.actors._steps import StepContext, _calibrate
+from capsule_actors.actors.steps import StepContext
+from capsule_actors.actors.steps.registration import _calibrate
 from capsule_actors.drivers.sim.scenario import load_scenario
 
 from capsule_actors.calibration.registration import choose_registration_poses, register_robot_to_oct
@@ -79,7 +80,7 @@ def test_calibration_can_be_disabled() -> None:
 
 
 def test_cleaning_step_corrects_the_feed_forward_by_the_scan() -> None:
-    from capsule_actors.actors._steps import _axial_correction
+    from capsule_actors.actors.steps.cleaning import _axial_correction
 
     from capsule_actors.geometry import Ellipsoid
 

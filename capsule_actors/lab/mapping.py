@@ -311,7 +311,7 @@ def _fiber_rays(q: NDArray[np.float64], params: KinematicParams, oct_from_base: 
 
 
 # The scan's A-scan protocol, as the procedure's scanning step runs it
-# (actors/_steps.py): the tracker re-centred on the planned distance with a
+# (actors/steps/poses.py): the tracker re-centred on the planned distance with a
 # +-0.5 mm window, A-scans until ``FOUND_PER_WAYPOINT`` found the tissue or
 # ``MAX_ASCANS_PER_WAYPOINT`` (2 s at 20 Hz) passed; the median is used.
 PLANNED_WINDOW_M = 0.5e-3
