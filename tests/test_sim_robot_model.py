@@ -137,3 +137,30 @@ def test_targets_are_clipped_to_travel_and_validated() -> None:
     with pytest.raises(ValueError, match="initial"):
         ArmModel(arm.design, np.ones(7), np.ones(7) * 1e-6, np.full(7, 9.0), -np.ones(7),
                  np.ones(7))
+
+
+def test_scalar_stepping_is_bit_identical_to_the_numpy_reference() -> None:
+    # Moves, holds, saturation, weak drives, jams and coarse encoders, stepped by
+    # both paths: every state array must agree byte for byte.
+    import copy
+
+    rng = np.random.default_rng(7)
+    span = np.array([0.05, 0.05, 1e-3, 0.05, 1e-3, 1e-3, 1e-3])
+    for trial in range(12):
+        fast = _arm(*(10.0 ** rng.uniform(-9, -5, 2)))
+        ref = copy.deepcopy(fast)
+        for _ in range(6):
+            target = fast.position + rng.normal(0, 1, 7) * span * rng.choice([0, 1, 10])
+            fast.set_target(target)
+            ref.set_target(target)
+            if rng.random() < 0.2:
+                fast.hold()
+                ref.hold()
+            scale = np.where(rng.random(7) < 0.3, rng.uniform(0, 1, 7), 1.0)
+            jammed = rng.random(7) < 0.15
+            n = int(rng.integers(1, 300))
+            fast.step(n, scale, jammed)
+            ref.step_reference(n, scale, jammed)
+            for name in ("profile", "position", "velocity", "integral", "_y_filtered"):
+                assert getattr(fast, name).tobytes() == getattr(ref, name).tobytes(), (trial, name)
+        assert fast.steps == ref.steps

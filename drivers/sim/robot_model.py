@@ -277,7 +277,36 @@ class ArmModel:
 
         ``drive_scale`` (7,) multiplies each axis's drive (1 = healthy, 0 = no
         torque); ``jammed`` (7,) axes are mechanically stuck (velocity 0).
+        Axes are independent, so each is stepped as Python floats
+        (:func:`_axis_steps`): bit-identical to :meth:`step_reference` and ~5x
+        faster than numpy on 7-element arrays (``capsule-actors bench sim``).
         """
+        if not 0 <= n <= MAX_STEPS_PER_CALL:
+            raise ValueError(f"n: {n} outside 0..{MAX_STEPS_PER_CALL}")
+        scale = np.ones(N_AXES) if drive_scale is None else drive_scale
+        stuck = np.zeros(N_AXES, dtype=bool) if jammed is None else jammed
+        d = self.design
+        dt, tau = d.dt_s, d.motor_time_constant_s
+        a = self._a
+        kx = tau * (1.0 - a)
+        gains = (d.kp, d.ki, d.kd, dt, a, self._alpha, kx, dt - kx)
+        max_step = self.speed_limit * dt
+        k = self.no_load_speed
+        state = np.stack([self.profile, self.position, self.velocity, self.integral,
+                          self._y_filtered]).tolist()
+        for i in range(N_AXES):
+            state[0][i], state[1][i], state[2][i], state[3][i], state[4][i] = _axis_steps(
+                n, (state[0][i], state[1][i], state[2][i], state[3][i], state[4][i]),
+                (float(self.target[i]), float(max_step[i]), float(self.resolution[i]),
+                 float(k[i]), float(scale[i]), bool(stuck[i])), gains)
+        self.profile, self.position, self.velocity, self.integral, self._y_filtered = (
+            np.array(row) for row in state)
+        self.steps += n
+
+    def step_reference(self, n: int, drive_scale: NDArray[np.float64] | None = None,
+                       jammed: NDArray[np.bool_] | None = None) -> None:
+        """:meth:`step` on numpy arrays, one period at a time: the reference the
+        scalar path is tested and benchmarked against."""
         if not 0 <= n <= MAX_STEPS_PER_CALL:
             raise ValueError(f"n: {n} outside 0..{MAX_STEPS_PER_CALL}")
         scale = np.ones(N_AXES) if drive_scale is None else drive_scale
@@ -331,3 +360,45 @@ def _vec7(value: ArrayLike, name: str, positive: bool = False) -> NDArray[np.flo
     if positive and not np.all(v > 0):
         raise ValueError(f"{name}: expected positive values, got {v}")
     return v.copy()
+
+
+def _axis_steps(n: int, state: tuple[float, float, float, float, float],
+                axis: tuple[float, float, float, float, float, bool],
+                gains: tuple[float, ...]) -> tuple[float, float, float, float, float]:
+    """``n`` periods of one axis; state ``(profile, x, v, integral, y_filtered)``.
+
+    The same IEEE operations in the same order as :meth:`ArmModel.step_reference`
+    (numpy's rint is Python's round: half to even; a zero keeps its sign). Once
+    a period leaves the state unchanged (an axis at rest on a count) the rest
+    are skipped: the update is a pure function of the state and constants.
+    """
+    prof, x, v, integ, yf = state
+    target, max_step, res, k, scale, stuck = axis
+    kp, ki, kd, dt, a, alpha, kx, ku = gains
+    ku_k, one_a_k = ku * k, (1.0 - a) * k
+    for _ in range(n):
+        diff = target - prof
+        prof_new = prof + (max_step if diff > max_step else -max_step if diff < -max_step
+                           else diff)
+        q = x / res
+        y = round(q) * res
+        if y == 0.0:
+            y = math.copysign(0.0, q) * res
+        yf_new = yf + alpha * (y - yf)
+        e = prof_new - y
+        integ_new = integ + e * dt
+        u = (kp * e + ki * integ_new - kd * (yf_new - yf) / dt) / k
+        # Anti-windup: keep the old integral where the drive saturates.
+        windup = (u > 1.0 and e > 0.0) or (u < -1.0 and e < 0.0)
+        integ_new_kept = integ if windup else integ_new
+        u = (1.0 if u > 1.0 else -1.0 if u < -1.0 else u) * scale
+        if stuck:
+            x_new, v_new = x, 0.0
+        else:
+            x_new = x + kx * v + ku_k * u
+            v_new = a * v + one_a_k * u
+        if (prof_new == prof and x_new == x and v_new == v and integ_new_kept == integ
+                and yf_new == yf):
+            break
+        prof, x, v, integ, yf = prof_new, x_new, v_new, integ_new_kept, yf_new
+    return prof, x, v, integ, yf
