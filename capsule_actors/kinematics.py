@@ -206,14 +206,12 @@ def forward_kinematics(
     stage = np.asarray(stage_m, dtype=np.float64)
     if stage.shape != (3,):
         raise ValueError(f"stage_m: expected (3,), got {stage.shape}")
-    dh = params.dh_m_rad
-    pre = np.eye(4)
-    pre[:3, :3] = params.base_rotation
-    pre = _trans(*stage) @ pre
+    rotation, link_tails, tail4 = _constant_links(params)
+    pre = _trans(*stage) @ rotation
     out = np.broadcast_to(pre, qa.shape[:-1] + (4, 4)).copy()
+    dh = params.dh_m_rad
     for j in range(3):
-        d, th0, a, al = dh[j]
-        link_tail = _trans(a, 0.0, 0.0) @ _rx(al)
+        d, th0, _a, _al = dh[j]
         if j == 2:  # prismatic: the joint variable adds to d
             head = np.zeros(qa.shape[:-1] + (4, 4))
             head[...] = _batch_rz(np.full(qa.shape[:-1], th0))
@@ -221,12 +219,36 @@ def forward_kinematics(
         else:
             head = _batch_rz(qa[..., j] + th0)
             head[..., 2, 3] = d
-        out = out @ head @ link_tail
-    d4, th40, b4, be4, a4, al4 = params.link4
+        out = out @ head @ link_tails[j]
+    d4, th40 = params.link4[:2]
     head4 = _batch_rz(qa[..., 3] + th40)
     head4[..., 2, 3] = d4
-    tail4 = _trans(0.0, b4, 0.0) @ _ry(be4) @ _trans(a4, 0.0, 0.0) @ _rx(al4)
     return out @ head4 @ tail4
+
+
+_LINK_CACHE: dict[bytes, tuple[NDArray, tuple[NDArray, ...], NDArray]] = {}
+_LINK_CACHE_MAX = 64  # distinct parameter sets (a calibration fit tries many: then rebuilt)
+
+
+def _constant_links(params: KinematicParams) -> tuple[NDArray, tuple[NDArray, ...], NDArray]:
+    """The joint-independent matrices of :func:`forward_kinematics` (read-only copies):
+    the base rotation (4x4), each link's tail ``trans(a) rx(alpha)`` and link 4's tail.
+    Pure functions of ``params``, cached by value: the same products, so the same bits."""
+    key = params.dh_m_rad.tobytes() + params.link4.tobytes() + params.base_rotation.tobytes()
+    hit = _LINK_CACHE.get(key)
+    if hit is not None:
+        return hit
+    rotation = np.eye(4)
+    rotation[:3, :3] = params.base_rotation
+    tails = tuple(_trans(a, 0.0, 0.0) @ _rx(al) for _d, _th0, a, al in params.dh_m_rad)
+    _d4, _th40, b4, be4, a4, al4 = params.link4
+    tail4 = _trans(0.0, b4, 0.0) @ _ry(be4) @ _trans(a4, 0.0, 0.0) @ _rx(al4)
+    for m in (rotation, *tails, tail4):
+        m.flags.writeable = False
+    if len(_LINK_CACHE) >= _LINK_CACHE_MAX:
+        _LINK_CACHE.clear()
+    _LINK_CACHE[key] = (rotation, tails, tail4)
+    return rotation, tails, tail4
 
 
 def tool_axis_nominal(theta1_rad: ArrayLike, theta2_rad: ArrayLike) -> NDArray[np.float64]:
