@@ -53,6 +53,7 @@ import numpy as np
 from capsule_actors.drivers.sim.capsule_shape import LensCapsule
 from capsule_actors.drivers.sim.optics import (
     fresnel_reflectance,
+    nan_to,
     plane_intersect,
     refract,
     sphere_intersect,
@@ -606,7 +607,7 @@ class EyeModel:
         t0, t1 = sphere_intersect(o, d, centre, radius)
         best = np.full(o.shape[0], np.nan)
         for t in (t1, t0):  # t0 last so it wins when both valid
-            pt = o + np.nan_to_num(t)[:, None] * d
+            pt = o + nan_to(t)[:, None] * d
             rho = np.hypot(pt[:, 0], pt[:, 1])
             ok = (t > t_min) & (pt[:, 2] < centre[2]) & (rho <= p.limbus_radius_m)
             best = np.where(ok, t, best)
@@ -622,7 +623,7 @@ class EyeModel:
         best = np.full(o.shape[0], np.inf)
         for z_plane in (z_f, z_b):
             t = plane_intersect(o, d, np.array([0.0, 0.0, z_plane]), ez)
-            pt = o + np.nan_to_num(t)[:, None] * d
+            pt = o + nan_to(t)[:, None] * d
             rho = np.hypot(pt[:, 0], pt[:, 1])
             best = np.where((t > t_min) & (rho >= r_p) & (rho <= r_out) & (t < best), t, best)
         # Pupil margin: the cylinder rho = r_p between the faces.
@@ -633,7 +634,7 @@ class EyeModel:
         with np.errstate(invalid="ignore", divide="ignore"):
             root = np.sqrt(np.where((disc >= 0) & (a > 1e-15), disc, np.nan))
             for t in ((-b - root) / a, (-b + root) / a):
-                z = o[:, 2] + np.nan_to_num(t) * d[:, 2]
+                z = o[:, 2] + nan_to(t) * d[:, 2]
                 ok = (t > t_min) & (z >= z_f) & (z <= z_b) & (t < best)
                 best = np.where(ok, t, best)
         return np.where(np.isinf(best), np.nan, best)
@@ -644,7 +645,7 @@ class EyeModel:
         t0, t1 = surface.ray_intersect(o, d)
         best = np.full(o.shape[0], np.nan)
         for t in (t1, t0):
-            pt = o + np.nan_to_num(t)[:, None] * d
+            pt = o + nan_to(t)[:, None] * d
             ok = (t > t_min) & self.capsule_mask_eye(pt)
             best = np.where(ok, t, best)
         return best
@@ -712,7 +713,7 @@ class EyeModel:
         t = self._surface_distances(o, d, t_min_m)
         normals = []
         for s in range(t.shape[0]):
-            pt = o + np.nan_to_num(t[s])[:, None] * d
+            pt = o + nan_to(t[s])[:, None] * d
             n_e = self._normals_eye(np.where(np.isfinite(t[s]), s + 1, SURFACE_NONE), pt)
             normals.append(self._dir_to_oct(n_e))
         return t, np.stack(normals)
@@ -913,14 +914,14 @@ def event_backscatter(
     kind = trace.kind[:, event]
     n_ev = trace.kind.shape[1]
     depth = trace.optical_path_m[:, event]
-    cos_i = np.clip(np.nan_to_num(trace.cos_incidence[:, event], nan=1.0), 1e-6, 1.0)
+    cos_i = np.clip(nan_to(trace.cos_incidence[:, event], 1.0), 1e-6, 1.0)
     # Capped at 5 (79 deg): at grazing incidence the spread is bounded by the
     # extent of the structure, not by the beam.
     tan_i = np.minimum(np.sqrt(1.0 - cos_i * cos_i) / cos_i, 5.0)
-    n1 = np.nan_to_num(trace.n_before[:, event], nan=1.0)
+    n1 = nan_to(trace.n_before[:, event], 1.0)
     n2 = trace.n_after[:, event]
     sigma = np.hypot(psf_sigma_m, n1 * beam_sigma_m * tan_i)
-    t2 = np.nan_to_num(trace.transmission[:, event], nan=0.0) ** 2
+    t2 = nan_to(trace.transmission[:, event]) ** 2
     if event + 1 < n_ev:
         nxt = trace.optical_path_m[:, event + 1] - depth
         nxt = np.where(np.isfinite(nxt), nxt, OPAQUE_THICKNESS_M)
