@@ -66,3 +66,21 @@ def test_a_virtual_deadlock_fails_loudly_instead_of_hanging() -> None:
     with pytest.raises(VirtualDeadlock, match="every task waits"):
         anyio.run(main, backend="asyncio",
                   backend_options={"loop_factory": partial(VirtualEventLoop, 0, 0.05)})
+
+
+def test_scaled_wall_clock_runs_at_its_rate(monkeypatch) -> None:
+    import time as _time
+
+    import pytest
+
+    from capsule_actors.runtime.clock import ScaledWallClock
+
+    real = [1_000_000_000]
+    monkeypatch.setattr(_time, "monotonic_ns", lambda: real[0])
+    clock = ScaledWallClock(0.25)
+    t0 = clock.now_ns()
+    real[0] += 400_000_000  # 0.4 real seconds
+    assert clock.now_ns() - t0 == 100_000_000  # 0.1 clock seconds
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="rate"):
+            ScaledWallClock(bad)

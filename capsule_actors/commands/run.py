@@ -16,6 +16,7 @@ exits 1 before anything is recorded, a bad devices file exits 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import importlib
 import json
@@ -23,6 +24,7 @@ import math
 import signal
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -238,25 +240,8 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
         if display is not None:
             display.start()
         if realtime:
-            # Worker threads (fits, the procedure's planning) run Python for seconds;
-            # at the default 5 ms GIL switch interval every wake-up of the loop can
-            # wait 5 ms for the interpreter, and 100 Hz of them pile up into the
-            # 100 ms joint-state deadline. 0.5 ms keeps the loop's wait short.
-            # A full (oldest-generation) garbage collection walks every object of
-            # the run (A-scan truths, monitor lists): ~100 ms late in a run, on
-            # the loop. Young generations are still collected; the setup's
-            # objects are frozen out of the scans.
-            interval_s = sys.getswitchinterval()
-            thresholds = gc.get_threshold()
-            sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
-            gc.freeze()
-            gc.set_threshold(thresholds[0], thresholds[1], REALTIME_GC_FULL_AFTER)
-            try:
+            with realtime_interpreter():
                 run_wall(main)
-            finally:
-                sys.setswitchinterval(interval_s)
-                gc.set_threshold(*thresholds)
-                gc.unfreeze()
         else:
             run_virtual(main)
     finally:
@@ -270,6 +255,33 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
         summary["devices"] = {"real": box["bench"].describe(), "links": box["bench"].report(),
                               "setup": box["bench"].notes}
     return summary
+
+
+@contextlib.contextmanager
+def realtime_interpreter() -> Iterator[None]:
+    """The interpreter tuned for the wall clock, restored afterwards.
+
+    Worker threads (fits, the procedure's planning) run Python for seconds;
+    at the default 5 ms GIL switch interval every wake-up of the loop can
+    wait 5 ms for the interpreter, and 100 Hz of them pile up into the
+    100 ms joint-state deadline. 0.5 ms keeps the loop's wait short.
+    A full (oldest-generation) garbage collection walks every object of
+    the run (A-scan truths, monitor lists): ~100 ms late in a run, on
+    the loop. Young generations are still collected; the setup's
+    objects are frozen out of the scans. (The service runs a full
+    collection itself between its graphs.)
+    """
+    interval_s = sys.getswitchinterval()
+    thresholds = gc.get_threshold()
+    sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
+    gc.freeze()
+    gc.set_threshold(thresholds[0], thresholds[1], REALTIME_GC_FULL_AFTER)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(interval_s)
+        gc.set_threshold(*thresholds)
+        gc.unfreeze()
 
 
 async def _bench(world: Any, scenario: Any, devices: Any, clock: Any) -> Any:

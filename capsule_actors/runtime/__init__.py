@@ -5,6 +5,7 @@ See docs/runtime.md. Import from here; the submodules are the implementation.
 
 from capsule_actors.runtime.clock import (
     Clock,
+    ScaledWallClock,
     VirtualClock,
     VirtualDeadlock,
     VirtualEventLoop,
@@ -51,6 +52,7 @@ __all__ = [
     "Recording",
     "ReplayReport",
     "RunResult",
+    "ScaledWallClock",
     "SinkContext",
     "SourceContext",
     "Supervision",

@@ -65,6 +65,34 @@ class WallClock:
         await anyio.sleep(delay_s)
 
 
+class ScaledWallClock:
+    """Wall time at ``rate`` clock seconds per real second (a simulation's real-time factor).
+
+    For simulated devices on a loaded machine: at ``rate`` 0.25 every clock
+    deadline (the supervisor's 100 ms joint-state deadline, the timers) has
+    four times the real slack and the timers cost a quarter of the CPU.
+    Real devices need ``rate`` 1 (:class:`WallClock`).
+    """
+
+    virtual = False
+    MIN_RATE = 0.01
+
+    def __init__(self, rate: float) -> None:
+        if not (self.MIN_RATE <= rate <= 1.0):  # NaN fails too
+            raise ValueError(f"rate: expected {self.MIN_RATE}..1 clock s per real s, got {rate}")
+        self.rate = float(rate)
+        self._origin_ns = time.monotonic_ns()
+
+    def now_ns(self) -> int:
+        return self._origin_ns + round((time.monotonic_ns() - self._origin_ns) * self.rate)
+
+    async def sleep_until(self, t_ns: int) -> None:
+        await anyio.sleep(max(0.0, (t_ns - self.now_ns()) / NS_PER_S / self.rate))
+
+    async def sleep(self, delay_s: float) -> None:
+        await anyio.sleep(max(0.0, delay_s) / self.rate)
+
+
 class VirtualClock:
     """Virtual time read from the running :class:`VirtualEventLoop`."""
 
