@@ -29,6 +29,8 @@ EXIT_BROKEN_PIPE = 141
 # skipped so partially built trees still run.
 COMMAND_MODULES: tuple[str, ...] = (
     "run",
+    "serve",
+    "ctl",
     "replay",
     "info",
     "recover",
