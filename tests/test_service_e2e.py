@@ -155,6 +155,32 @@ def test_a_procedure_driven_through_ctl(service) -> None:
         assert expected in transitions, transitions
     assert transitions.index("running -> held") < transitions.index("held -> running")
 
+
+
+def test_a_device_link_killed_mid_procedure(service) -> None:
+    runs, proc = service
+    assert ctl(runs, "start", "--quick", *ONLY_REFRACTIVE)[0] == 0
+    wait_for(runs, lambda s: s["state"] == "running" and s["procedure_phase"] == "running",
+             "the third procedure running", proc)
+    code, reply = ctl(runs, "inject", "--fault", "serial_disconnect:2,device=robot")
+    assert code == 0, reply
+    s = wait_for(runs, lambda s: s["state"] == "fault", "a latched fault", proc)
+    assert "supervisor" in s["fault_reason"]
+    assert ctl(runs, "start")[0] == 1  # latched
+    wait_for(runs, lambda s: any(Path(r).name.startswith("procedure-003")
+                                 for r in s["recordings"]), "the third recording closed", proc)
+    s = wait_for(runs, lambda s: s["devices"]["robot"]["connected"]
+                 and s["devices"]["robot"]["reconnects"] >= 1, "the robot reconnected", proc)
+    assert s["state"] == "fault"  # still latched: only reset clears it
+    wait_for(runs, lambda s: ctl(runs, "reset")[0] == 0, "reset accepted", proc)
+    wait_for(runs, lambda s: s["state"] == "ready", "ready after the reset", proc)
+    log = (runs / "serve.log").read_text()
+    assert "robot: disconnected" in log
+    assert "robot: reconnected" in log
+
+
+def test_sigterm_closes_every_recording_and_exits_0(service) -> None:
+    runs, proc = service
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(EXIT_DEADLINE_S) == 0
     assert not (runs / "capsule-actors.sock").exists()
@@ -191,7 +217,7 @@ def _verify_all(runs: Path) -> None:
 
     files = sorted(runs.glob("*.mcap"))
     names = [f.name for f in files]
-    assert sum(n.startswith("procedure-") for n in names) == 2, names
+    assert sum(n.startswith("procedure-") for n in names) == 3, names
     assert sum(n.startswith("idle-") for n in names) >= 3, names
     for f in files:
         report = verify_recording(f)  # raises VerificationFailed on a divergence

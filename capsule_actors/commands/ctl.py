@@ -2,7 +2,8 @@
 
 Commands: ``status``, ``start [--quick] [--skip STEP ...]``, ``hold``,
 ``resume``, ``retract``, ``abort``, ``reset``, ``shutdown``,
-``events [--follow]``. Each sends one request on the service's socket
+``events [--follow]``; ``inject --fault SPEC`` (simulated devices: a
+fault from now, for drills and tests). Each sends one request on the service's socket
 (``--socket``, default ``RUNS_DIR/capsule-actors.sock``) and prints the
 reply; ``--json`` prints it as JSON (schema ``capsule-actors.ctl/1``).
 
@@ -43,6 +44,9 @@ def add_parser(subparsers: Any) -> None:
                    help="start: skip a procedure step, repeatable")
     p.add_argument("--follow", action="store_true", help="events: keep streaming")
     p.add_argument("--reason", default="", help="free text recorded with the command")
+    p.add_argument("--fault", default="", metavar="SPEC",
+                   help="inject (simulated devices): NAME[:DURATION][,KEY=VALUE...] from now, "
+                        "e.g. serial_disconnect:2,device=robot (capsule-actors faults)")
     p.set_defaults(func=run)
 
 
@@ -77,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         req = Request(command=args.ctl_command, skip=tuple(args.skip), quick=args.quick,
-                      follow=args.follow, reason=args.reason)
+                      follow=args.follow, reason=args.reason, fault=args.fault)
     except (TypeError, ValueError) as exc:
         raise BadInput(f"ctl {args.ctl_command}: {exc}") from exc
     with connect(socket_path(args)) as sock:

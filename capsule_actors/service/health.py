@@ -82,7 +82,8 @@ class DeviceLink:
             try:
                 with anyio.CancelScope(shield=True), anyio.move_on_after(OPEN_TIMEOUT_S):
                     await self._device.close()
-                await self.connect()
+                with anyio.fail_after(OPEN_TIMEOUT_S):
+                    await self._device.open()
             except (DeviceError, TimeoutError) as exc:
                 self.errors += 1
                 self.detail = f"reconnect attempt {attempt}: {exc}"

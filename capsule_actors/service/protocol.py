@@ -15,9 +15,9 @@ from typing import Literal
 import msgspec
 
 COMMANDS: tuple[str, ...] = ("status", "start", "hold", "resume", "retract", "abort", "reset",
-                             "shutdown", "events")
+                             "shutdown", "events", "inject")
 CommandName = Literal["status", "start", "hold", "resume", "retract", "abort", "reset",
-                      "shutdown", "events"]
+                      "shutdown", "events", "inject"]
 MAX_LINE_BYTES = 4096  # a request is a few dozen bytes; anything longer is garbage
 MAX_STEP_NAMES = 16  # start's skip list (the procedure has seven steps)
 
@@ -28,6 +28,7 @@ class Request(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     quick: bool = False  # start: the --quick procedure (fewer poses and waypoints)
     follow: bool = False  # events: keep streaming
     reason: str = ""  # free text recorded with the operator command
+    fault: str = ""  # inject (simulated devices only): NAME[:DURATION][,KEY=VALUE...] from now
 
 
 class DeviceHealth(msgspec.Struct, frozen=True):

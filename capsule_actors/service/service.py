@@ -255,6 +255,8 @@ class Service:
             fut.set_result(reply)
 
     def _command(self, req: Request) -> Reply:
+        if req.command == "inject":
+            return self._inject(req)
         kind = Kind(req.command)
         refusal = self._precheck(kind, req)
         if refusal:
@@ -271,6 +273,28 @@ class Service:
                         + (f" ({req.reason})" if req.reason else ""))
         self._act(kind, req)
         return Reply(ok=True, command=req.command, detail=d.reason, status=self._refresh())
+
+    def _inject(self, req: Request) -> Reply:
+        """Fault injection into the simulated world, starting now (not an operator
+        command: the devices misbehave, the graph sees only what they deliver)."""
+        from capsule_actors.drivers.sim.faults import parse_inject
+
+        name, _, rest = req.fault.partition(",")
+        kind, _, duration = name.partition(":")
+        text = f"{kind}@{self.world.t_s():.3f}" + (f":{duration}" if duration else "") + \
+            (f",{rest}" if rest else "")
+        try:
+            spec = parse_inject(text)
+            if self.devices is not None and self.devices.is_real(spec.device):
+                raise ValueError(f"the {spec.device} is real (--devices): inject on its "
+                                 "emulator instead")
+            self.world.inject(spec)
+        except (ValueError, CapsuleError) as exc:
+            self.events.add("operator", f"inject {req.fault!r} refused: {exc}")
+            return Reply(ok=False, command="inject", error=f"inject {req.fault!r}: {exc}")
+        detail = f"{spec.kind} on {spec.device} for {spec.duration_s:g} s from t={spec.at_s:.1f} s"
+        self.events.add("inject", detail)
+        return Reply(ok=True, command="inject", detail=detail, status=self._refresh())
 
     def _precheck(self, kind: Kind, req: Request) -> str:
         from capsule_actors.procedure.machine import STEPS

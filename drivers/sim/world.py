@@ -173,6 +173,17 @@ class SimWorld:
             self.check_link(device, active)
         return active
 
+    def inject(self, fault: FaultSpec) -> None:
+        """Add ``fault`` to the schedule of a running world (the service's ``ctl inject``).
+
+        Robot-model faults are planned into the arm's stepping when the world
+        is built, so they are refused here (``ValueError``): schedule them in
+        the scenario instead.
+        """
+        if fault.kind in ROBOT_FAULT_KINDS:
+            raise ValueError(f"{fault.kind}: robot-model faults are scheduled at start only")
+        self.schedule = FaultSchedule((*self.schedule.faults, fault))
+
     def check_link(self, device: str, active: tuple[FaultSpec, ...] | None = None) -> None:
         """Raise :class:`DeviceDisconnected` while a ``serial_disconnect`` is active."""
         faults = self.schedule.active(device, self.t_s()) if active is None else active
