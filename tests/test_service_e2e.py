@@ -179,12 +179,47 @@ def test_a_device_link_killed_mid_procedure(service) -> None:
     assert "robot: reconnected" in log
 
 
-def test_sigterm_closes_every_recording_and_exits_0(service) -> None:
+def test_sigterm_mid_procedure_retracts_closes_every_recording_and_exits_0(service) -> None:
     runs, proc = service
+    assert ctl(runs, "start", "--quick", *ONLY_REFRACTIVE)[0] == 0
+    wait_for(runs, lambda s: s["state"] == "running" and s["procedure_phase"] == "running",
+             "the fourth procedure running", proc)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(EXIT_DEADLINE_S) == 0
     assert not (runs / "capsule-actors.sock").exists()
-    _verify_all(runs)
+    _verify_all(runs, procedures=4)
+    last = sorted(runs.glob("procedure-004-*.mcap"))[0]
+    ops, retracts = _operator_and_retracts(last)
+    assert ("retract", "shutdown (SIGTERM)") in ops, ops
+    assert retracts >= 1  # the supervisor executed it
+
+
+def test_a_second_signal_forces_the_exit(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    err = open(tmp_path / "serve.stderr", "wb")  # noqa: SIM115 - closed below
+    proc = subprocess.Popen([sys.executable, "-m", "capsule_actors.cli", "serve",
+                             "--runs-dir", str(runs), "--clock-rate", "0.25"],
+                            stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        wait_for(runs, lambda s: s["state"] == "ready" and s["recording"], "ready", proc,
+                 START_DEADLINE_S)
+        assert ctl(runs, "start", "--quick", *ONLY_REFRACTIVE)[0] == 0
+        wait_for(runs, lambda s: s["state"] == "running" and s["procedure_phase"] == "running",
+                 "running", proc)
+        proc.send_signal(signal.SIGTERM)  # graceful: retracting, >= 1 clock s = 4 real s
+        wait_for(runs, lambda s: s["state"] == "retracting", "retracting", proc)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(EXIT_DEADLINE_S)
+        forced_s = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        err.close()
+    assert code == 1
+    assert b"forced exit" in (tmp_path / "serve.stderr").read_bytes()
+    print(f"second signal to exit: {forced_s:.3f} s")  # the 2 s goal is docs/service.md's
 
 
 def _connect_as(uid: int, path: Path) -> str:
@@ -212,12 +247,23 @@ def _transitions(runs: Path) -> list[str]:
             for line in log if "lifecycle: " in line]
 
 
-def _verify_all(runs: Path) -> None:
+def _operator_and_retracts(path: Path) -> tuple[list[tuple[str, str]], int]:
+    from capsule_actors.messages import JointCommand, OperatorCommand
+    from capsule_actors.runtime import decode, read_recording
+
+    rec = read_recording(path)
+    ops = [decode(OperatorCommand, m.data) for m in rec.messages if m.topic == "operator"]
+    cmds = [decode(JointCommand, m.data) for m in rec.messages if m.topic == "robot_command"]
+    return ([(o.command, o.argument) for o in ops],
+            sum(c.source == "supervisor:retract" for c in cmds))
+
+
+def _verify_all(runs: Path, procedures: int) -> None:
     from capsule_actors.runtime import verify_recording
 
     files = sorted(runs.glob("*.mcap"))
     names = [f.name for f in files]
-    assert sum(n.startswith("procedure-") for n in names) == 3, names
+    assert sum(n.startswith("procedure-") for n in names) == procedures, names
     assert sum(n.startswith("idle-") for n in names) >= 3, names
     for f in files:
         report = verify_recording(f)  # raises VerificationFailed on a divergence

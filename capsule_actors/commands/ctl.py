@@ -75,6 +75,15 @@ def connect(path: Path) -> socket.socket:
     return sock
 
 
+def request(path: Path, req: Any) -> Any:
+    """One request, its reply (for scripts and benchmarks; ``BadInput`` if nobody answers)."""
+    from capsule_actors.service.protocol import decode_reply, encode_line
+
+    with connect(path) as sock:
+        sock.sendall(encode_line(req))
+        return decode_reply(_read_line(sock.makefile("rb")))
+
+
 def run(args: argparse.Namespace) -> int:
     from capsule_actors.errors import BadInput
     from capsule_actors.service.protocol import Request, decode_reply, encode_line

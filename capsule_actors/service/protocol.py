@@ -46,7 +46,7 @@ class Status(msgspec.Struct, frozen=True):
     fault_reason: str
     procedure_phase: str
     recording: str  # the file being written now ("" if none)
-    recordings: tuple[str, ...]  # every file this service has closed, oldest first
+    recordings: tuple[str, ...]  # the last 100 files this service closed, oldest first
     procedures: int
     safety: str  # the supervisor's latest event, "level reason: detail"
     devices: dict[str, DeviceHealth]

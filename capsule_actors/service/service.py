@@ -21,6 +21,7 @@ itself.
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import contextlib
 import gc
@@ -65,6 +66,7 @@ HOLD_FREE_FRACTION = 0.25  # a running procedure is held below a quarter of that
 OPERATOR_QUEUE = 16  # operator commands waiting for the graph's operator driver
 MAX_PENDING_OPERATOR = 16
 MAX_SEGMENTS = 1 << 30
+RECORDINGS_LISTED = 100  # closed files named in status (serve.log has every one)
 MAX_LOOPS = 1 << 40
 EXIT_FORCED = 1
 DEVICE_POLL_NAMES = ("robot", "iop")  # polled continuously: their silence means trouble
@@ -112,7 +114,7 @@ class Service:
         self.phase = ""
         self.safety = ""
         self.recording = ""
-        self.recordings: list[str] = []
+        self.recordings: collections.deque[str] = collections.deque(maxlen=RECORDINGS_LISTED)
         self.links: Links | None = None
         self.world: Any = None
         self.clock: Any = None
