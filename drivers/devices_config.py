@@ -35,6 +35,7 @@ from capsule_actors.errors import BadInput
 REAL_DEVICES = ("robot", "switch", "iop")  # the devices a serial driver exists for
 SIMULATED_ONLY = ("intraocular_oct", "transpupillary_oct")  # no vendor SDK here
 MAX_DEVICES_FILE_BYTES = 64 * 1024  # a few lines; anything bigger is not a devices file
+MAX_DEVICES_DEPTH = 2  # the file's table, then [robot] / [switch] / [iop] of scalars
 MAX_PORT_CHARS = 4096  # PATH_MAX on Linux
 MAX_BAUD = 10_000_000  # as `capsule-actors device --baud`: no bench UART goes past 4 Mbaud
 MAX_TIMEOUT_S = 10.0  # a reply deadline beyond this would blind the supervisor's 100 ms checks
@@ -92,6 +93,7 @@ def load_devices(path: str | Path) -> DevicesConfig:
 
 def _read_toml(p: Path) -> dict[str, Any]:
     return read_toml_file(p, where=f"--devices {p}", max_bytes=MAX_DEVICES_FILE_BYTES,
+                          max_depth=MAX_DEVICES_DEPTH,
                           kind="a devices file")
 
 

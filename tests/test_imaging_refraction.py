@@ -173,9 +173,10 @@ def _scenario_volume(medium: str, rotation_deg, depth_mm: float, seed: int,
     return s, eye, vd
 
 
-# A larger, flatter bag behind a steeper human-like cornea and a smaller pupil.
+# A larger, flatter bag behind a steeper human-like cornea and a smaller pupil (its
+# anterior face clears the iris at the pupil edge: 4.09 mm deep, the iris back 4.0 mm).
 BIG_BAG = {"capsule_equatorial_diameter_mm": 9.5, "capsule_thickness_mm": 4.5,
-           "capsule_equator_depth_mm": 5.8, "pupil_diameter_mm": 5.0,
+           "capsule_equator_depth_mm": 6.0, "pupil_diameter_mm": 5.0,
            "cornea_outer_radius_mm": 7.5, "cornea_inner_radius_mm": 6.4, "cornea_index": 1.376}
 
 

@@ -38,13 +38,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from capsule_actors.drivers.sim.capsule_shape import solve_face
+from capsule_actors.drivers.sim.capsule_shape import LensCapsule, solve_face
 from capsule_actors.drivers.sim.faults import MAX_FAULTS, FaultSpec, make_fault
 from capsule_actors.drivers.tomlfile import read_toml_file
 from numpy.typing import NDArray
 
 from capsule_actors.errors import ScenarioError
-from capsule_actors.geometry import transform_from_euler
+from capsule_actors.geometry import apply_transform, invert_transform, transform_from_euler
 from capsule_actors.kinematics import KinematicParams
 
 PA_PER_MMHG = 133.322387415  # conventional millimetre of mercury (same as protocols.py)
@@ -58,6 +58,8 @@ CUSTOM_MEDIUM = "custom"  # name used when the file gives medium_index instead o
 MAX_VOLUME_VOXELS = 128 * 1024 * 1024  # 128 MiB of uint8 per V-scan is the rendering cap
 # The built-in scenarios are ~5 KiB; a file 200x that is not a scenario (or is a mistake).
 MAX_SCENARIO_FILE_BYTES = 1024 * 1024
+# The file's table, a section ([eye], [[faults]] in its array), a vector value.
+MAX_SCENARIO_DEPTH = 3
 
 # File unit -> SI factor. Lengths divide by an exact integer so that
 # mm -> m -> mm round-trips print cleanly.
@@ -634,6 +636,82 @@ def _check_devices(s: Scenario) -> None:
         raise ScenarioError("motion.direction: must not be the zero vector")
 
 
+PROFILE_SAMPLES = 256  # radii at which the capsule's anterior face is checked against the eye
+
+
+def _anterior_depth_m(eye: EyeConfig, rho_m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Eye-frame depth of the capsule's anterior face at radii ``rho_m`` (< D/2)."""
+    a = eye.capsule_equatorial_diameter_m / 2.0
+    if eye.capsule_shape == "lens":
+        lens = LensCapsule(np.array([0.0, 0.0, eye.capsule_equator_depth_m]), np.eye(3), a,
+                           eye.capsule_thickness_m - eye.capsule_anterior_thickness_m,
+                           eye.capsule_anterior_thickness_m, eye.capsule_posterior_radius_m,
+                           eye.capsule_anterior_radius_m, eye.capsule_equator_rounding_m)
+        return eye.capsule_equator_depth_m - lens.anterior_height(rho_m)
+    height = eye.capsule_anterior_thickness_m * np.sqrt(np.maximum(1.0 - (rho_m / a) ** 2, 0.0))
+    return eye.capsule_equator_depth_m - height
+
+
+def _cornea_back_depth_m(eye: EyeConfig, rho_m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Eye-frame depth of the cornea's back surface (a sphere) at radii ``rho_m``."""
+    r = eye.cornea_inner_radius_m
+    return eye.cornea_thickness_m + r - np.sqrt(np.maximum(r * r - rho_m**2, 0.0))
+
+
+def _check_capsule_fits(eye: EyeConfig) -> None:
+    """The capsule lies inside the eye: within the limbus, behind the cornea, and
+    through the pupil where it comes forward of the iris (never into the iris)."""
+    mm = 1e3
+    a = eye.capsule_equatorial_diameter_m / 2.0
+    if a >= eye.limbus_diameter_m / 2.0:
+        raise ScenarioError(f"eye.capsule_equatorial_diameter_mm: {2 * a * mm:g} must be smaller "
+                            f"than eye.limbus_diameter_mm ({eye.limbus_diameter_m * mm:g}): the "
+                            "capsule does not fit the eye")
+    rho = np.linspace(0.0, a, PROFILE_SAMPLES, endpoint=False)
+    gap = _anterior_depth_m(eye, rho) - _cornea_back_depth_m(eye, rho)
+    if np.any(gap <= 0.0):
+        k = int(np.argmin(gap))
+        raise ScenarioError(f"eye.capsule_equator_depth_mm, eye.capsule_thickness_mm: the "
+                            f"capsule's anterior face crosses the cornea's back surface "
+                            f"({rho[k] * mm:.2f} mm off the axis): the capsule does not fit "
+                            "the eye")
+    pupil_m = eye.pupil_diameter_m / 2.0
+    front_at_pupil_m = float(_anterior_depth_m(eye, np.array([pupil_m]))[0])
+    if front_at_pupil_m < eye.iris_back_depth_m:
+        depth_mm = front_at_pupil_m * mm
+        raise ScenarioError(f"eye.pupil_diameter_mm, eye.capsule_equator_depth_mm: the capsule "
+                            f"reaches into the iris (its anterior face is {depth_mm:.2f} mm deep "
+                            f"at the pupil's edge, the iris back face "
+                            f"{eye.iris_back_depth_m * mm:.2f} mm): the capsule does not fit the "
+                            "eye")
+
+
+def _check_placement(s: Scenario) -> None:
+    """The eye sits where the instruments can work on it: in front of the scan head
+    with the cornea in the first imaging window, and the probe's entry (the RCM)
+    not inside the eye."""
+    mm = 1e3
+    e, t = s.eye, s.transpupillary_oct
+    apex_z_m = e.eye_position_m[2]  # the eye frame's origin is the cornea's front apex
+    if apex_z_m <= 0.0:
+        raise ScenarioError(f"eye.eye_position_mm: the cornea apex (OCT z = {apex_z_m * mm:g} "
+                            "mm) lies behind the scan head (z must be > 0)")
+    top_m, bottom_m = t.z_actuator_m, t.z_actuator_m + t.depth_range_m
+    if not top_m <= apex_z_m <= bottom_m:
+        where = "above" if apex_z_m < top_m else "below"
+        raise ScenarioError(f"eye.eye_position_mm, transpupillary_oct.z_actuator_mm: the cornea "
+                            f"apex (OCT z = {apex_z_m * mm:g} mm) lies {where} the imaging window "
+                            f"({top_m * mm:g}..{bottom_m * mm:g} mm)")
+    eye_from_base = invert_transform(e.true_oct_from_eye()) @ s.robot.true_oct_from_base()
+    rcm = apply_transform(eye_from_base, np.asarray(s.robot.stage_m))
+    rho = float(np.hypot(rcm[0], rcm[1]))
+    if rho < e.limbus_diameter_m / 2.0 and rcm[2] > _cornea_back_depth_m(e, np.array([rho]))[0]:
+        raise ScenarioError(f"robot.base_position_mm, robot.stage_mm: the probe's entry (the "
+                            f"RCM, eye frame ({rcm[0] * mm:.2f}, {rcm[1] * mm:.2f}, "
+                            f"{rcm[2] * mm:.2f}) mm) lies inside the eye behind the cornea: the "
+                            "eye intersects the probe's entry")
+
+
 def scenario_from_dict(d: dict[str, Any]) -> Scenario:
     """Validate a file-unit table (as read from TOML) and convert it to SI.
 
@@ -653,19 +731,22 @@ def scenario_from_dict(d: dict[str, Any]) -> Scenario:
     faults = tuple(make_fault(f, f"faults[{i}]") for i, f in enumerate(faults_in))
     sections = {name: _build_section(name, m[name]) for name in _SECTIONS}
     _check_eye(sections["eye"])
+    _check_capsule_fits(sections["eye"])
     motion = sections["motion"]
     norm = math.sqrt(sum(v * v for v in motion.direction))
     if norm > 0:
         sections["motion"] = replace(motion, direction=tuple(v / norm for v in motion.direction))
     scenario = Scenario(seed=_check_seed(m["seed"], "seed"), faults=faults, **sections)
     _check_devices(scenario)
+    _check_placement(scenario)
     return scenario
 
 
 def _read_toml(p: Path) -> dict[str, Any]:
     """A scenario file's TOML table: a regular file, bounded, UTF-8, valid TOML."""
     return read_toml_file(p, where=str(p), max_bytes=MAX_SCENARIO_FILE_BYTES, kind="a scenario",
-                          error=ScenarioError, missing="no such scenario file")
+                          max_depth=MAX_SCENARIO_DEPTH, error=ScenarioError,
+                          missing="no such scenario file")
 
 
 def load_scenario(path: str | Path | None = None, seed: int | None = None,
