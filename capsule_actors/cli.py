@@ -43,7 +43,9 @@ COMMAND_MODULES: tuple[str, ...] = (
     "reproduce",
     "plan",
     "bench",
+    "completion",
 )
+NO_PROGRESS_HELP = "no progress display (progress is shown only on a terminal, on stderr)"
 
 
 class _OneLineParser(argparse.ArgumentParser):
@@ -69,22 +71,70 @@ def import_optional(name: str) -> ModuleType | None:
         raise
 
 
+def version_text() -> str:
+    """``capsule-actors VERSION`` and, when known, the git revision recordings store."""
+    from capsule_actors.runtime.kernel import git_revision
+
+    rev = git_revision()
+    return f"capsule-actors {__version__}" + (f" (git {rev})" if rev else "")
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: computed only when asked (it runs git)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS,
+                 default: str = argparse.SUPPRESS, help: str | None = None) -> None:
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: object, option_string: str | None = None) -> None:
+        print(version_text())
+        parser.exit(0)
+
+
+def subparsers_of(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """The sub-commands of ``parser`` by name (empty for a leaf)."""
+    out: dict[str, argparse.ArgumentParser] = {}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            out.update(action.choices)
+    return out
+
+
+def _leaves(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    subs = subparsers_of(parser)
+    if not subs:
+        return [parser]
+    return [leaf for sub in subs.values() for leaf in _leaves(sub)]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _OneLineParser(
         prog="capsule-actors",
-        description="Robot-assisted lens-capsule cleaning: simulate, run, record, replay.",
+        description="Robot-assisted lens-capsule cleaning: simulate, run, record, replay. "
+                    "Machine-readable output: --json (stdout) or --json-out FILE on every "
+                    "command that has any (docs/cli.md).",
     )
-    parser.add_argument("--version", action="version", version=f"capsule-actors {__version__}")
+    parser.add_argument("--version", action=_VersionAction,
+                        help="print the version and the git revision (when known) and exit")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         module = import_optional(f"capsule_actors.commands.{name}")
         if module is not None:
             module.add_parser(subparsers)
+    # One flag everywhere, so scripts can pass it to any command.
+    for leaf in _leaves(parser):
+        if "--no-progress" not in leaf._option_string_actions:
+            leaf.add_argument("--no-progress", action="store_true", help=NO_PROGRESS_HELP)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    if "_ARGCOMPLETE" in os.environ:  # a shell asking for completions (`completion SHELL`)
+        import argcomplete
+
+        argcomplete.autocomplete(parser)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()

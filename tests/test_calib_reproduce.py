@@ -11,6 +11,7 @@ import math
 from pathlib import Path
 
 import pytest
+from _cli_docs import assert_documented
 
 from capsule_actors.cli import main
 
@@ -41,7 +42,7 @@ def summary(tmp_path_factory: pytest.TempPathFactory) -> dict:
     scen.write_text(SCENARIO, encoding="utf-8")
     out = d / "out.json"
     code = main(["reproduce", "--scenario", str(scen), "--seeds", "1", "--quick",
-                 "--json", str(out), "--report", str(d / "report"), "--no-progress"])
+                 "--json-out", str(out), "--report", str(d / "report"), "--no-progress"])
     assert code == 0
     assert (d / "report" / "report.md").is_file()
     assert (d / "report" / "errors.png").is_file()
@@ -49,6 +50,7 @@ def summary(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
 
 def test_json_has_the_documented_keys(summary: dict) -> None:
+    assert_documented(summary)
     for key in KEYS:
         assert key in summary, key
     assert summary["schema"] == "capsule-actors.reproduce/1"

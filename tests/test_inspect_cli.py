@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 
 import pytest
+from _cli_docs import assert_documented
 
 from capsule_actors.cli import main
 from capsule_actors.messages import DistanceEstimate
@@ -31,16 +32,21 @@ def _main(*argv: str) -> tuple[int, str]:
 @pytest.fixture(scope="module")
 def dropout_run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("inspect") / "dropout.mcap"
-    code, _ = _main("run", "--quick", "--no-progress", "--skip", "registration", "--seed", "3",
-                    "--inject", "ascan_dropout@8:1", "--out", str(out), "--json")
+    code, text = _main("run", "--quick", "--no-progress", "--skip", "registration", "--seed", "3",
+                       "--inject", "ascan_dropout@8:1", "--out", str(out), "--json")
     assert code == 0
+    summary = json.loads(text)  # --json: stdout is the document and nothing else
+    assert summary["schema"] == "capsule-actors.run/1"
+    assert_documented(summary)
     return out
 
 
 def test_events_tell_the_story_in_order(dropout_run):
     code, text = _main("events", str(dropout_run), "--json")
     assert code == 0
-    events = json.loads(text)
+    doc = json.loads(text)
+    assert_documented(doc)
+    events = doc["events"]
     kinds = [e["kind"] for e in events]
     times = [e["time_s"] for e in events]
     assert times == sorted(times)
@@ -136,7 +142,7 @@ def test_damaged_recording_is_bad_input(runtime_golden, tmp_path, capsys, comman
 def test_golden_timeline_has_the_restart(runtime_golden):
     code, text = _main("events", str(runtime_golden), "--json")
     assert code == 0
-    kinds = [e["kind"] for e in json.loads(text)]
+    kinds = [e["kind"] for e in json.loads(text)["events"]]
     assert kinds == ["supervision:restart"]
 
 

@@ -7,14 +7,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _cli_docs import assert_documented
 
 from capsule_actors.cli import main
 
 
 def test_plan_json_has_waypoints_in_visiting_order_and_weights(tmp_path: Path, capsys) -> None:
     out = tmp_path / "plan.json"
-    assert main(["plan", "--alpha-sweep", "4,5", "--no-map", "--json", str(out)]) == 0
+    assert main(["plan", "--alpha-sweep", "4,5", "--no-map", "--json-out", str(out)]) == 0
     data = json.loads(out.read_text())
+    assert_documented(data)
     assert data["weights"]["k"] == [1.0, 1.0, 10.0]
     assert "deg" in data["weights"]["cost"] and "mm" in data["weights"]["cost"]
     for rec in data["alphas"]:
@@ -52,8 +54,10 @@ def test_degenerate_capsule_model_is_a_clear_error(tmp_path: Path, capsys) -> No
 
 def test_full_plan_with_mapping_and_cleaning(tmp_path: Path) -> None:
     out = tmp_path / "plan.json"
-    assert main(["plan", "--alpha", "5", "--json", str(out)]) == 0
+    assert main(["plan", "--alpha", "5", "--json-out", str(out)]) == 0
     data = json.loads(out.read_text())
+    assert_documented(data)
+    assert "cleaning" in data and "localisation" in data["alphas"][0]
     rec = data["alphas"][0]
     assert rec["localisation"]["found"] == rec["waypoints"]
     assert np.isfinite(rec["modelling"]["with_intraocular_at_points_rms_um"])
@@ -76,9 +80,12 @@ def test_bench_plan_target_runs(tmp_path: Path, capsys) -> None:
     phantom = str(resources.files("capsule_actors").joinpath("data/phantom.toml"))
     args = parser.parse_args(["plan", "--scenario", phantom, "--alpha-sweep", "5",
                               "--ref-time", "0.05", "--restarts", "1", "--bound-iterations", "20",
-                              "--json", str(out)])
+                              "--json-out", str(out)])
     assert args.func(args) == 0
-    data = json.loads(out.read_text())["scenarios"][0]
+    doc = json.loads(out.read_text())
+    assert doc["schema"] == "capsule-actors.bench.plan/1"
+    assert_documented(doc)
+    data = doc["scenarios"][0]
     row = data["alphas"][0]
     assert row["best_known"] <= row["tour_cost"]
     assert row["lower_bound"] <= row["best_known"] + 1e-9

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _cli_docs import assert_documented
 from capsule_actors.drivers.devices_config import load_devices
 from capsule_actors.drivers.emulators import Fault, PtyEmulator, RobotServer, make_emulator
 
@@ -88,6 +89,7 @@ def test_run_devices_completes_through_the_emulators(
     assert bench["iop"].stats.requests >= 4  # ID? TGT PRS? before the run, ID? at its start
     assert bench["switch"].stats.requests >= 2
     assert summary["devices"]["links"]["robot"]["disconnects"] == 0
+    assert_documented(summary)
     outputs = _check_recording(out, bench)
     if code != 0:
         _xfail_if_starved(summary, out, err)

@@ -23,7 +23,9 @@ def test_show_prints_a_scenario_that_loads_back(capsys: pytest.CaptureFixture[st
 
 def test_show_json_and_builtin_pig(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["scenario", "show", "pig", "--json"]) == 0
-    d = json.loads(capsys.readouterr().out)
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["schema"] == "capsule-actors.scenario/1"
+    d = doc["scenario"]
     assert d["eye"]["kind"] == "pig" and d["eye"]["cornea_index"] == 1.38
     assert scenario_from_dict(d).eye.kind == "pig"
 

@@ -33,6 +33,10 @@ TIMELINE_TYPES: tuple[type[Message], ...] = (
     ProcedureStatus, StepReport, SafetyEvent, OperatorCommand, SwitchState, MotionStatus,
     FitResult, SupervisionEvent, Drop,
 )
+# Kind families of timeline entries (``events --kind``); some carry ``:SUBKIND``
+# (``safety:LEVEL``, ``motion:STATE``, ``fit:failed``, ``supervision:ACTION``).
+KINDS: tuple[str, ...] = ("phase", "step", "safety", "operator", "switch", "motion", "fit",
+                          "supervision", "drop")
 # Longest text kept in one entry (figures JSON can be long).
 MAX_TEXT_CHARS = 400
 

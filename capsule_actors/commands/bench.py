@@ -16,7 +16,10 @@ TARGETS: tuple[str, ...] = ("runtime", "plan", "control", "serve")
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("bench", help="run a benchmark target and print its figures")
+    parser = subparsers.add_parser(
+        "bench", help="run a benchmark target and print its figures",
+        description="Benchmark targets: figures as ratios against a baseline measured in the "
+                    "same run (speed goals live here, not in timed tests); --json on each.")
     targets = parser.add_subparsers(dest="target", metavar="TARGET")
     for name in TARGETS:
         module = import_optional(f"capsule_actors.commands.bench_{name}")

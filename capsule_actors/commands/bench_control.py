@@ -13,7 +13,6 @@ cost of one controller step (PI vs observer), as a ratio too.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 import timeit
@@ -23,15 +22,18 @@ MAX_SHIFT_UM = 500.0
 
 
 def add_target(subparsers: argparse._SubParsersAction) -> None:
+    from capsule_actors.commands._output import add_json_options
+
     parser = subparsers.add_parser(
-        "control", help="distance loop: closed (PI, observer) vs open loop on a cleaning sweep")
+        "control", help="distance loop: closed (PI, observer) vs open loop on a cleaning sweep",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenario", default=None, help="scenario TOML (default: phantom)")
     parser.add_argument("--seed", type=int, default=None, help="scenario seed override")
     parser.add_argument("--shift-um", default="0,-200",
-                        help="feed-forward d3 shifts (model errors) to run, um (default 0,-200)")
+                        help="feed-forward d3 shifts (model errors) to run, µm (default 0,-200)")
     parser.add_argument("--window", default=None,
                         help="simulate only this fraction of the sweep, e.g. 0.2,0.4")
-    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    add_json_options(parser, "the figures")
     parser.set_defaults(func=run)
 
 
@@ -50,6 +52,7 @@ def _parse_floats(text: str, name: str) -> list[float]:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from capsule_actors.commands._output import check_json_out, emit_json, schema_name
     from capsule_actors.commands.plan import _alpha_record, plan_alpha
     from capsule_actors.control.distance_control import (
         DistanceControllerConfig,
@@ -74,13 +77,14 @@ def run(args: argparse.Namespace) -> int:
 
     shifts = _parse_floats(args.shift_um, "--shift-um")
     if any(abs(s) > MAX_SHIFT_UM for s in shifts) or len(shifts) > 8:
-        raise BadInput(f"--shift-um: at most 8 shifts within +-{MAX_SHIFT_UM:g} um")
+        raise BadInput(f"--shift-um: at most 8 shifts within +-{MAX_SHIFT_UM:g} µm")
     window = None
     if args.window is not None:
         w = _parse_floats(args.window, "--window")
         if len(w) != 2 or not 0 <= w[0] < w[1] <= 1:
             raise BadInput(f"--window: expected F0,F1 with 0 <= F0 < F1 <= 1, got {args.window}")
         window = (w[0], w[1])
+    check_json_out(args)
     t_start = time.perf_counter()
     scenario = load_scenario(args.scenario, seed=args.seed)
     scene, world = scene_from_scenario(scenario, "calibrated")
@@ -130,21 +134,20 @@ def run(args: argparse.Namespace) -> int:
     out = {"scenario": args.scenario or "built-in phantom", "seed": int(scenario.seed),
            "sweep_s": traj.duration_s, "window": window, "rows": rows,
            "step_us": {"pi": pi_us, "observer": obs_us}, "wall_s": time.perf_counter() - t_start}
-    if args.json:
-        print(json.dumps(out, indent=2))
+    if emit_json(args, schema_name("bench.control"), out):
         return 0
     print(f"{out['scenario']} (seed {out['seed']}), sweep {traj.duration_s:.1f} s"
           + (f" (window {window[0]:g}-{window[1]:g})" if window else ""))
-    print("true |d - 1 mm| mean / RMS um, min d mm; ratio = mean / open-loop mean (same run)")
+    print("true |d - 1 mm| mean / RMS µm, min d mm; ratio = mean / open-loop mean (same run)")
     for row in rows:
         o = row["open"]
-        print(f"  feed-forward shift {row['shift_um']:+.0f} um:")
+        print(f"  feed-forward shift {row['shift_um']:+.0f} µm:")
         for name in loops:
             r = row[name]
             ratio = r["mean_um"] / o["mean_um"] if o["mean_um"] > 0 else math.nan
             print(f"    {name:9s} {r['mean_um']:7.1f} / {r['rms_um']:7.1f}  min {r['min_mm']:.3f}"
                   f"  ratio {ratio:.2f}")
-    print(f"controller step: pi {pi_us:.1f} us, observer {obs_us:.1f} us "
+    print(f"controller step: pi {pi_us:.1f} µs, observer {obs_us:.1f} µs "
           f"(ratio {obs_us / pi_us:.2f})")
     print(f"(bench took {out['wall_s']:.1f} s)")
     return 0

@@ -23,11 +23,9 @@ holds; it does not fail on them.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 BUILTIN = ("phantom", "pig")
@@ -36,16 +34,21 @@ BUDGETS_S = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
 
 
 def add_target(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("plan", help="tour gap/time per alpha; cleaning coverage")
+    from capsule_actors.commands._output import add_json_options
+
+    parser = subparsers.add_parser("plan", help="tour gap/time per alpha; cleaning coverage",
+                                   description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenario", metavar="FILE", action="append",
                         help="scenario TOML (repeatable; default: built-in phantom and pig)")
-    parser.add_argument("--alpha-sweep", default="2,3,4,5", metavar="LIST")
+    parser.add_argument("--alpha-sweep", default="2,3,4,5", metavar="LIST",
+                        help="comma-separated grid increments in degrees (default 2,3,4,5)")
     parser.add_argument("--ref-time", type=float, default=3.0, metavar="S",
                         help="fast_tsp budget per reference restart (default 3)")
     parser.add_argument("--restarts", type=int, default=3, help="reference restarts (default 3)")
     parser.add_argument("--bound-iterations", type=int, default=300,
                         help="subgradient steps of the lower bound (0: skip; default 300)")
-    parser.add_argument("--json", metavar="OUT", help="write the figures as JSON")
+    add_json_options(parser, "the figures")
     parser.set_defaults(func=run)
 
 
@@ -134,6 +137,7 @@ def _bench_cleaning(scene: Any, world: Any, scenario: Any) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from capsule_actors.commands._output import check_json_out, emit_json, schema_name
     from capsule_actors.commands.plan import parse_alphas
     from capsule_actors.drivers.sim.scenario import load_scenario
     from capsule_actors.errors import BadInput, ScenarioError
@@ -146,6 +150,8 @@ def run(args: argparse.Namespace) -> int:
         raise BadInput(f"--restarts: expected 1..20, got {args.restarts}")
     if not 0 <= args.bound_iterations <= 5000:
         raise BadInput(f"--bound-iterations: expected 0..5000, got {args.bound_iterations}")
+    check_json_out(args)
+    say = print if not args.json else _quiet
     sources = args.scenario or [None, "pig"]
     out: dict[str, Any] = {"scenarios": []}
     for src in sources:
@@ -160,13 +166,13 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise ScenarioError(f"{path or 'built-in phantom'}: {exc}") from None
         name = src or "phantom"
-        print(f"== {name} ({scenario.eye.kind})", flush=True)
+        say(f"== {name} ({scenario.eye.kind})", flush=True)
         rows = []
         for a in alphas:
             r = _bench_alpha(scene, a, args)
             rows.append(r)
             gb = r.get("best_known_gap_to_bound")
-            print(f"alpha {a:g} deg: {r['waypoints']} waypoints, cost {r['tour_cost']:.2f} in "
+            say(f"alpha {a:g} deg: {r['waypoints']} waypoints, cost {r['tour_cost']:.2f} in "
                   f"{r['planning_time_s']:.3f} s (tour {r['tour_time_s']:.3f} s), best known "
                   f"{r['best_known']:.2f}, gap {100 * r['gap_to_best_known']:.3f} %"
                   + (f", best known <= {100 * gb:.3f} % above optimum" if gb is not None else "")
@@ -176,29 +182,29 @@ def run(args: argparse.Namespace) -> int:
                      f"({r['within_1pct']['wall_s']:.3f} s wall)" if r["within_1pct"]
                      else "budget above 0.3 s"), flush=True)
         small = _bench_small(scene, np.random.default_rng(scenario.seed))
-        print(f"small instances (<= 12 waypoints): {small['equal_to_optimum']}/{small['trials']}"
+        say(f"small instances (<= 12 waypoints): {small['equal_to_optimum']}/{small['trials']}"
               f" equal to the Held-Karp optimum, max gap {100 * small['max_gap']:.4f} %",
               flush=True)
         clean = _bench_cleaning(scene, world, scenario)
-        print(f"cleaning: coverage {100 * clean['coverage']:.1f} % of "
+        say(f"cleaning: coverage {100 * clean['coverage']:.1f} % of "
               f"{clean['mapped_area_mm2']:.1f} mm^2, duration {clean['duration_s']:.1f} s; "
               f"modelling error at the intraocular points "
-              f"{clean['modelling']['without_intraocular_at_points_rms_um']:.1f} um without, "
-              f"{clean['modelling']['with_intraocular_at_points_rms_um']:.1f} um with them; vs "
+              f"{clean['modelling']['without_intraocular_at_points_rms_um']:.1f} µm without, "
+              f"{clean['modelling']['with_intraocular_at_points_rms_um']:.1f} µm with them; vs "
               f"truth {clean['modelling']['without_intraocular_vs_truth_rms_um']:.1f} -> "
-              f"{clean['modelling']['with_intraocular_vs_truth_rms_um']:.1f} um", flush=True)
+              f"{clean['modelling']['with_intraocular_vs_truth_rms_um']:.1f} µm", flush=True)
         two = next((r for r in rows if r["alpha_deg"] == 2.0), None)
         if two is not None:
             ok = two["gap_to_best_known"] <= 0.01 and two["planning_time_s"] <= 1.0
-            print(f"target alpha 2 deg within 1 % in <= 1 s: {'holds' if ok else 'DOES NOT hold'}")
+            say(f"target alpha 2 deg within 1 % in <= 1 s: {'holds' if ok else 'DOES NOT hold'}")
         ok_c = clean["coverage"] >= 0.95 and clean["duration_s"] <= 55.0
-        print(f"target cleaning >= 95 % in <= 55 s: {'holds' if ok_c else 'DOES NOT hold'}")
+        say(f"target cleaning >= 95 % in <= 55 s: {'holds' if ok_c else 'DOES NOT hold'}")
         out["scenarios"].append({"name": name, "alphas": rows, "small": small,
                                  "cleaning": clean})
-    if args.json:
-        try:
-            Path(args.json).write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
-        except OSError as exc:
-            raise BadInput(f"--json: cannot write {args.json} ({exc.strerror})") from None
+    emit_json(args, schema_name("bench.plan"), out)
     sys.stdout.flush()
     return 0
+
+
+def _quiet(*_args: Any, **_kwargs: Any) -> None:
+    """``print`` under ``--json``: stdout carries the document only."""

@@ -27,6 +27,8 @@ if TYPE_CHECKING:
     from capsule_actors.drivers.serial_switch import SerialSwitch
 
 DEVICES = ("robot", "switch", "iop")
+MOVE_ARGS = (("t1_deg", "joint theta1, degrees"), ("t2_deg", "joint theta2, degrees"),
+             ("d3_mm", "insertion d3, mm"), ("t4_deg", "tool roll theta4, degrees"))
 EMULATE_POLL_S = 0.5  # how often the foreground emulator checks for SIGTERM
 MAX_BAUD = 10_000_000  # no UART on the bench goes past 4 Mbaud; termios overflows near 2**31
 
@@ -37,38 +39,58 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         description="Talk to a real or emulated serial device, or run an emulator on a pty.")
     devices = parser.add_subparsers(dest="device", metavar="DEVICE", required=True)
 
-    emulate = devices.add_parser("emulate", help="serve a device protocol on a pty")
-    emulate.add_argument("kind", choices=DEVICES)
+    emulate = devices.add_parser(
+        "emulate", help="serve a device protocol on a pty",
+        description="Serve a device's serial protocol on a pty (prints the port path on one "
+                    "line) until Ctrl-C or SIGTERM; docs/protocols.md.")
+    emulate.add_argument("kind", choices=DEVICES, help="the device to emulate: "
+                         + ", ".join(DEVICES))
     emulate.add_argument("--seed", type=int, default=0, help="seed of noise and garbage bytes")
-    emulate.add_argument("--link", help="also keep a symlink to the pty at this path")
+    emulate.add_argument("--link", help="also keep a symlink to the pty at this path (a new "
+                         "path: never replaces a file)")
 
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--port", required=True, help="serial device path")
     common.add_argument("--baud", type=int, help="line rate (default: the device's)")
     common.add_argument("--timeout", type=float, help="reply deadline, s (default: the device's)")
 
-    switch = devices.add_parser("switch", parents=[common], help="optical switch")
+    switch = devices.add_parser("switch", parents=[common], help="optical switch",
+                                description="The 1x2 optical switch: select or read the "
+                                            "fibre channel.")
     actions = switch.add_subparsers(dest="action", metavar="ACTION", required=True)
-    actions.add_parser("set", help="select a channel").add_argument("channel", type=int)
-    actions.add_parser("query", help="read the channel")
+    _action(actions, "set", "select a channel").add_argument(
+        "channel", type=int, help="1 = intraocular probe, 2 = transpupillary OCT")
+    _action(actions, "query", "read the channel")
 
-    robot = devices.add_parser("robot", parents=[common], help="RCM arm + XYZ stage")
+    robot = devices.add_parser("robot", parents=[common], help="RCM arm + XYZ stage",
+                               description="The RCM arm and its XYZ stage: read the state, "
+                                           "move, halt.")
     actions = robot.add_subparsers(dest="action", metavar="ACTION", required=True)
-    actions.add_parser("state", help="read encoders, following error, faults")
-    move = actions.add_parser("move", help="joint set-point (degrees, mm)")
-    for name in ("t1_deg", "t2_deg", "d3_mm", "t4_deg"):
-        move.add_argument(name, type=float, metavar=name.upper())
-    stage = actions.add_parser("stage", help="stage set-point (mm)")
+    _action(actions, "state", "read encoders, following error, faults")
+    move = _action(actions, "move", "joint set-point (degrees, mm)")
+    for name, meaning in MOVE_ARGS:
+        move.add_argument(name, type=float, metavar=name.upper(), help=meaning)
+    stage = _action(actions, "stage", "stage set-point (mm)")
     for name in ("x_mm", "y_mm", "z_mm"):
-        stage.add_argument(name, type=float, metavar=name.upper())
-    actions.add_parser("halt", help="stop all motion")
+        stage.add_argument(name, type=float, metavar=name.upper(),
+                           help=f"stage {name[0]} in the base frame, mm")
+    _action(actions, "halt", "stop all motion")
 
-    iop = devices.add_parser("iop", parents=[common], help="intraocular-pressure controller")
+    iop = devices.add_parser("iop", parents=[common], help="intraocular-pressure controller",
+                             description="The intraocular-pressure controller: read the "
+                                         "pressure or set its target.")
     actions = iop.add_subparsers(dest="action", metavar="ACTION", required=True)
-    actions.add_parser("read", help="read the pressure")
-    actions.add_parser("set", help="set the target (mmHg)").add_argument("mmhg", type=float)
+    _action(actions, "read", "read the pressure")
+    _action(actions, "set", "set the target (mmHg)").add_argument(
+        "mmhg", type=float, help="target pressure, mmHg")
 
     parser.set_defaults(func=run)
+
+
+def _action(actions: argparse._SubParsersAction, name: str, text: str
+            ) -> argparse.ArgumentParser:
+    """A device action whose ``--help`` says what it does (the same text as its help)."""
+    return actions.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -169,7 +191,7 @@ async def _robot(driver: SerialRobot, args: argparse.Namespace) -> str:
     return (f"theta1 {math.degrees(s.theta1_rad):.5f} deg  theta2 {math.degrees(s.theta2_rad):.5f} "
             f"deg  d3 {s.d3_m * 1e3:.3f} mm  theta4 {math.degrees(s.theta4_rad):.5f} deg  "
             f"stage {s.stage_x_m * 1e3:.3f} {s.stage_y_m * 1e3:.3f} {s.stage_z_m * 1e3:.3f} mm  "
-            f"following_error {s.following_error_m * 1e6:.0f} um  fault {s.fault or 'none'}")
+            f"following_error {s.following_error_m * 1e6:.0f} µm  fault {s.fault or 'none'}")
 
 
 async def _iop(driver: SerialIOP, args: argparse.Namespace) -> str:

@@ -14,13 +14,22 @@ import io
 import json
 import sys
 
+FORMATS = ("csv", "jsonl")
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("export", help="one topic of a recording as CSV or JSON lines")
+    p = subparsers.add_parser("export", help="one topic of a recording as CSV or JSON lines",
+                              description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", help="MCAP recording")
-    p.add_argument("--topic", required=True, help="channel topic, e.g. distance_estimate")
-    p.add_argument("--format", choices=("csv", "jsonl"), default="csv")
-    p.add_argument("-o", "--out", default=None, metavar="OUT", help="write here (new file)")
+    p.add_argument("--topic", required=True,
+                   help="channel topic, e.g. distance_estimate (`info FILE` lists them)")
+    p.add_argument("--format", choices=FORMATS, default="csv",
+                   help="csv (a header row, then one row per message) or jsonl (one JSON "
+                        "object per message); default csv")
+    p.add_argument("-o", "--out", default=None, metavar="OUT",
+                   help="write here, a new file (never overwritten, never through a symlink); "
+                        "default stdout")
     p.set_defaults(func=run)
 
 
@@ -38,12 +47,14 @@ def render(columns: list[str], rows: list[list[object]], fmt: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from capsule_actors.commands._output import check_new_file, write_new_text
+    from capsule_actors.commands._progress import activity
     from capsule_actors.commands._timeline import table
     from capsule_actors.runtime.reading import read_recording
 
     if args.out is not None:
         check_new_file(args.out, "-o")
-    columns, rows = table(read_recording(args.file), args.topic)
+    with activity(args, f"reading {args.file}"):
+        columns, rows = table(read_recording(args.file), args.topic)
     text = render(columns, rows, args.format)
     if args.out is None:
         sys.stdout.write(text)

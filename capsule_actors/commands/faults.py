@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from typing import Any
 
@@ -13,9 +12,13 @@ EXAMPLES = ("ascan_dropout@2.5:0.5", "second_tissue@3:2,offset_mm=-0.4",
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    from capsule_actors.commands._output import add_json_options
+
     parser = subparsers.add_parser(
-        "faults", help="list the fault kinds the simulated devices can inject")
-    parser.add_argument("--json", action="store_true", help="machine-readable output")
+        "faults", help="list the fault kinds the simulated devices can inject",
+        description="Every fault kind the simulated devices can inject, with its device, "
+                    "default duration and parameters, and the --inject syntax.")
+    add_json_options(parser, "the catalogue")
     parser.set_defaults(func=run)
 
 
@@ -44,10 +47,12 @@ def catalogue() -> list[dict[str, Any]]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from capsule_actors.commands._output import check_json_out, emit_json, schema_name
+
+    check_json_out(args)
     kinds = catalogue()
-    if args.json:
-        print(json.dumps({"syntax": SYNTAX, "examples": list(EXAMPLES), "kinds": kinds},
-                         indent=2))
+    if emit_json(args, schema_name("faults"),
+                 {"syntax": SYNTAX, "examples": list(EXAMPLES), "kinds": kinds}):
         return 0
     print(f"syntax: {SYNTAX}")
     print("   or: [[faults]] tables in a scenario file: kind, at_s, duration_s, KEY = VALUE")

@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    from capsule_actors.commands._output import add_json_options
+
     parser = subparsers.add_parser(
-        "info", help="channels, schemas, counts, time span, drops, metadata of a recording")
+        "info", help="channels, schemas, counts, time span, drops, metadata of a recording",
+        description="What a recording contains: its channels (topic, schema, producer, "
+                    "message count), schemas, time span, inbox drops, supervision events "
+                    "and run metadata.")
     parser.add_argument("file", help="MCAP recording")
-    parser.add_argument("--json", action="store_true", help="machine-readable output")
+    add_json_options(parser, "the info")
     parser.set_defaults(func=run)
 
 
@@ -54,9 +58,13 @@ def summarize(path: str) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    info = summarize(args.file)
-    if args.json:
-        print(json.dumps(info, indent=2, sort_keys=True))
+    from capsule_actors.commands._output import check_json_out, emit_json, schema_name
+    from capsule_actors.commands._progress import activity
+
+    check_json_out(args)
+    with activity(args, f"reading {args.file}"):
+        info = summarize(args.file)
+    if emit_json(args, schema_name("info"), info):
         return 0
     print(f"{info['file']}: {info['messages']} messages over {info['duration_s']:.3f} s "
           f"({info['start_ns']} .. {info['end_ns']} ns)")

@@ -7,15 +7,15 @@ scenario's hidden truth -- the localisation error and the capsule modelling
 error without and with the intraocular points. Then the cleaning sweep on the
 refitted model: covered area fraction and duration.
 
-Human output is in degrees, millimetres and micrometres; ``--json`` keys say
-their unit. Timings are wall-clock on this machine (``time.perf_counter``),
-one thread.
+Human output is in degrees, millimetres and micrometres; ``--json`` (stdout) or
+``--json-out FILE`` gives the full result under ``capsule-actors.plan/1``, keys
+in docs/cli.md, each saying its unit. Timings are wall-clock on this machine
+(``time.perf_counter``), one thread.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -29,15 +29,17 @@ SCAN_DWELL_S = 0.15  # three found A-scans at 20 Hz per waypoint (mapping.FOUND_
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    from capsule_actors.commands._output import add_json_options
+
     parser = subparsers.add_parser(
-        "plan", help="scanning waypoints, TSP tour, simulated mapping and cleaning per alpha")
+        "plan", help="scanning waypoints, TSP tour, simulated mapping and cleaning per alpha",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: phantom)")
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--alpha", metavar="DEG", help="grid increment in degrees (default 3)")
     group.add_argument("--alpha-sweep", metavar="LIST", help="comma-separated increments, "
                        "e.g. 2,3,4,5")
-    parser.add_argument("--json", metavar="OUT", help="write the full result as JSON ('-': "
-                        "stdout)")
+    add_json_options(parser, "the full result")
     parser.add_argument("--seed", type=int, help="override the scenario seed")
     parser.add_argument("--time-limit", type=float, default=TOUR_TIME_LIMIT_S, metavar="S",
                         help=f"fast_tsp budget per tour (default {TOUR_TIME_LIMIT_S})")
@@ -348,7 +350,7 @@ WEIGHTS_DOC = {
 
 
 def run(args: argparse.Namespace) -> int:
-    from capsule_actors.commands._output import check_new_file, write_new_text
+    from capsule_actors.commands._output import check_json_out, emit_json, schema_name
     from capsule_actors.drivers.sim.scenario import load_scenario
     from capsule_actors.errors import BadInput, ScenarioError
     from capsule_actors.lab.mapping import scene_from_scenario
@@ -366,8 +368,7 @@ def run(args: argparse.Namespace) -> int:
             math.isfinite(args.sensitivity_rate) and 0 <= args.sensitivity_rate <= 100):
         raise BadInput(f"--sensitivity-rate: expected 0..100 /s, got {args.sensitivity_rate}")
     scenario = load_scenario(args.scenario, seed=args.seed)
-    if args.json and args.json != "-":
-        check_new_file(args.json, "--json")
+    check_json_out(args)
     try:
         scene, world = scene_from_scenario(scenario, args.kinematics)
     except ValueError as exc:
@@ -398,13 +399,8 @@ def run(args: argparse.Namespace) -> int:
                 correct=not args.no_axial_correction, sensitivity_rate=rate)
         except ValueError as exc:
             raise BadInput(f"cleaning: {exc}") from None
-    _print_human(out, sys.stderr if args.json == "-" else sys.stdout)
-    if args.json:
-        text = json.dumps(out, indent=1)
-        if args.json == "-":
-            sys.stdout.write(text + "\n")
-        else:
-            write_new_text(args.json, text + "\n", "--json")
+    if not emit_json(args, schema_name("plan"), out):
+        _print_human(out, sys.stdout)
     return 0
 
 
@@ -414,11 +410,11 @@ def _print_human(out: dict[str, Any], err: Any) -> None:
     r = out["registration"]
     tip = r["true_tip_error_rms_um"]
     print(f"registration (simulated, {r['poses']} poses, {r['kinematics']} kinematics): "
-          f"residual {r['residual_rms_um']:.1f} um, true tooltip error at "
-          f"{r['check_poses']} fresh poses {'-' if tip is None else f'{tip:.1f}'} um, "
+          f"residual {r['residual_rms_um']:.1f} µm, true tooltip error at "
+          f"{r['check_poses']} fresh poses {'-' if tip is None else f'{tip:.1f}'} µm, "
           f"{len(r['identified'])} link parameters identified", file=err)
     head = (f"{'alpha':>6} {'wps':>5} {'pup/eq':>9} {'unr':>4} {'cost':>9} {'plan s':>7} "
-            f"{'tip mm':>7} {'scan s':>7} {'loc um':>7} {'pup/eq um':>11} {'model w/o->w um':>16}")
+            f"{'tip mm':>7} {'scan s':>7} {'loc µm':>7} {'pup/eq µm':>11} {'model w/o->w µm':>16}")
     print(head, file=err)
     for r in out["alphas"]:
         loc = r.get("localisation", {})
@@ -436,9 +432,9 @@ def _print_human(out: dict[str, Any], err: Any) -> None:
         if mod:
             print(f"{'':6} vs the true capsule w/o -> with: pupillary "
                   f"{mod['without_intraocular_vs_truth_pupillary_rms_um']:.1f} -> "
-                  f"{mod['with_intraocular_vs_truth_pupillary_rms_um']:.1f} um, equatorial "
+                  f"{mod['with_intraocular_vs_truth_pupillary_rms_um']:.1f} µm, equatorial "
                   f"{mod['without_intraocular_vs_truth_equatorial_rms_um']:.1f} -> "
-                  f"{mod['with_intraocular_vs_truth_equatorial_rms_um']:.1f} um; "
+                  f"{mod['with_intraocular_vs_truth_equatorial_rms_um']:.1f} µm; "
                   f"{loc['found']} points ({loc['capsule_behind_lens']} behind lens material, "
                   f"{loc['unresolved_behind_lens']} dropped: capsule not resolved behind it, "
                   f"{loc['nothing_found']} found nothing)", file=err)
@@ -463,13 +459,13 @@ def _print_human(out: dict[str, Any], err: Any) -> None:
         sc = c.get("speed_curve")
         if sc:
             print(f"{'':9}closed-loop stand-off vs speed (safe: mean |d - 1 mm| <= "
-                  f"{sc['criterion']['max_mean_abs_error_um']:.0f} um, d >= "
+                  f"{sc['criterion']['max_mean_abs_error_um']:.0f} µm, d >= "
                   f"{sc['criterion']['min_distance_mm']:.2f} mm):", file=err)
             for r in sc["runs"]:
                 print(f"{'':11}{r['speed_mm_s']:5.2f} mm/s {r['duration_s']:6.1f} s  mean "
-                      f"{r['mean_abs_error_um']:6.1f} um  max {r['max_abs_error_um']:6.1f} um  "
+                      f"{r['mean_abs_error_um']:6.1f} µm  max {r['max_abs_error_um']:6.1f} µm  "
                       f"min {r['min_distance_mm']:.3f} mm  open loop "
-                      f"{r['open_loop_mean_abs_error_um']:5.1f} um  "
+                      f"{r['open_loop_mean_abs_error_um']:5.1f} µm  "
                       f"{'safe' if r['safe'] else 'UNSAFE'}", file=err)
             safe = sc["safe_speed_mm_s"]
             print(f"{'':9}fastest safe speed: "

@@ -22,9 +22,13 @@ LEVEL_COLOURS = {"warn": "tab:orange", "retract": "tab:red", "fault": "black"}
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("plot", help="plot a recording's distance, joints and IOP over time")
+    p = subparsers.add_parser("plot", help="plot a recording's distance, joints and IOP over time",
+                              description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", help="MCAP recording")
-    p.add_argument("-o", "--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("-o", "--out", required=True, metavar="DIR",
+                   help=f"output directory (created if missing; not a symlink); gets "
+                        f"{PLOT_NAME}, which must not exist")
     p.add_argument("--start", type=float, default=None, metavar="S",
                    help="first second shown (from the run's start)")
     p.add_argument("--end", type=float, default=None, metavar="S", help="last second shown")
@@ -130,13 +134,17 @@ def draw(rec: Any, path: Path, start_s: float | None = None, end_s: float | None
     if start_s is not None or end_s is not None:
         axes[-1, 0].set_xlim(start_s, end_s)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    from capsule_actors.commands._output import open_new
+
+    with open_new(path, "-o", binary=True) as fh:  # never over a file, never through a link
+        fig.savefig(fh, format="png", dpi=130)
     plt.close(fig)
     return len(panels)
 
 
 def run(args: argparse.Namespace) -> int:
-    from capsule_actors.commands._output import check_output_dir
+    from capsule_actors.commands._output import check_output_dir, make_output_dir
+    from capsule_actors.commands._progress import activity
     from capsule_actors.errors import BadInput
     from capsule_actors.runtime.reading import read_recording
 
@@ -146,10 +154,13 @@ def run(args: argparse.Namespace) -> int:
     if args.start is not None and args.end is not None and not args.start < args.end:
         raise BadInput(f"--start {args.start} must be before --end {args.end}")
     out = check_output_dir(args.out, "-o", (PLOT_NAME,))
-    rec = read_recording(args.file)
-    out.mkdir(exist_ok=True)
+    with activity(args, f"reading {args.file}"):
+        rec = read_recording(args.file)
+    make_output_dir(out, "-o")
     path = out / PLOT_NAME
-    if draw(rec, path, args.start, args.end) == 0:
+    with activity(args, f"drawing {path}"):
+        drawn = draw(rec, path, args.start, args.end)
+    if drawn == 0:
         raise BadInput(f"{args.file}: none of distance, distance_estimate, joint_state, "
                        "pressure is recorded; nothing to plot")
     print(path)

@@ -21,13 +21,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from capsule_actors.commands._progress import activity
     from capsule_actors.errors import BadInput, VerificationFailed
     from capsule_actors.runtime.reading import read_recording
     from capsule_actors.runtime.replay import replay_recording
 
     if args.speed is not None and not (math.isfinite(args.speed) and args.speed > 0):
         raise BadInput(f"--speed must be a finite number > 0, got {args.speed}")
-    report = replay_recording(read_recording(args.file), speed=args.speed)
+    with activity(args, f"{'verifying' if args.verify else 'replaying'} {args.file}"):
+        report = replay_recording(read_recording(args.file), speed=args.speed)
     consumed = sum(report.consumed.values())
     compared = sum(report.outputs_compared.values())
     if report.divergence is not None:

@@ -2,41 +2,48 @@
 
 Runs every experiment of :mod:`capsule_actors.lab.experiments` over N seeds and
 prints our value beside the paper's, with the project's targets and an
-honest PASS/MISS for each. ``--json`` writes the same numbers in SI under the
-stable keys documented in the README (section "reproduce JSON"); ``--report``
-writes a Markdown report with plots (matplotlib, Agg backend).
+honest PASS/MISS for each. ``--json`` prints (``--json-out FILE`` writes) the
+same numbers in SI under the schema ``capsule-actors.reproduce/1``, keys in
+docs/cli.md; ``--report DIR`` writes a Markdown report with plots (matplotlib,
+Agg backend), every file new.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
 MAX_SEEDS = 1000
+REPORT_PLOTS = ("distance_models.png", "refractive_index.png", "errors.png")
+REPORT_FILES = ("report.md", *REPORT_PLOTS)
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    from capsule_actors.commands._output import add_json_options
+
     p = subparsers.add_parser(
-        "reproduce", help="run the paper's calibration/localisation experiments on the sim eye")
+        "reproduce", help="run the paper's calibration/localisation experiments on the sim eye",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", metavar="FILE", default=None,
                    help="scenario TOML (default: the built-in phantom)")
     p.add_argument("--seeds", type=int, default=10, metavar="N",
                    help="number of seeds (default 10); seed k is the scenario seed + k")
-    p.add_argument("--json", metavar="OUT", default=None, help="write the numbers (SI) as JSON")
+    add_json_options(p, "the numbers (SI)")
     p.add_argument("--report", metavar="DIR", default=None,
                    help="write a Markdown report with plots into DIR")
     p.add_argument("--quick", action="store_true",
                    help="smaller experiments (fewer poses/scans): a smoke test, not the targets")
     p.add_argument("--jobs", type=int, default=None, metavar="J",
                    help="worker processes (default: min(2, CPUs)); seeds run in parallel")
-    p.add_argument("--no-progress", action="store_true", help="do not show a progress bar")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (shown only on a terminal, on stderr)")
     p.set_defaults(func=run)
 
 
-def _fmt_um(v: float) -> str:
+def _fmt_um(v: float | None) -> str:
     return "-" if v is None or not math.isfinite(v) else f"{v * 1e6:7.1f}"
 
 
@@ -44,77 +51,55 @@ def _fmt(v: float | None, digits: int = 4) -> str:
     return "-" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
 
 
-def _print_tables(summary: dict[str, Any], console: Any) -> None:
-    from rich.table import Table
+def _print_tables(summary: dict[str, Any]) -> None:
+    from capsule_actors.commands._output import print_table
 
     dm = summary["distance_models"]
-    t = Table(title="Distance models (flat target, 50 um steps) [um]")
-    for c in ("model", "RMS", "std", "paper RMS", "paper std"):
-        t.add_column(c, justify="right")
-    for name in ("threshold", "peak", "edge"):
-        r = dm[name]
-        t.add_row(name, _fmt_um(r["rms_m"]), _fmt_um(r["std_m"]),
-                  _fmt_um(r["paper_rms_m"]), _fmt_um(r["paper_std_m"]))
-    t.add_row("precision (edge, fixed pose)", _fmt_um(dm["precision_m"]), "",
-              _fmt_um(dm["paper_precision_m"]), "")
-    console.print(t)
+    rows = [[name, _fmt_um(dm[name]["rms_m"]), _fmt_um(dm[name]["std_m"]),
+             _fmt_um(dm[name]["paper_rms_m"]), _fmt_um(dm[name]["paper_std_m"])]
+            for name in ("threshold", "peak", "edge")]
+    rows.append(["precision (edge, fixed pose)", _fmt_um(dm["precision_m"]), "",
+                 _fmt_um(dm["paper_precision_m"]), ""])
+    print_table("Distance models (flat target, 50 µm steps) [µm]",
+                ("model", "RMS", "std", "paper RMS", "paper std"), rows)
 
-    t = Table(title="Refractive index (d3 steps 20 x 50 um)")
-    for c in ("medium", "nominal", "estimate", "+- (fit)", "|error| %", "paper", "paper err %"):
-        t.add_column(c, justify="right")
-    for name, r in summary["refractive_index"].items():
-        t.add_row(name, _fmt(r["nominal"]), _fmt(r["estimate_mean"]),
-                  _fmt(r["uncertainty_mean"]), _fmt(100 * r["abs_error_fraction_mean"], 2),
-                  _fmt(r["paper_estimate"], 3), _fmt(100 * r["paper_error_fraction"], 2))
-    console.print(t)
+    rows = [[name, _fmt(r["nominal"]), _fmt(r["estimate_mean"]), _fmt(r["uncertainty_mean"]),
+             _fmt(100 * r["abs_error_fraction_mean"], 2), _fmt(r["paper_estimate"], 3),
+             _fmt(100 * r["paper_error_fraction"], 2)]
+            for name, r in summary["refractive_index"].items()]
+    print_table("Refractive index (d3 steps 20 x 50 µm)",
+                ("medium", "nominal", "estimate", "+- (fit)", "|error| %", "paper",
+                 "paper err %"), rows)
 
-    t = Table(title="Calibration and localisation [um]")
-    for c in ("quantity", "RMS", "std", "paper RMS", "paper std"):
-        t.add_column(c, justify="right")
+    rows = []
     for key, label in (("spatial_calibration", "spatial"), ("probe_calibration", "probe")):
         for when in ("before", "after"):
             r = summary[key][when]
-            t.add_row(f"{label} calibration {when}", _fmt_um(r["rms_m"]), _fmt_um(r["std_m"]),
-                      _fmt_um(r["paper_rms_m"]), _fmt_um(r["paper_std_m"]))
+            rows.append([f"{label} calibration {when}", _fmt_um(r["rms_m"]), _fmt_um(r["std_m"]),
+                         _fmt_um(r["paper_rms_m"]), _fmt_um(r["paper_std_m"])])
     for region in ("pupillary", "whole"):
         r = summary["localization_air"][region]
-        t.add_row(f"localisation air, {region}", _fmt_um(r["rms_m"]), _fmt_um(r["std_m"]),
-                  _fmt_um(r["paper_rms_m"]), "")
+        rows.append([f"localisation air, {region}", _fmt_um(r["rms_m"]), _fmt_um(r["std_m"]),
+                     _fmt_um(r["paper_rms_m"]), ""])
     for mode in ("without_calibration", "with_calibration"):
         for region in ("pupillary", "whole"):
             r = summary["localization_gel"][mode][region]
-            t.add_row(f"gel {mode.replace('_', ' ')}, {region}", _fmt_um(r["rms_m"]),
-                      _fmt_um(r["std_m"]), _fmt_um(r["paper_rms_m"]), _fmt_um(r["paper_std_m"]))
-    console.print(t)
+            rows.append([f"gel {mode.replace('_', ' ')}, {region}", _fmt_um(r["rms_m"]),
+                         _fmt_um(r["std_m"]), _fmt_um(r["paper_rms_m"]),
+                         _fmt_um(r["paper_std_m"])])
+    print_table("Calibration and localisation [µm]",
+                ("quantity", "RMS", "std", "paper RMS", "paper std"), rows)
 
-    t = Table(title="Targets (mean over seeds)")
-    for c in ("target", "measured", "limit", "result"):
-        t.add_column(c, justify="right")
+    rows = []
     for tg in summary["targets"]:
         unit = tg["unit"]
         scale = 1e6 if unit == "um" else 100.0 if unit == "%" else 1.0
+        shown = "µm" if unit == "um" else unit
         meas = tg["measured"]
-        ok = tg["pass"]
-        t.add_row(tg["name"], "-" if meas is None else f"{meas * scale:.3g} {unit}",
-                  f"{tg['op']} {tg['limit'] * scale:.3g} {unit}",
-                  "[green]PASS[/green]" if ok else "[red]MISS[/red]")
-    console.print(t)
-
-
-def _json_ready(obj: Any) -> Any:
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {str(k): _json_ready(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_ready(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _json_ready(obj.tolist())
-    if isinstance(obj, np.generic):
-        return _json_ready(obj.item())
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
+        rows.append([tg["name"], "-" if meas is None else f"{meas * scale:.3g} {shown}",
+                     f"{tg['op']} {tg['limit'] * scale:.3g} {shown}",
+                     "PASS" if tg["pass"] else "MISS"])
+    print_table("Targets (mean over seeds)", ("target", "measured", "limit", "result"), rows)
 
 
 def _run_one(scenario_path: str | None, seed: int, quick: bool) -> dict[str, Any]:
@@ -130,10 +115,13 @@ def run(args: argparse.Namespace) -> int:
     import os
     from concurrent.futures import ProcessPoolExecutor
 
-    from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from capsule_actors.commands._output import check_new_file, check_output_dir, write_new_text
+    from capsule_actors.commands._output import (
+        check_json_out,
+        check_output_dir,
+        emit_json,
+        schema_name,
+    )
+    from capsule_actors.commands._progress import bar
     from capsule_actors.drivers.sim.scenario import load_scenario
     from capsule_actors.errors import BadInput
     from capsule_actors.lab import experiments
@@ -144,16 +132,12 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= jobs <= 64:
         raise BadInput(f"--jobs: expected 1..64, got {jobs}")
     scenario = load_scenario(args.scenario)  # validates the file before any work
-    if args.json:
-        check_new_file(args.json, "--json")
+    check_json_out(args)
     if args.report:
-        check_output_dir(args.report, "--report", ("report.md",))
+        check_output_dir(args.report, "--report", REPORT_FILES)
     config = experiments.ExperimentConfig.quick() if args.quick else experiments.ExperimentConfig()
-    console = Console()
     seeds = [scenario.seed + k for k in range(args.seeds)]
-    columns = (TextColumn("{task.description}"), BarColumn(),
-               TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn())
-    with Progress(*columns, console=console, disable=args.no_progress) as progress:
+    with bar(args) as progress:
         if jobs == 1 or len(seeds) == 1:
             task = progress.add_task("reproduce", total=len(seeds) * experiments.N_STAGES)
             runs = []
@@ -173,16 +157,13 @@ def run(args: argparse.Namespace) -> int:
     summary["scenario"] = args.scenario or "built-in phantom"
     summary["seeds"] = seeds
     summary["quick"] = bool(args.quick)
-    _print_tables(summary, console)
-    if args.json:
-        write_new_text(args.json, json.dumps(_json_ready(summary), indent=2) + "\n", "--json")
-        console.print(f"wrote {args.json}")
+    assert summary.pop("schema") == schema_name("reproduce"), "lab and CLI disagree"
+    if not emit_json(args, schema_name("reproduce"), summary):
+        _print_tables(summary)
+    if args.json_out:
+        print(f"wrote {args.json_out}", file=sys.stderr)
     if args.report:
-        try:
-            path = write_report(Path(args.report), summary, runs)
-        except OSError as exc:
-            raise BadInput(f"--report: cannot write {args.report} ({exc.strerror})") from None
-        console.print(f"wrote {path}")
+        print(f"wrote {write_report(Path(args.report), summary, runs)}", file=sys.stderr)
     return 0
 
 
@@ -195,15 +176,15 @@ def _md_row(cells: list[str]) -> str:
 
 def _report_tables(summary: dict[str, Any]) -> list[str]:
     lines = ["## Distance models (Table I)", "",
-             _md_row(["model", "RMS [um]", "std [um]", "paper RMS [um]", "paper std [um]"]),
+             _md_row(["model", "RMS [µm]", "std [µm]", "paper RMS [µm]", "paper std [µm]"]),
              _md_row(["---"] * 5)]
     dm = summary["distance_models"]
     for name in ("threshold", "peak", "edge"):
         r = dm[name]
         lines.append(_md_row([name, _fmt_um(r["rms_m"]), _fmt_um(r["std_m"]),
                               _fmt_um(r["paper_rms_m"]), _fmt_um(r["paper_std_m"])]))
-    lines += ["", f"Precision at a fixed pose (edge, std): {_fmt_um(dm['precision_m'])} um "
-              f"(paper {_fmt_um(dm['paper_precision_m'])} um).", "",
+    lines += ["", f"Precision at a fixed pose (edge, std): {_fmt_um(dm['precision_m'])} µm "
+              f"(paper {_fmt_um(dm['paper_precision_m'])} µm).", "",
               "## Refractive index (Table II)", "",
               _md_row(["medium", "nominal", "estimate", "fit +-", "abs error %", "paper",
                        "paper error %"]), _md_row(["---"] * 7)]
@@ -214,7 +195,7 @@ def _report_tables(summary: dict[str, Any]) -> list[str]:
                               _fmt(r["paper_estimate"], 3),
                               _fmt(100 * r["paper_error_fraction"], 2)]))
     lines += ["", "## Calibration and localisation (Tables III-V, Sec. V-B)", "",
-              _md_row(["quantity", "RMS [um]", "std [um]", "paper RMS [um]", "paper std [um]"]),
+              _md_row(["quantity", "RMS [µm]", "std [µm]", "paper RMS [µm]", "paper std [µm]"]),
               _md_row(["---"] * 5)]
     for key, label in (("spatial_calibration", "spatial"), ("probe_calibration", "probe")):
         for when in ("before", "after"):
@@ -256,11 +237,10 @@ def _plots(out_dir: Path, summary: dict[str, Any], runs: list[dict[str, Any]]) -
             for m in models]
     ax.boxplot(data, tick_labels=models)
     ax.axhline(0.0, color="k", lw=0.5)
-    ax.set_ylabel("distance error [um]")
+    ax.set_ylabel("distance error [µm]")
     ax.set_title("Distance models vs ground truth")
     fig.tight_layout()
-    fig.savefig(out_dir / "distance_models.png", dpi=120)
-    plt.close(fig)
+    _save(fig, out_dir / "distance_models.png")
     names.append("distance_models.png")
 
     fig, ax = plt.subplots(figsize=(5, 3.2))
@@ -273,8 +253,7 @@ def _plots(out_dir: Path, summary: dict[str, Any], runs: list[dict[str, Any]]) -
     ax.set_ylabel("index error [%]")
     ax.set_title("Refractive calibration error per medium (target +-0.5 %)")
     fig.tight_layout()
-    fig.savefig(out_dir / "refractive_index.png", dpi=120)
-    plt.close(fig)
+    _save(fig, out_dir / "refractive_index.png")
     names.append("refractive_index.png")
 
     fig, axes = plt.subplots(1, 3, figsize=(10, 3.2))
@@ -288,19 +267,33 @@ def _plots(out_dir: Path, summary: dict[str, Any], runs: list[dict[str, Any]]) -
             vals = vals[np.isfinite(vals)]
             if vals.size:
                 ax.hist(vals, bins=40, alpha=0.6, label=part.replace("_", " "))
-        ax.set_xlabel("error [um]")
+        ax.set_xlabel("error [µm]")
         ax.set_title(title)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out_dir / "errors.png", dpi=120)
-    plt.close(fig)
+    _save(fig, out_dir / "errors.png")
     names.append("errors.png")
+    assert tuple(names) == REPORT_PLOTS, names
     return names
 
 
+def _save(fig: Any, path: Path) -> None:
+    """Save a figure as a new PNG (never over a file, never through a link)."""
+    import matplotlib.pyplot as plt
+
+    from capsule_actors.commands._output import open_new
+
+    with open_new(path, "--report", binary=True) as fh:
+        fig.savefig(fh, format="png", dpi=120)
+    plt.close(fig)
+
+
 def write_report(out_dir: Path, summary: dict[str, Any], runs: list[dict[str, Any]]) -> Path:
-    """Write ``report.md`` and its plots into ``out_dir``; returns the report's path."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    """Write ``report.md`` and its plots into ``out_dir`` (all new files); returns the
+    report's path."""
+    from capsule_actors.commands._output import make_output_dir, write_new_text
+
+    make_output_dir(out_dir, "--report")
     plots = _plots(out_dir, summary, runs)
     lines = ["# capsule-actors reproduce", "",
              f"Scenario: {summary['scenario']}; seeds: {summary['seeds']}"
@@ -311,5 +304,5 @@ def write_report(out_dir: Path, summary: dict[str, Any], runs: list[dict[str, An
     lines += _report_tables(summary)
     lines += ["", "## Plots", ""] + [f"![{p}]({p})" for p in plots]
     path = out_dir / "report.md"
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    write_new_text(path, "\n".join(lines) + "\n", "--report")
     return path

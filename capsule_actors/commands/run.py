@@ -21,6 +21,7 @@ import gc
 import importlib
 import json
 import math
+import os
 import signal
 import sys
 import time
@@ -49,13 +50,16 @@ REALTIME_GC_FULL_AFTER = 1_000_000  # --realtime: young collections between full
 
 
 def add_parser(subparsers: Any) -> None:
+    from capsule_actors.commands._output import add_json_options
+
     p = subparsers.add_parser("run", help="run a simulated procedure (virtual clock) and record it",
                               description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: built-in phantom)")
     p.add_argument("--seed", type=int, default=None, help="run seed (default: the scenario's)")
     p.add_argument("--inject", action="append", default=[], metavar="FAULT",
                    help="fault NAME@T[:DURATION][,KEY=VALUE...], repeatable")
-    p.add_argument("--out", metavar="FILE.mcap", help="recording path (default runs/...)")
+    p.add_argument("--out", metavar="FILE.mcap",
+                   help="recording path, a new file (default runs/run-seedN-STAMP.mcap)")
     p.add_argument("--duration", type=float, default=DEFAULT_DURATION_S, metavar="S",
                    help=f"cap on simulated seconds (default {DEFAULT_DURATION_S:g})")
     p.add_argument("--realtime", action="store_true", help="wall clock instead of virtual")
@@ -68,8 +72,9 @@ def add_parser(subparsers: Any) -> None:
                    help="skip a procedure step, repeatable")
     p.add_argument("--compare-open-loop", action="store_true",
                    help="repeat the cleaning sweep without the distance loop (paper's comparison)")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.add_argument("--no-progress", action="store_true", help="no live progress display")
+    add_json_options(p, "the summary")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no live progress display (shown only on a terminal, on stderr)")
     p.set_defaults(func=run)
 
 
@@ -89,27 +94,26 @@ def available_steps() -> tuple[tuple[str, ...], dict[str, str]]:
 
 
 def _out_path(args: argparse.Namespace, seed: int) -> Path:
-    from capsule_actors.errors import BadInput
+    """The recording's path, checked new (no file, no link) before any work; the
+    writer then creates it exclusively (``O_EXCL``)."""
+    from capsule_actors.commands._output import check_new_file, make_output_dir
 
     if args.out:
-        path = Path(args.out)
-    else:
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        path = Path("runs") / f"run-seed{seed}-{stamp}.mcap"
-        for k in range(1, 100):
-            if not path.exists():
-                break
-            path = Path("runs") / f"run-seed{seed}-{stamp}-{k}.mcap"
-    if path.exists():
-        raise BadInput(f"--out {path}: file exists (recordings are never overwritten)")
-    if not path.parent.exists():
-        if args.out:
-            raise BadInput(f"--out {path}: directory {path.parent} does not exist")
-        path.parent.mkdir(parents=True)
-    return path
+        return check_new_file(args.out, "--out")
+    runs = Path("runs")
+    if not runs.is_dir() or runs.is_symlink():
+        make_output_dir(runs, "--out (default runs/)")
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    path = runs / f"run-seed{seed}-{stamp}.mcap"
+    for k in range(1, 100):
+        if not os.path.lexists(path):
+            break
+        path = runs / f"run-seed{seed}-{stamp}-{k}.mcap"
+    return check_new_file(path, "--out (default runs/)")
 
 
 def run(args: argparse.Namespace) -> int:
+    from capsule_actors.commands._output import check_json_out, emit_json, schema_name
     from capsule_actors.drivers.sim.faults import parse_inject
     from capsule_actors.drivers.sim.scenario import load_scenario
     from capsule_actors.errors import BadInput, UnsafeRun
@@ -128,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
             raise BadInput(f"--inject {text!r}: {exc}") from exc
     scenario = load_scenario(args.scenario, seed=args.seed, faults=tuple(faults))
     devices = _load_devices(args.devices, faults)
+    check_json_out(args)
     out = _out_path(args, scenario.seed)
     steps, missing = available_steps()
     outcome = simulate_procedure(scenario, out, quick=args.quick, available=steps,
@@ -137,9 +142,7 @@ def run(args: argparse.Namespace) -> int:
                                  compare_open_loop=args.compare_open_loop, devices=devices)
     outcome["missing_algorithms"] = missing
     error = outcome.pop("error")
-    if args.json:
-        print(json.dumps(outcome, indent=2, sort_keys=True, default=float))
-    else:
+    if not emit_json(args, schema_name("run"), outcome):
         print_summary(outcome)
     if error is not None:
         raise error
@@ -444,49 +447,46 @@ def _fmt(value: Any, spec: str, unit: str = "") -> str:
 
 
 def print_summary(s: dict[str, Any]) -> None:
-    from rich.console import Console
-    from rich.table import Table
+    """The summary for a person: a table on a terminal, plain lines into a pipe."""
+    from capsule_actors.commands._output import print_table
 
-    console = Console()
-    table = Table(title=f"capsule-actors run (seed {s['seed']}): {s['phase']}")
-    table.add_column("step")
-    table.add_column("state")
-    table.add_column("figures / reason")
+    rows = []
     for step, state in s["steps"].items():
         fig = s["step_figures"].get(step, {})
         reason = fig.get("reason", "") or s["missing_algorithms"].get(step, "")
-        table.add_row(step, state, reason or _step_line(step, fig))
-    console.print(table)
+        rows.append([step, state, reason or _step_line(step, fig)])
+    print_table(f"capsule-actors run (seed {s['seed']}): {s['phase']}",
+                ("step", "state", "figures / reason"), rows)
     t = s["tracking"]
     cm = s["capsule_map"]
     lines = [
         f"refractive index   {_fmt(s['refractive_index'], '.4f')}  "
         f"(hidden truth {s['refractive_index_truth']:.4f})",
-        f"registration RMS   {_fmt(s['registration_residual_um'], '.1f', ' um')}",
-        f"capsule map RMS    V-scan model {_fmt(cm.get('pc_modelling_rms_um'), '.0f', ' um')}, "
-        f"after update {_fmt(cm.get('model_update_rms_um'), '.0f', ' um')} (vs true surface)",
+        f"registration RMS   {_fmt(s['registration_residual_um'], '.1f', ' µm')}",
+        f"capsule map RMS    V-scan model {_fmt(cm.get('pc_modelling_rms_um'), '.0f', ' µm')}, "
+        f"after update {_fmt(cm.get('model_update_rms_um'), '.0f', ' µm')} (vs true surface)",
         f"posterior capsule  V-scan model {_fmt(cm.get('pc_modelling_posterior_rms_um'), '.1f')}"
-        f" um RMS (signed mean {_fmt(cm.get('pc_modelling_posterior_mean_um'), '+.1f')}), "
-        f"after update {_fmt(cm.get('model_update_posterior_rms_um'), '.1f')} um "
+        f" µm RMS (signed mean {_fmt(cm.get('pc_modelling_posterior_mean_um'), '+.1f')}), "
+        f"after update {_fmt(cm.get('model_update_posterior_rms_um'), '.1f')} µm "
         f"({_fmt(cm.get('model_update_posterior_mean_um'), '+.1f')}; + = truth outside)",
         f"distance tracking  |d - 1 mm| measured mean "
         f"{_fmt(t.get('measured_mean_abs_error_um'), '.1f')} / RMS "
-        f"{_fmt(t.get('measured_rms_error_um'), '.1f', ' um')}; true mean "
+        f"{_fmt(t.get('measured_rms_error_um'), '.1f', ' µm')}; true mean "
         f"{_fmt(t.get('true_mean_abs_error_um'), '.1f')} / RMS "
-        f"{_fmt(t.get('true_rms_error_um'), '.1f', ' um')}  (paper: "
-        f"{PAPER_TRACKING_WITH_CONTROL_UM:g} um with control, "
-        f"{PAPER_TRACKING_WITHOUT_CONTROL_UM:g} um without)",
+        f"{_fmt(t.get('true_rms_error_um'), '.1f', ' µm')}  (paper: "
+        f"{PAPER_TRACKING_WITH_CONTROL_UM:g} µm with control, "
+        f"{PAPER_TRACKING_WITHOUT_CONTROL_UM:g} µm without)",
         *([f"open-loop pass     |d - 1 mm| measured mean "
            f"{_fmt(s['tracking_open_loop'].get('measured_mean_abs_error_um'), '.1f')} / RMS "
-           f"{_fmt(s['tracking_open_loop'].get('measured_rms_error_um'), '.1f', ' um')}; true "
+           f"{_fmt(s['tracking_open_loop'].get('measured_rms_error_um'), '.1f', ' µm')}; true "
            f"mean {_fmt(s['tracking_open_loop'].get('true_mean_abs_error_um'), '.1f')} / RMS "
-           f"{_fmt(s['tracking_open_loop'].get('true_rms_error_um'), '.1f', ' um')}"]
+           f"{_fmt(s['tracking_open_loop'].get('true_rms_error_um'), '.1f', ' µm')}"]
           if s["tracking_open_loop"] else []),
         f"coverage           {_fmt(s['coverage'], '.1%')} (of the mapped region, planned sweep)",
         f"duration           {s['simulated_s']:.1f} s simulated, {s['wall_s']:.1f} s wall",
         f"safety events      {s['safety_events'] or 'none'}",
         *[f"  {d['level']} {d['reason']} at {d['t_s']:.1f} s: {d['detail']} (true fibre "
-          f"distance {_fmt(d['true_fibre_distance_um'], '.0f', ' um')})"
+          f"distance {_fmt(d['true_fibre_distance_um'], '.0f', ' µm')})"
           for d in s["distance_events"]],
         f"drops              {s['drops'] or 'none'}",
         f"recording          {s['recording']}",
@@ -499,7 +499,7 @@ def print_summary(s: dict[str, Any]) -> None:
     if s["faulted"]:
         lines.append(f"FAULT              {s['fault_reason']}")
     for line in lines:
-        console.print(line, highlight=False)
+        print(line)
 
 
 def _step_line(step: str, fig: dict[str, Any]) -> str:

@@ -9,7 +9,6 @@ Also home of the shared scenario options other commands reuse
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
 INJECT_HELP = ("inject a fault: NAME@T[:DURATION][,KEY=VALUE...] (seconds; e.g. "
@@ -17,11 +16,20 @@ INJECT_HELP = ("inject a fault: NAME@T[:DURATION][,KEY=VALUE...] (seconds; e.g. 
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    from capsule_actors.commands._output import add_json_options
+
     parser = subparsers.add_parser(
-        "scenario", help="show or check a scenario file (the built-in phantom by default)")
+        "scenario", help="show or check a scenario file (the built-in phantom by default)",
+        description="Show a scenario resolved (every key, defaults filled in, file units) or "
+                    "check one (one line; exit 2 naming the key if bad). Keys: "
+                    "docs/scenario.md.")
     sub = parser.add_subparsers(dest="scenario_command", metavar="ACTION", required=True)
-    show = sub.add_parser("show", help="print the resolved scenario (every key, file units)")
-    check = sub.add_parser("check", help="validate a scenario file; one line, exit 2 if bad")
+    show = sub.add_parser("show", help="print the resolved scenario (every key, file units)",
+                          description="Print the resolved scenario as TOML (or JSON): every "
+                                      "key, defaults filled in, file units.")
+    check = sub.add_parser("check", help="validate a scenario file; one line, exit 2 if bad",
+                           description="Validate a scenario file: one line, exit 0 if it is "
+                                       "good, exit 2 naming the offending key if not.")
     for p in (show, check):
         p.add_argument("file", nargs="?", default=None,
                        help="scenario TOML (default: the built-in phantom; 'pig' for the "
@@ -29,7 +37,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         p.add_argument("--seed", type=int, default=None, help="override the scenario seed")
         p.add_argument("--inject", action="append", default=[], metavar="SPEC",
                        help=INJECT_HELP)
-    show.add_argument("--json", action="store_true", help="JSON instead of TOML")
+    add_json_options(show, "the resolved scenario")
     parser.set_defaults(func=run)
 
 
@@ -69,14 +77,17 @@ def scenario_from_args(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    from capsule_actors.commands._output import check_json_out, emit_json, schema_name
+
+    if args.scenario_command == "show":
+        check_json_out(args)
     scenario = resolve(args.file, args.seed, list(args.inject))
     if args.scenario_command == "check":
         name = args.file or "built-in phantom"
         print(f"{name}: ok (eye {scenario.eye.kind}, seed {scenario.seed}, "
               f"{len(scenario.faults)} faults)")
         return 0
-    if args.json:
-        print(json.dumps(scenario.to_dict(), indent=2))
-    else:
+    if not emit_json(args, schema_name("scenario"),
+                     {"source": args.file or "built-in phantom", "scenario": scenario.to_dict()}):
         print(scenario.to_toml(), end="")
     return 0
