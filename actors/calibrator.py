@@ -122,7 +122,8 @@ class Calibrator:
             "motion_amplitude_m": _finite(mfit.motion_amplitude_m),
             "motion_frequency_hz": _finite(mfit.motion_frequency_hz),
             "drift_std_m": _finite(mfit.drift_std_m),
-            "drift_time_constant_s": _finite(mfit.drift_time_constant_s)}
+            "drift_time_constant_s": _finite(mfit.drift_time_constant_s),
+            "n_jumps": mfit.n_jumps, "largest_jump_m": _finite(mfit.largest_jump_m)}
 
     def _fiber(self, msg: FitRequest, params: dict) -> tuple[bool, str, dict]:
         from capsule_actors.calibration.fiber_offset import fit_fiber_offset

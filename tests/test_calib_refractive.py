@@ -10,6 +10,7 @@ from capsule_actors.calibration.refractive_index import (
     fit_refractive_index,
     fit_refractive_index_motion,
     step_positions,
+    surface_jumps,
 )
 
 
@@ -127,6 +128,40 @@ def test_motion_fit_rejects_a_jump_to_another_reflector() -> None:
     # 20 of 300 samples on this seed); the index is not bent.
     assert f.ok and 10 <= f.n_rejected <= 30
     assert abs(f.refractive_index - N_GEL) < 4 * f.refractive_index_std
+
+
+@pytest.mark.parametrize("moving", [False, True])
+def test_motion_fit_rejects_a_second_surface_its_motion_model_would_absorb(moving: bool) -> None:
+    """A surface 0.1 mm in front for 5 s (the phantom run with
+    ``second_tissue@7:5,offset_mm=-0.1,reflectivity=3`` gave n = 1.0146 +-
+    0.92 %, under the 1 % gate): the drift absorbs the plateau, so only the
+    jumps in and out tell; the same sweep without it passes."""
+    from _refractive_motion_sim import N_GEL, passes, pig_motion
+
+    (s,) = _sweeps(passes(10, 2), pig_motion() if moving else None, [5])
+    clean = fit_refractive_index_motion(s.t_s, s.d3_m, s.optical_m)
+    assert clean.ok and clean.n_jumps == 0, clean.reason
+    y = s.optical_m.copy()
+    on = (s.t_s >= s.t_s[0] + 10.0) & (s.t_s < s.t_s[0] + 15.0)
+    y[on] -= 0.1e-3 * N_GEL
+    f = fit_refractive_index_motion(s.t_s, s.d3_m, y)
+    assert not f.ok and "second surface" in f.reason, f
+    assert f.n_jumps >= 1
+    assert f.largest_jump_m == pytest.approx(0.1e-3 * N_GEL, rel=0.3)
+
+
+def test_surface_jumps_ignore_a_one_sample_glitch_and_a_rejected_plateau() -> None:
+    from _refractive_motion_sim import N_GEL, zigzag
+
+    (s,) = _sweeps(zigzag(10), None, [3])
+    y = s.optical_m.copy()
+    y[50] += 300e-6
+    assert surface_jumps(s.t_s, s.d3_m, y, N_GEL)[0] == 0
+    y[100:110] += 300e-6
+    assert surface_jumps(s.t_s, s.d3_m, y, N_GEL)[0] == 2
+    kept = np.ones(y.size, dtype=bool)
+    kept[100:110] = False  # the outlier test took them out
+    assert surface_jumps(s.t_s, s.d3_m, y, N_GEL, kept)[0] == 0
 
 
 def test_motion_fit_says_when_it_fails() -> None:

@@ -90,6 +90,10 @@ def test_same_seed_same_messages(clean_run, tmp_path):
 @pytest.mark.parametrize(("fault", "expected_events", "expected_code", "faulted"), [
     ("ascan_dropout@8:1", {"warn:ascan_stale", "retract:ascan_stale"}, 0, False),
     ("second_tissue@8:2,offset_mm=-0.4", {"warn:distance_gated"}, 0, False),
+    # A brighter surface 0.1 mm in front for 5 s: the tracker follows it, the
+    # motion fit absorbed it as drift (n = 1.0146 +- 0.92 %, passed the 1 %
+    # gate); its jumps now fail the fit and the sweep is taken again.
+    ("second_tissue@7:5,offset_mm=-0.1,reflectivity=3", set(), 0, False),
     ("iop_excursion@7:3", {"retract:iop_band"}, 0, False),
     ("serial_disconnect@8:3,device=iop", {"warn:iop_stale", "retract:iop_stale"}, 0, False),
     ("encoder_freeze@8:1", {"fault:encoder_frozen"}, 1, True),
@@ -103,6 +107,8 @@ def test_injected_fault_makes_the_supervisor_react(tmp_path, fault, expected_eve
     assert summary["faulted"] == faulted
     if fault.startswith("second_tissue"):
         assert abs(summary["refractive_index"] - 1.0) < 0.01
+    if "reflectivity=3" in fault:
+        assert summary["step_figures"]["refractive_calibration"]["sweeps"] == 2
     rec = read_recording(out)  # closed properly: footer, every channel readable
     assert rec.has_footer
     assert any(c.topic == "safety_event" for c in rec.channels.values())

@@ -65,6 +65,11 @@ REFRACTIVE_MAX_REL_STD = 0.01
 # (Monte-Carlo, pig motion, 10 steps: 1.1 %, 0.8 % after 2 passes, 0.7 % after
 # 3; docs/calibration.md "Refractive calibration under tissue motion").
 REFRACTIVE_MAX_PASSES = 3
+# Sweeps at most: a fit whose distances jump to a second surface and stay
+# there (a membrane drifting through the window) is discarded with all its
+# samples and the sweep begins again; a surface still there the next time
+# refuses the step.
+REFRACTIVE_MAX_SWEEPS = 2
 
 
 def _passes(n_steps: int, n_passes: int) -> list[list[int]]:
@@ -131,7 +136,7 @@ def _refractive_pass(ctx: StepContext, order: list[int], d3_start: float,
     return ""
 
 
-def _refractive_sweep(ctx: StepContext, n_steps: int
+def _refractive_sweep(ctx: StepContext, n_steps: int, d3_start: float
                       ) -> Generator[Any, Any, tuple[bool, str, dict[str, Any]]]:
     """The d3 passes and the fits after each, until the index is certain enough."""
     cfg = ctx.config
@@ -140,7 +145,6 @@ def _refractive_sweep(ctx: StepContext, n_steps: int
     assert 1 <= max_passes <= 10, max_passes
     rows: list[tuple[float, float, float]] = []
     seen: set[int] = set()
-    d3_start = ctx.q_now()[2]
     # Guarded from here: the probe sits >= 1 mm (optical >= physical) from the
     # tissue, so stale A-scans and a closing distance stop the arm.
     ctx.guarded = True
@@ -180,7 +184,9 @@ def refractive_calibration(ctx: StepContext) -> Script:
     (:func:`capsule_actors.calibration.refractive_index.fit_refractive_index_motion`).
     While the index is more uncertain than ``REFRACTIVE_MAX_REL_STD`` the
     positions are visited again (:func:`_passes`), at most
-    ``REFRACTIVE_MAX_PASSES`` times, and refitted with all samples."""
+    ``REFRACTIVE_MAX_PASSES`` times, and refitted with all samples. A fit that
+    saw a second surface (``n_jumps``) starts the sweep again, at most
+    ``REFRACTIVE_MAX_SWEEPS`` sweeps, from the first position."""
     n_steps = int(ctx.config.get("refractive_steps", N_STEPS))
     yield from ctx.switch_to(1)
     yield ("joints",)
@@ -189,7 +195,12 @@ def refractive_calibration(ctx: StepContext) -> Script:
     reason = yield from _approach(ctx, n_steps)
     if reason:
         return False, reason, {}
-    ok, reason, v = yield from _refractive_sweep(ctx, n_steps)
+    d3_start = ctx.q_now()[2]
+    for sweep in range(1, REFRACTIVE_MAX_SWEEPS + 1):
+        ok, reason, v = yield from _refractive_sweep(ctx, n_steps, d3_start)
+        v = {**v, "sweeps": sweep}
+        if ok or not v.get("n_jumps"):
+            break
     if not ok:
         return False, reason, v
     # Applied index: the measured slope, but never below vacuum (air measures

@@ -22,7 +22,7 @@ its motion, a still one keeps the line's precision.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -185,6 +185,26 @@ MIN_MOTION_POINTS = 20
 LOG10_VARIANCE_RATIO = np.linspace(-2.0, 4.0, 13)
 LOG10_TIME_CONSTANT_S = np.linspace(np.log10(0.3), 2.0, 11)
 REFINE_POINTS = 5
+# A second reflecting surface in the tracker's window (a membrane, a bubble,
+# a lens fragment) moves the distance by its offset from one A-scan to the
+# next; the eye cannot (the pig's 30 um at 0.5 Hz moves <= 5 um in 50 ms).
+# The motion model absorbs the plateau between two such jumps as drift: on
+# the phantom a surface 0.1 mm in front for 5 s gave n = 1.0146 +- 0.92 %,
+# under the 1 % gate, with two jumps of 96-98 um (16 sigma). Consecutive
+# distances at most JUMP_MAX_GAP_S apart are compared, d3's own move taken
+# out with the fitted index; JUMP_SIGMAS robust sigmas (1.4826 MAD of all
+# such differences) make a jump. Clean runs: docs/calibration.md.
+JUMP_MAX_GAP_S = 0.2
+JUMP_SIGMAS = 8.0
+MIN_JUMP_PAIRS = 20  # fewer pairs: no robust sigma, no test
+# A surface that comes or goes during a d3 move is seen across it: the
+# differences across moves (<= JUMP_MAX_MOVE_S; the zig-zag's longest, 0.45
+# mm, takes ~1.1 s) carry the drift's increment too, so they get their own
+# robust sigma over all moves of the sweep (>= MIN_MOVE_PAIRS of them) and a
+# lower multiple (a Gaussian passes 6 sigma once in 5e8 pairs).
+JUMP_MAX_MOVE_S = 3.0
+MIN_MOVE_PAIRS = 9
+MOVE_JUMP_SIGMAS = 6.0
 assert MIN_POINTS <= MIN_MOTION_POINTS <= MAX_MOTION_POINTS
 assert 0 < MOTION_BAND_HZ[0] < MOTION_BAND_HZ[1]
 assert REFINE_POINTS % 2 == 1  # the refined grid is centred on the coarse best point
@@ -231,6 +251,59 @@ class MotionRefractiveFit:
     drift_std_m: float
     drift_time_constant_s: float
     reason: str = ""
+    n_jumps: int = 0
+    largest_jump_m: float = 0.0
+
+
+def surface_jumps(t_s: ArrayLike, d3_m: ArrayLike, optical_distance_m: ArrayLike,
+                  refractive_index: float, kept: ArrayLike | None = None,
+                  motion_m: ArrayLike | None = None) -> tuple[int, float, float]:
+    """Jumps of the tracker distance that neither d3 nor tissue motion explain.
+
+    d3's move is taken out with ``refractive_index``, the fitted periodic
+    motion (``motion_m``, optical, per sample) if given; NaN distances are
+    dropped. Consecutive samples <= JUMP_MAX_GAP_S apart are compared against
+    the robust sigma of all such differences, those across a d3 move (up to
+    JUMP_MAX_MOVE_S) against that of all differences across a move (the
+    drift's increment included). A jump counts only when samples on both
+    sides of it, up to the next jump, were ``kept`` by the fit (default: all):
+    a surface whose samples the outlier test removed no longer bends the fit.
+
+    Returns (jumps that count, the largest of them (m optical), robust sigma
+    of consecutive differences (m)); (0, 0, NaN) with too few consecutive pairs.
+    """
+    y = np.asarray(optical_distance_m, dtype=np.float64)
+    fin = np.isfinite(y)
+    keep = (np.ones(y.shape, dtype=bool) if kept is None else np.asarray(kept, bool))[fin]
+    t = np.asarray(t_s, dtype=np.float64)[fin]
+    u = y[fin] + refractive_index * np.asarray(d3_m, dtype=np.float64)[fin]
+    if motion_m is not None:
+        u = u - np.asarray(motion_m, dtype=np.float64)[fin]
+    dt = np.diff(t)
+    near = dt <= JUMP_MAX_GAP_S
+    if near.sum() < MIN_JUMP_PAIRS or u.size < 3:
+        return 0, 0.0, float("nan")
+    # Tested on the 3-sample running median: a one-sample glitch is the
+    # outlier test's business; a second surface stays.
+    med = np.concatenate([u[:1], np.median(np.stack([u[:-2], u[1:-1], u[2:]]), axis=0),
+                          u[-1:]])
+    step = np.abs(np.diff(med))
+    sigma = _robust_sigma(np.diff(u)[near])
+    jump = near & (step > JUMP_SIGMAS * max(sigma, 1e-9))
+    moved = ~near & (dt <= JUMP_MAX_MOVE_S)
+    if moved.sum() >= MIN_MOVE_PAIRS:
+        across = _robust_sigma(np.diff(med)[moved])
+        jump |= moved & (step > MOVE_JUMP_SIGMAS * max(across, sigma, 1e-9))
+    seg = np.concatenate([[0], np.cumsum(jump)])  # segment of each sample
+    kept_in = np.bincount(seg, weights=keep, minlength=int(seg[-1]) + 1) > 0
+    at = np.flatnonzero(jump)
+    counts = kept_in[seg[at]] & kept_in[seg[at] + 1]
+    largest = float(step[at[counts]].max()) if counts.any() else 0.0
+    return int(counts.sum()), largest, sigma
+
+
+def _robust_sigma(v: NDArray[np.float64]) -> float:
+    return 1.4826 * float(np.median(np.abs(v - np.median(v))))
 
 
 def _validate_motion_inputs(t_s: ArrayLike, d3_m: ArrayLike, optical_distance_m: ArrayLike,
@@ -491,7 +564,18 @@ def fit_refractive_index_motion(t_s: ArrayLike, d3_m: ArrayLike, optical_distanc
     if "sinusoid" in s1.model:
         cols += list(_sine_columns(ts[inlier], np.array([s1.frequency_hz])).T)
     fit, ratio, tau_s = _stage2(ts[inlier], np.column_stack(cols), ys[inlier])
-    return _motion_result(s1, fit, ratio, tau_s, n_rejected, x0, y0)
+    res = _motion_result(s1, fit, ratio, tau_s, n_rejected, x0, y0)
+    motion = None
+    if "sinusoid" in s1.model:
+        motion = _sine_columns(ts, np.array([s1.frequency_hz])) @ fit.beta[0][2:4] * 1e-3
+    jumps, largest_m, sigma_m = surface_jumps(t, x, y, res.refractive_index, inlier, motion)
+    res = replace(res, n_jumps=jumps, largest_jump_m=largest_m)
+    if jumps and res.ok:
+        res = replace(res, ok=False, reason=(
+            f"a second surface: {jumps} jump(s) of up to {largest_m * 1e6:.0f} um that "
+            f"neither d3 nor the tissue's motion explain (A-scan to A-scan sigma "
+            f"{sigma_m * 1e6:.1f} um)"))
+    return res
 
 
 def _motion_result(s1: _Stage1, fit: _Gls, ratio: float, tau_s: float, n_rejected: int,
