@@ -86,5 +86,26 @@ def test_key_patterns() -> None:
 
 def test_every_schema_in_the_docs_has_a_command() -> None:
     expected = {"run", "info", "events", "faults", "scenario", "plan", "reproduce",
-                "bench.runtime", "bench.plan", "bench.control"}
+                "bench.runtime", "bench.plan", "bench.control", "bench.serve", "ctl", "ctl.event"}
     assert {s.removeprefix("capsule-actors.").removesuffix("/1") for s in documented()} == expected
+
+
+def test_ctl_reply_and_event_lines() -> None:
+    """``ctl --json`` turns the service's protocol structs into these lines, as here."""
+    from capsule_actors.commands.ctl import EVENT_JSON_SCHEMA, _as_json
+    from capsule_actors.service.protocol import DeviceHealth, Reply, ServiceEvent, Status
+
+    status = Status(state="ready", step="", reason="idle", fault_reason="", procedure_phase="",
+                    recording="runs/idle-1.mcap", recordings=("runs/idle-0.mcap",),
+                    procedures=1, safety="", pid=1234,
+                    devices={"robot": DeviceHealth(connected=True, last_message_age_s=0.01,
+                                                   reconnects=0, errors=0)})
+    for reply in (Reply(ok=True, command="status", status=status),
+                  Reply(ok=False, command="start", error="not ready")):
+        doc = json.loads(_as_json(reply))
+        assert next(iter(doc)) == "schema"
+        assert_documented(doc)
+    event = json.loads(_as_json(ServiceEvent(seq=3, wall_time_s=1.5, kind="operator",
+                                             text="start"), EVENT_JSON_SCHEMA))
+    assert event["schema"] == "capsule-actors.ctl.event/1"
+    assert_documented(event)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import shutil
 import signal
@@ -33,6 +32,7 @@ EXIT_DEADLINE_S = 120.0
 
 
 def add_target(subparsers: argparse._SubParsersAction) -> None:
+    from capsule_actors.commands._output import add_json_options
     from capsule_actors.procedure.machine import STEPS
 
     p = subparsers.add_parser("serve", help="soak: back-to-back procedures, RSS and file handles",
@@ -46,7 +46,7 @@ def add_target(subparsers: argparse._SubParsersAction) -> None:
                         "skipped: the service's own cost per procedure)")
     p.add_argument("--quick", action="store_true", help="the quick procedure")
     p.add_argument("--keep", action="store_true", help="keep the runs directory")
-    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    add_json_options(p, "the figures")
     p.set_defaults(func=run)
 
 
@@ -87,12 +87,14 @@ def _wait(sock: Path, proc: subprocess.Popen, pred: Any, deadline_s: float, what
 
 
 def run(args: argparse.Namespace) -> int:
+    from capsule_actors.commands._output import check_json_out
     from capsule_actors.errors import BadInput
 
     if not 0 < args.minutes <= MAX_MINUTES:
         raise BadInput(f"--minutes must be in (0, {MAX_MINUTES:g}], got {args.minutes}")
     if not 0.01 <= args.clock_rate <= 1.0:
         raise BadInput(f"--clock-rate must be in 0.01..1, got {args.clock_rate}")
+    check_json_out(args)
     runs = Path(tempfile.mkdtemp(prefix="capsule-bench-serve-"))
     log = open(runs / "serve.stderr", "wb")  # noqa: SIM115 - closed in finally
     proc = subprocess.Popen([sys.executable, "-m", "capsule_actors.cli", "serve", "--runs-dir",
@@ -108,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.keep:
             shutil.rmtree(runs, ignore_errors=True)
     figures["exit_code"] = proc.returncode
-    _report(figures, args.json)
+    _report(figures, args)
     return 0
 
 
@@ -170,7 +172,7 @@ def _soak(args: argparse.Namespace, runs: Path, proc: subprocess.Popen) -> dict[
         rss, fds = _sample(proc.pid)
         rows.append({"procedure": n, "wall_s": round(time.monotonic() - t0, 2),
                      "state": s.state, "rss_mb": round(rss / 2**20, 1), "open_fds": fds})
-    return {"schema": "capsule-actors.bench-serve/1", "minutes": args.minutes,
+    return {"minutes": args.minutes,
             "clock_rate": args.clock_rate, "steps": list(args.step), "quick": args.quick,
             "start": {"rss_mb": round(rss0 / 2**20, 1), "open_fds": fds0},
             "procedures": rows, "faults_reset": faults, **_growth(rows)}
@@ -187,9 +189,10 @@ def _growth(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "target_growth": TARGET_GROWTH}
 
 
-def _report(f: dict[str, Any], as_json: bool) -> None:
-    if as_json:
-        print(json.dumps(f, indent=2))
+def _report(f: dict[str, Any], args: argparse.Namespace) -> None:
+    from capsule_actors.commands._output import emit_json, schema_name
+
+    if emit_json(args, schema_name("bench.serve"), f):
         return
     rows = f["procedures"]
     print(f"bench serve: {len(rows)} procedures in {f['minutes']:g} min, clock rate "

@@ -5,7 +5,9 @@ Commands: ``status``, ``start [--quick] [--skip STEP ...]``, ``hold``,
 ``events [--follow]``; ``inject --fault SPEC`` (simulated devices: a
 fault from now, for drills and tests). Each sends one request on the service's socket
 (``--socket``, default ``RUNS_DIR/capsule-actors.sock``) and prints the
-reply; ``--json`` prints it as JSON (schema ``capsule-actors.ctl/1``).
+reply; ``--json`` prints it as one JSON line (schema ``capsule-actors.ctl/1``), then
+for ``events`` one line per event (``capsule-actors.ctl.event/1``): JSON Lines, keys
+in docs/cli.md.
 
 Exit codes: 0 accepted; 1 refused by the service (the reason on stderr);
 2 bad input or no service on the socket.
@@ -23,6 +25,7 @@ from typing import Any
 CONNECT_TIMEOUT_S = 5.0
 REPLY_TIMEOUT_S = 15.0  # above the service's own 10 s command deadline
 JSON_SCHEMA = "capsule-actors.ctl/1"
+EVENT_JSON_SCHEMA = "capsule-actors.ctl.event/1"
 MAX_EVENT_LINES = 10**9
 
 
@@ -38,7 +41,9 @@ def add_parser(subparsers: Any) -> None:
                    "RUNS_DIR/capsule-actors.sock)")
     p.add_argument("--runs-dir", default=DEFAULT_RUNS_DIR, metavar="DIR",
                    help=f"where the socket is, without --socket (default {DEFAULT_RUNS_DIR}/)")
-    p.add_argument("--json", action="store_true", help="print the reply (and events) as JSON")
+    p.add_argument("--json", action="store_true",
+                   help="print the reply (and events) as JSON, one document per line "
+                        "(keys: docs/cli.md)")
     p.add_argument("--quick", action="store_true", help="start: the quick procedure")
     p.add_argument("--skip", action="append", default=[], metavar="STEP",
                    help="start: skip a procedure step, repeatable")
@@ -121,10 +126,10 @@ def _read_line(stream: Any) -> bytes:
     return line
 
 
-def _as_json(struct: Any) -> str:
+def _as_json(struct: Any, schema: str = JSON_SCHEMA) -> str:
     import msgspec
 
-    return json.dumps({"schema": JSON_SCHEMA, **msgspec.to_builtins(struct)}, sort_keys=True)
+    return json.dumps({"schema": schema, **msgspec.to_builtins(struct)})
 
 
 def _print_reply(reply: Any, as_json: bool) -> None:
@@ -169,7 +174,7 @@ def _print_events(stream: Any, as_json: bool) -> None:
             return
         ev = decode_event(line)
         if as_json:
-            print(_as_json(ev), flush=True)
+            print(_as_json(ev, EVENT_JSON_SCHEMA), flush=True)
         else:
             stamp = time.strftime("%H:%M:%S", time.localtime(ev.wall_time_s))
             print(f"{stamp} #{ev.seq} {ev.kind:<10} {ev.text}", flush=True)
