@@ -73,6 +73,8 @@ def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str,
     (["completion", "tcsh"], "fish"),
     (["run", "--skip", "nosuch"], "cleaning"),
     (["device", "emulate", "toaster"], "switch"),
+    (["scenario", "check", "--inject", "meteor@1"], "ascan_dropout"),
+    (["ctl", "explode"], "status"),
 ], ids=lambda v: " ".join(v) if isinstance(v, list) else v)
 def test_unknown_enumerated_values_exit_2_listing_the_valid_ones(
         argv: list[str], valid: str, capsys: pytest.CaptureFixture[str]) -> None:

@@ -38,6 +38,7 @@ def dropout_run(tmp_path_factory) -> Path:
     summary = json.loads(text)  # --json: stdout is the document and nothing else
     assert summary["schema"] == "capsule-actors.run/1"
     assert_documented(summary)
+    (out.parent / "summary.json").write_text(text, encoding="utf-8")
     return out
 
 
@@ -71,6 +72,22 @@ def test_events_kind_filter(dropout_run):
     lines = text.strip().splitlines()
     assert lines[-1] == f"{len(lines) - 1} entries"
     assert all("safety:" in line for line in lines[:-1]) and len(lines) >= 4
+
+
+def test_run_summary_into_a_pipe_is_one_record_per_line(dropout_run, capsys):
+    """No box drawing, no wrapping (a long line stays one line), µm."""
+    from capsule_actors.commands.run import print_summary
+
+    summary = json.loads((dropout_run.parent / "summary.json").read_text(encoding="utf-8"))
+    print_summary(summary)  # stdout is captured: not a terminal
+    lines = capsys.readouterr().out.splitlines()
+    assert not set("─│┌┐└┘├┤┬┴┼━┃┏┓┗┛╭╮╰╯═║") & set("".join(lines))
+    assert lines[0].startswith("capsule-actors run (seed 3)") and lines[1].split()[0] == "step"
+    steps = lines[2:2 + len(summary["steps"])]  # the table: one line per step
+    assert [s.split()[:2] for s in steps] == [[k, v] for k, v in summary["steps"].items()]
+    posterior = [line for line in lines if line.startswith("posterior capsule")]
+    assert len(posterior) == 1 and "after update" in posterior[0] and len(posterior[0]) > 80
+    assert " um" not in "\n".join(lines) and "µm" in "\n".join(lines)
 
 
 def test_export_csv_matches_the_recorded_messages(dropout_run, tmp_path):

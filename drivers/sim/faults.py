@@ -205,7 +205,7 @@ def make_fault(table: dict[str, Any], where: str = "faults") -> FaultSpec:
     kind = FAULT_KINDS.get(kind_name)
     if kind is None:
         raise ScenarioError(f"{_at(where, 'kind')}: unknown fault kind {kind_name!r} "
-                            f"(see `capsule-actors faults`)")
+                            f"(kinds: {', '.join(FAULT_KINDS)}; `capsule-actors faults`)")
     known = {"kind", "at_s", "duration_s", *(p.name for p in kind.params)}
     for key in table:
         if key not in known:
