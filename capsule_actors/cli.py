@@ -43,6 +43,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "reproduce",
     "plan",
     "bench",
+    "campaign",
     "completion",
 )
 NO_PROGRESS_HELP = "no progress display (progress is shown only on a terminal, on stderr)"

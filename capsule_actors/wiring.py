@@ -35,7 +35,6 @@ import msgspec
 import numpy as np
 
 from capsule_actors.actors.steps import AWAITING_EYE, OPEN_LOOP
-from capsule_actors.actors.supervisor import HOLD_ON_DROP_TOPICS
 from capsule_actors.errors import DeviceError
 from capsule_actors.messages import (
     AScanBlock,
@@ -100,6 +99,7 @@ ACTOR_MODULE = "capsule_actors.actors"
 # ------------------------------------------------------------------ overflow events
 SUPERVISOR_SAFETY_INPUTS = ("joint_state", "distance", "distance_estimate", "pressure",
                             "switch_command", "switch_state")
+HOLD_ON_DROP_TOPICS = ("ascan_raw", "ascan")  # the distance feedback's latest-value path
 # The only drops the supervisor hears of (on the "overflow" topic): its own safety
 # inputs and the A-scan path into acquisition and tracker.
 OVERFLOW_EDGES = (*(f"{t}->supervisor" for t in SUPERVISOR_SAFETY_INPUTS),
@@ -156,6 +156,9 @@ class RunOptions:
     # The service's graphs: the supervisor hears the operator (hold / retract are
     # requests it executes). Off for batch runs, whose recordings stay as they were.
     operator_to_supervisor: bool = False
+    # TEST ONLY: SafetyLimits fields replaced in the supervisor's config, so a
+    # campaign can show that it finds a weakened interlock (run --test-weaken-supervisor).
+    weakened_limits: tuple[tuple[str, float], ...] = ()
 
 
 def procedure_config(scenario: Any, options: RunOptions) -> dict[str, Any]:
@@ -247,7 +250,8 @@ def build_graph(scenario: Any, drivers: Any, options: RunOptions, monitor: Monit
             config={"following_error_max_m": scenario.robot.following_error_limit_m,
                     "iop_target_pa": scenario.iop.target_pa,
                     "switch_echo_timeout_s": 2 * scenario.switch.echo_timeout_s,
-                    "hold_on_drop_topics": list(HOLD_ON_DROP_TOPICS)})
+                    "hold_on_drop_topics": list(HOLD_ON_DROP_TOPICS),
+                    **dict(options.weakened_limits)})
     g.actor("procedure", f"{m}.procedure:Procedure", capacity=PROCEDURE_CAPACITY,
             inputs={"operator": "block", "procedure_tick": "drop_oldest",
                     "motion_status": "block", "distance": "block",

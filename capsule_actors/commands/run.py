@@ -44,6 +44,7 @@ STEP_MODULES: dict[str, tuple[str, ...]] = {
 }
 PAPER_TRACKING_WITH_CONTROL_UM = 47.0  # paper Sec. VI-D
 PAPER_TRACKING_WITHOUT_CONTROL_UM = 763.0
+MAX_SUMMARY_DECISIONS = 1000  # run --json lists at most this many supervisor decisions
 DEFAULT_DURATION_S = 900.0  # virtual seconds; a full default run needs far less
 REALTIME_SWITCH_INTERVAL_S = 0.0005  # GIL hand-over for --realtime (see simulate_procedure)
 REALTIME_GC_FULL_AFTER = 1_000_000  # --realtime: young collections between full ones (~never)
@@ -75,6 +76,9 @@ def add_parser(subparsers: Any) -> None:
     add_json_options(p, "the summary")
     p.add_argument("--no-progress", action="store_true",
                    help="no live progress display (shown only on a terminal, on stderr)")
+    p.add_argument("--test-weaken-supervisor", action="append", default=[], metavar="KEY=VALUE",
+                   help="TEST ONLY: replace one of the supervisor's interlock limits "
+                        "(SafetyLimits field, SI), to show that tests and campaigns catch it")
     p.set_defaults(func=run)
 
 
@@ -133,13 +137,15 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario, seed=args.seed, faults=tuple(faults))
     devices = _load_devices(args.devices, faults)
     check_json_out(args)
+    weakened = _weakened_limits(args.test_weaken_supervisor)
     out = _out_path(args, scenario.seed)
     steps, missing = available_steps()
     outcome = simulate_procedure(scenario, out, quick=args.quick, available=steps,
                                  skip=tuple(args.skip), duration_s=args.duration,
                                  realtime=args.realtime or devices is not None,
                                  progress=not args.no_progress and sys.stderr.isatty(),
-                                 compare_open_loop=args.compare_open_loop, devices=devices)
+                                 compare_open_loop=args.compare_open_loop, devices=devices,
+                                 weakened_limits=weakened)
     outcome["missing_algorithms"] = missing
     error = outcome.pop("error")
     if not emit_json(args, schema_name("run"), outcome):
@@ -165,6 +171,30 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _weakened_limits(texts: list[str]) -> tuple[tuple[str, float], ...]:
+    """``--test-weaken-supervisor KEY=VALUE`` as (SafetyLimits field, value) pairs."""
+    import dataclasses
+
+    from capsule_actors.errors import BadInput
+    from capsule_actors.safety import SafetyLimits
+
+    kinds = {f.name: f.type for f in dataclasses.fields(SafetyLimits) if f.type in ("float", "int")}
+    out = []
+    for text in texts:
+        key, sep, value = text.partition("=")
+        if not sep or key not in kinds:
+            raise BadInput(f"--test-weaken-supervisor {text!r}: expected KEY=VALUE with KEY one "
+                           f"of {', '.join(sorted(kinds))}")
+        try:
+            number = float(value)
+        except ValueError:
+            number = math.nan
+        if not math.isfinite(number):
+            raise BadInput(f"--test-weaken-supervisor {text!r}: {value!r} is not a finite number")
+        out.append((key, int(number) if kinds[key] == "int" else number))
+    return tuple(out)
+
+
 def _load_devices(path: str | None, faults: list[Any]) -> Any:
     """The ``--devices`` file (None without it); faults may target simulated devices only."""
     from capsule_actors.drivers.devices_config import load_devices
@@ -185,7 +215,8 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
                        duration_s: float = DEFAULT_DURATION_S, realtime: bool = False,
                        progress: bool = False, compare_open_loop: bool = False,
                        overrides: dict[str, Any] | None = None,
-                       devices: Any = None) -> dict[str, Any]:
+                       devices: Any = None,
+                       weakened_limits: tuple[tuple[str, float], ...] = ()) -> dict[str, Any]:
     """Run the procedure on the simulated world; return the measured summary.
 
     ``devices`` (a :class:`~capsule_actors.drivers.devices_config.DevicesConfig`, wall
@@ -207,7 +238,8 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
                          skip_steps=skip,
                          preop_in_air="registration" in available and "registration" not in skip,
                          compare_open_loop=compare_open_loop,
-                         overrides=tuple(sorted((overrides or {}).items())))
+                         overrides=tuple(sorted((overrides or {}).items())),
+                         weakened_limits=weakened_limits)
 
     async def main() -> None:
         clock = WallClock() if realtime else VirtualClock()
@@ -433,6 +465,9 @@ def summarise(scenario: Any, monitor: Any, world: Any, result: Any, wall_s: floa
         "simulated_s": (now_ns - world.start_ns) * 1e-9,
         "wall_s": wall_s,
         "safety_events": dict(sorted(events.items())),
+        "safety_decisions": [{"t_s": world.t_s(e.stamp_ns), "level": e.level,
+                              "reason": e.reason}
+                             for e in monitor.safety_events[:MAX_SUMMARY_DECISIONS]],
         "distance_events": _distance_events(monitor, world),
         "drops": drops,
         "device_errors": dict(sorted(monitor.device_errors.items())),
