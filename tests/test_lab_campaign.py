@@ -6,11 +6,11 @@ import json
 from pathlib import Path
 
 import pytest
+from capsule_actors.drivers.sim.faults import FAULT_KINDS, parse_inject
+from capsule_actors.drivers.sim.scenario import builtin_table, scenario_from_dict
 
 from capsule_actors.commands import _campaign_exec as ex
 from capsule_actors.commands import _campaign_report as rep
-from capsule_actors.drivers.sim.faults import FAULT_KINDS, parse_inject
-from capsule_actors.drivers.sim.scenario import builtin_table, scenario_from_dict
 from capsule_actors.errors import BadInput
 from capsule_actors.lab.campaign import (
     PERTURBATIONS,
