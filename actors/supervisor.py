@@ -41,6 +41,7 @@ Failure
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import Any
 
 from capsule_actors.messages import (
     Distance,
@@ -88,11 +89,15 @@ class Supervisor:
 
     def __init__(self, following_error_max_m: float = 200e-6, iop_target_pa: float | None = None,
                  switch_echo_timeout_s: float = 0.1,
-                 hold_on_drop_topics: list[str] | tuple[str, ...] = HOLD_ON_DROP_TOPICS) -> None:
-        kw = {"following_error_max_m": following_error_max_m,
-              "switch_echo_timeout_s": switch_echo_timeout_s}
+                 hold_on_drop_topics: list[str] | tuple[str, ...] = HOLD_ON_DROP_TOPICS,
+                 weakened_limits: dict[str, float] | None = None) -> None:
+        kw: dict[str, Any] = {"following_error_max_m": following_error_max_m,
+                              "switch_echo_timeout_s": switch_echo_timeout_s}
         if iop_target_pa is not None:
             kw["iop_target_pa"] = iop_target_pa
+        # TEST ONLY (run --test-weaken-supervisor): shows that tests and campaigns
+        # catch a weakened interlock. Recorded in the config, so a replay has it too.
+        kw.update(weakened_limits or {})
         self.limits = SafetyLimits(**kw)
         self.js: JointState | None = None
         self.frozen_since_ns: int | None = None

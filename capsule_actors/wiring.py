@@ -251,7 +251,8 @@ def build_graph(scenario: Any, drivers: Any, options: RunOptions, monitor: Monit
                     "iop_target_pa": scenario.iop.target_pa,
                     "switch_echo_timeout_s": 2 * scenario.switch.echo_timeout_s,
                     "hold_on_drop_topics": list(HOLD_ON_DROP_TOPICS),
-                    **dict(options.weakened_limits)})
+                    **({"weakened_limits": dict(options.weakened_limits)}
+                       if options.weakened_limits else {})})
     g.actor("procedure", f"{m}.procedure:Procedure", capacity=PROCEDURE_CAPACITY,
             inputs={"operator": "block", "procedure_tick": "drop_oldest",
                     "motion_status": "block", "distance": "block",

@@ -192,6 +192,10 @@ def _weakened_limits(texts: list[str]) -> tuple[tuple[str, float], ...]:
         if not math.isfinite(number):
             raise BadInput(f"--test-weaken-supervisor {text!r}: {value!r} is not a finite number")
         out.append((key, int(number) if kinds[key] == "int" else number))
+    try:
+        SafetyLimits(**dict(out))
+    except ValueError as exc:
+        raise BadInput(f"--test-weaken-supervisor: {exc}") from None
     return tuple(out)
 
 
