@@ -26,7 +26,7 @@ from typing import Any
 TARGET_GROWTH = 0.05
 MAX_MINUTES = 24 * 60.0
 READY_DEADLINE_S = 300.0
-PROCEDURE_DEADLINE_S = 900.0
+PROCEDURE_DEADLINE_S = 3600.0  # three attempts of a slow step at a low clock rate, and more
 POLL_S = 0.5
 EXIT_DEADLINE_S = 120.0
 
@@ -144,6 +144,7 @@ def _segment_gaps(runs: Path, rate: float) -> dict[str, Any]:
 
 def _soak(args: argparse.Namespace, runs: Path, proc: subprocess.Popen) -> dict[str, Any]:
     from capsule_actors.commands.ctl import request
+    from capsule_actors.errors import CapsuleError
     from capsule_actors.procedure.machine import STEPS
     from capsule_actors.service.protocol import Request
     from capsule_actors.service.server import SOCKET_NAME
@@ -166,12 +167,20 @@ def _soak(args: argparse.Namespace, runs: Path, proc: subprocess.Popen) -> dict[
             request(sock, Request(command="reset"))
             _wait(sock, proc, lambda s: s.state == "ready", READY_DEADLINE_S, "ready after reset")
             continue
-        s = _wait(sock, proc, lambda s, n=n: s.procedures == n and s.state in ("ready", "fault")
-                  and s.recording.startswith(str(runs / "idle-")), PROCEDURE_DEADLINE_S,
-                  f"procedure {n} ended")
+        ended = lambda s, n=n: (s.procedures == n and s.state in ("ready", "fault")  # noqa: E731
+                                and s.recording.startswith(str(runs / "idle-")))
+        outcome = "ended"
+        try:
+            s = _wait(sock, proc, ended, min(PROCEDURE_DEADLINE_S, t_end + 60 - time.monotonic()),
+                      f"procedure {n} ended")
+        except CapsuleError:  # too slow for the soak's time: abort it, count it, go on
+            outcome = "aborted by the bench"
+            request(sock, Request(command="abort", reason="bench serve: soak time is up"))
+            s = _wait(sock, proc, ended, READY_DEADLINE_S, f"procedure {n} aborted")
         rss, fds = _sample(proc.pid)
         rows.append({"procedure": n, "wall_s": round(time.monotonic() - t0, 2),
-                     "state": s.state, "rss_mb": round(rss / 2**20, 1), "open_fds": fds})
+                     "state": s.state, "outcome": outcome, "phase": s.reason,
+                     "rss_mb": round(rss / 2**20, 1), "open_fds": fds})
     return {"minutes": args.minutes,
             "clock_rate": args.clock_rate, "steps": list(args.step), "quick": args.quick,
             "start": {"rss_mb": round(rss0 / 2**20, 1), "open_fds": fds0},
@@ -201,7 +210,8 @@ def _report(f: dict[str, Any], args: argparse.Namespace) -> None:
     print(f"at ready: RSS {f['start']['rss_mb']:.1f} MB, {f['start']['open_fds']} fds")
     for r in rows:
         print(f"  #{r['procedure']:<4} {r['wall_s']:7.1f} s  {r['state']:<6} RSS "
-              f"{r['rss_mb']:7.1f} MB  fds {r['open_fds']}")
+              f"{r['rss_mb']:7.1f} MB  fds {r['open_fds']:<3} {r['phase']}"
+              + ("" if r["outcome"] == "ended" else f" ({r['outcome']})"))
     if f.get("segment_gap_median_s") is not None:
         print(f"between segments (no graph running): median {f['segment_gap_median_s']:.3f} s, "
               f"max {f['segment_gap_max_s']:.3f} s over {f['segments']} segments")
