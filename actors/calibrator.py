@@ -134,5 +134,7 @@ class Calibrator:
         values = {"fiber_offset_m": _finite(fit.fiber_offset_m),
                   "mean_distance_m": _finite(fit.mean_distance_m),
                   "mean_distance_before_m": _finite(fit.mean_distance_before_m),
-                  "residual_rms_m": _finite(fit.residual_rms_m), "n_points": fit.n_points}
+                  "residual_rms_m": _finite(fit.residual_rms_m), "n_points": fit.n_points,
+                  "fiber_offset_std_m": _finite(fit.fiber_offset_std_m),
+                  "pose_spread_m": _finite(fit.pose_spread_m)}
         return fit.ok, fit.reason, values

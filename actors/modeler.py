@@ -123,7 +123,10 @@ class Modeler:
             fit_capsule_ellipsoid,
         )
         from capsule_actors.imaging.oct_display import DisplayScale
-        from capsule_actors.imaging.refraction import spatially_calibrate_vscan
+        from capsule_actors.imaging.refraction import (
+            medium_depth_m,
+            spatially_calibrate_vscan,
+        )
 
         empty = np.zeros((0, 3))
         voxels, why = stitch_in_depth(parts)
@@ -157,6 +160,10 @@ class Modeler:
         self.fit = fit
         values = _ellipsoid_values(fit)
         values.update(trunc)
+        depth = medium_depth_m(cal.cornea, pc_pts) if cal.cornea is not None \
+            and cal.cornea.ok else float("nan")
+        if np.isfinite(depth):  # the fibre offset's uncertainty from the index's
+            values["medium_depth_m"] = depth
         values.update({"pupil_center_m": pupil.center_m.tolist(),
                        "pupil_axis": pupil.axis.tolist(),
                        "pupil_radius_m": float(pupil.radius_m), "pupil_source": pupil_source,

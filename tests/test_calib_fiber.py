@@ -71,3 +71,42 @@ def test_bad_inputs_are_rejected() -> None:
         fit_fiber_offset(tip[:2], axis[:2], np.ones(2), cloud)
     with pytest.raises(ValueError, match="reference_points_m"):
         fit_fiber_offset(tip, axis, np.ones(5), np.zeros((10, 2)))
+
+
+def test_standard_error_follows_the_poses_scatter() -> None:
+    """Per-pose distance errors of 40 um (the pig's pulsation at random phases)
+    over 20 poses: the stated std is ~40 / sqrt(20) = 9 um and the error of
+    the estimate is of that size (8 seeds: error / std within 3)."""
+    errs, stds = [], []
+    for seed in range(8):
+        rng = np.random.default_rng(40 + seed)
+        e, cloud = _bowl_cloud(rng)
+        tip, axis, d = _poses(e, rng)
+        fit = fit_fiber_offset(tip, axis, d + 0.3e-3 + rng.normal(0, 40e-6, d.size), cloud)
+        assert fit.ok, fit.reason
+        assert 20e-6 < fit.pose_spread_m < 70e-6, seed
+        errs.append(fit.fiber_offset_m + 0.3e-3)
+        stds.append(fit.fiber_offset_std_m)
+    assert np.mean(stds) == pytest.approx(40e-6 / np.sqrt(20), rel=0.35)
+    assert np.all(np.abs(errs) < 3 * np.array(stds))
+
+
+def test_uncertainty_adds_what_is_common_to_every_pose() -> None:
+    from capsule_actors.actors.steps.fiber_offset import uncertainty
+
+    fit = {"fiber_offset_std_m": 5e-6}
+    # Pig-like: index 1.384 +- 0.85 %, 8 mm of gel, 41.5 um optical pulsation,
+    # 27.7 um optical OU drift (10 s), A-scans 30 s after the V-scan.
+    results = {"refractive_index": 1.384, "vscan_s": 10.0,
+               "capsule": {"medium_depth_m": 8.0e-3},
+               "refractive_fit": {"refractive_index_std": 0.0085 * 1.384,
+                                  "motion_amplitude_m": 41.5e-6, "drift_std_m": 27.7e-6,
+                                  "drift_time_constant_s": 10.0}}
+    u = uncertainty(fit, results, 1.0e-3, 40.0)
+    assert u["fiber_offset_std_index_m"] == pytest.approx(7e-3 * 0.0085)
+    amp, drift = 41.5e-6 / 1.384, 27.7e-6 / 1.384
+    assert u["fiber_offset_std_motion_m"] == pytest.approx(
+        np.hypot(amp / np.sqrt(2), drift * np.sqrt(2 * (1 - np.exp(-3.0)))))
+    assert u["fiber_offset_std_m"] > 60e-6  # > twice the 30 um target: the pig's budget
+    still = uncertainty(fit, {"refractive_index": 1.0}, 1.0e-3, 40.0)
+    assert still["fiber_offset_std_m"] == pytest.approx(5e-6)

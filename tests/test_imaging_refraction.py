@@ -367,3 +367,16 @@ def test_posterior_bowl_needs_its_pole_seen_and_surrounded() -> None:
     for xa in (0.0, 0.6e-3):
         z = 20.5e-3 - ((x - xa) ** 2 + y * y) / (2 * 5e-3)  # radius 5 mm bowl
         assert is_posterior_bowl(np.column_stack([x, y, z])[pupil], _BOWL_TRACE_PER_M)
+
+
+def test_medium_depth_is_the_vertical_path_below_the_inner_cornea() -> None:
+    from capsule_actors.imaging.refraction import CorneaModel, SphereFit, medium_depth_m
+
+    # Inner cornea: a sphere of 7.5 mm whose apex is at z = 3.5 mm (OCT z down).
+    inner = SphereFit(True, "", np.array([0.0, 0.0, 11.0e-3]), 7.5e-3)
+    outer = SphereFit(True, "", np.array([0.0, 0.0, 10.5e-3]), 8.5e-3)
+    cornea = CorneaModel(True, "", outer, inner, 1.38)
+    pts = np.array([[0.0, 0.0, 11.5e-3], [1e-3, 0.0, 11.5e-3], [0.0, -2e-3, 11.5e-3]])
+    top = 11.0e-3 - np.sqrt(7.5e-3**2 - np.array([0.0, 1e-3, 2e-3]) ** 2)
+    assert medium_depth_m(cornea, pts) == pytest.approx(float(np.median(11.5e-3 - top)))
+    assert np.isnan(medium_depth_m(cornea, np.zeros((0, 3))))

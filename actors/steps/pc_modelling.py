@@ -28,6 +28,7 @@ def pc_modelling(ctx: StepContext) -> Script:
     z_max = float(cfg.get("z_actuator_range_m", z0))
     params = {"medium_index": n_medium, "cornea_index": cfg["cornea_index"]}
     yield from ctx.switch_to(2)
+    ctx.results["vscan_s"] = ctx.now_ns * 1e-9  # the first volume is taken now
     res: FitResult | None = None
     for k in range(MAX_EXTRA_VOLUMES + 1):
         zs = tuple(z0 + j * shift for j in range(k + 1))

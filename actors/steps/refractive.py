@@ -206,6 +206,7 @@ def refractive_calibration(ctx: StepContext) -> Script:
     # Applied index: the measured slope, but never below vacuum (air measures
     # 0.9995-1.009; the tracker and the Snell correction need n >= 1).
     ctx.results["refractive_index"] = max(float(v["refractive_index"]), 1.0)
+    ctx.results["refractive_fit"] = v  # its std and motion: the fibre offset's uncertainty
     ctx.sensor(ctx.results["refractive_index"], 0.0)
     ctx.guarded = False
     # Back to where the step began: the tool out of the way of the next V-scan.

@@ -39,6 +39,10 @@ N_POSES = 20  # paper: 20 robot positions in the pupillary region
 DEFAULT_BOUND_M = 2e-3  # search d_tip in [-2, 2] mm: larger than any fibre mounting error
 GRID_STEP_M = 10e-6  # coarse grid spacing; below the 25 um lateral V-scan spacing
 MIN_POINTS = 3
+# A pose's own best offset is looked for this close to the joint estimate: its
+# ray crosses the pupillary capsule once there (the poses' scatter on the pig
+# is tens of um); further out a ray may meet another piece of the cloud.
+PER_POSE_WINDOW_M = 0.5e-3
 MAX_POINTS = 100_000
 MAX_CLOUD = 20_000_000
 
@@ -63,6 +67,14 @@ class FiberOffsetFit:
     n_points : int
     n_evaluations : int
     reason : str
+    fiber_offset_std_m : float
+        Standard error of ``fiber_offset_m`` from the poses' scatter: the
+        spread of each pose's own best offset (its ray's crossing of the
+        cloud, within PER_POSE_WINDOW_M of the estimate) over sqrt(poses).
+        What is common to every pose (the index's scaling of the V-scan, the
+        eye's displacement between the V-scan and the A-scans) is not in it.
+    pose_spread_m : float
+        That spread (std of the poses within 4 robust sigmas of their median), m.
     """
 
     ok: bool
@@ -73,6 +85,8 @@ class FiberOffsetFit:
     n_points: int
     n_evaluations: int
     reason: str = ""
+    fiber_offset_std_m: float = float("nan")
+    pose_spread_m: float = float("nan")
 
 
 def _points(name: str, value: ArrayLike, max_rows: int) -> NDArray[np.float64]:
@@ -189,8 +203,24 @@ def fit_fiber_offset(
     best = float(sol.x) if sol.fun <= means[k] else float(grid[k])
     after = nn(best)
     before = float(np.mean(nn(0.0)))
+    spread, std = _pose_scatter(grid, dist.reshape(n_grid, -1), best)
     ok, reason = True, ""
     if k in (0, n_grid - 1):
         ok, reason = False, f"minimum on the search border (+-{bound_m * 1e3:g} mm)"
     return FiberOffsetFit(ok, best, float(np.mean(after)), before,
-                          float(np.sqrt(np.mean(after**2))), int(tip.shape[0]), n_eval, reason)
+                          float(np.sqrt(np.mean(after**2))), int(tip.shape[0]), n_eval, reason,
+                          std, spread)
+
+
+def _pose_scatter(grid: NDArray[np.float64], dist: NDArray[np.float64], best_m: float
+                  ) -> tuple[float, float]:
+    """(robust spread, standard error) of the poses' own best offsets near ``best_m``."""
+    near = np.abs(grid - best_m) <= PER_POSE_WINDOW_M
+    own = grid[near][np.argmin(dist[near], axis=0)]
+    # The std of the poses within 4 robust sigmas (the MAD alone is a poor
+    # estimate from 20 poses), the grid's 10 um quantisation as a floor.
+    mad = 1.4826 * float(np.median(np.abs(own - np.median(own))))
+    floor = GRID_STEP_M / np.sqrt(12.0)
+    keep = own[np.abs(own - np.median(own)) <= 4.0 * max(mad, floor)]
+    spread = max(float(np.std(keep, ddof=1)) if keep.size > 1 else 0.0, floor)
+    return spread, spread / np.sqrt(keep.size)

@@ -503,6 +503,24 @@ def apparent_points(
 # ---------------------------------------------------------------- pipeline
 
 
+def medium_depth_m(cornea: CorneaModel, points_m: ArrayLike) -> float:
+    """Median vertical depth (m) of ``points_m`` (n, 3; OCT frame, z down) below
+    the inner cornea: the path in the chamber medium that its index scales
+    (an index off by dn/n moves a corrected point by about depth x dn/n). NaN
+    when no point lies below the surface."""
+    pts = np.asarray(points_m, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points_m: expected (n, 3), got {pts.shape}")
+    if pts.shape[0] == 0:
+        return float("nan")
+    up = np.tile([0.0, 0.0, -1.0], (pts.shape[0], 1))
+    t_near, t_far = cornea.inner_surface().ray_intersect(pts, up)
+    with np.errstate(invalid="ignore"):
+        depth = np.fmax(t_near, t_far)  # the upward crossing is the top of the surface
+    depth = depth[np.isfinite(depth) & (depth > 0)]
+    return float(np.median(depth)) if depth.size else float("nan")
+
+
 @dataclass(frozen=True)
 class SpatialCalibration:
     """Result of :func:`spatially_calibrate_vscan` (OCT frame).
