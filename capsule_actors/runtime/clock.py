@@ -51,9 +51,16 @@ class Clock(Protocol):
 
 
 class WallClock:
-    """Live time: ``time.monotonic_ns`` (the time base asyncio's loop uses)."""
+    """Live time: ``time.monotonic_ns`` (the time base asyncio's loop uses).
+
+    ``unix_offset_ns`` is Unix time minus this clock's, taken once at
+    construction: what a viewer adds to show log times as dates.
+    """
 
     virtual = False
+
+    def __init__(self) -> None:
+        self.unix_offset_ns = time.time_ns() - time.monotonic_ns()
 
     def now_ns(self) -> int:
         return time.monotonic_ns()

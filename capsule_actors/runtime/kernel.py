@@ -17,7 +17,7 @@ import signal
 import subprocess
 import zlib
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,6 +53,8 @@ MAX_OUTPUTS_PER_MESSAGE = 1024  # a handler returning more is a bug, not a burst
 OVERFLOW_RESERVE = 16
 # A year of clock time: far beyond any procedure, far inside int64 nanoseconds (292 years).
 MAX_RUN_DURATION_S = 365 * 86_400.0
+# A reader of every published message (topic, log time ns, message): a live view.
+Tap = Callable[[str, int, Message], None]
 assert MAX_RUN_DURATION_S * 1e9 < 2**63
 
 
@@ -236,10 +238,12 @@ SinkContext = DriverContext
 
 
 class _Kernel:
-    def __init__(self, graph: Graph, clock: Clock, recorder: Recorder | None) -> None:
+    def __init__(self, graph: Graph, clock: Clock, recorder: Recorder | None,
+                 tap: Tap | None = None) -> None:
         self.graph = graph
         self.clock = clock
         self.recorder = recorder
+        self.tap = tap
         self.topics: dict[str, _Topic] = {}
         self.actors: dict[str, _ActorState] = {}
         self.driver_inboxes: dict[str, _Inbox] = {}
@@ -305,9 +309,13 @@ class _Kernel:
         seq = topic.seq
         topic.seq = seq + 1
         rec = self.recorder
-        if rec is not None:
-            rec.write(topic.channel_id, self.clock.now_ns(), seq,
-                      encode(msg) if data is None else data)
+        tap = self.tap
+        if rec is not None or tap is not None:
+            now_ns = self.clock.now_ns()
+            if rec is not None:
+                rec.write(topic.channel_id, now_ns, seq, encode(msg) if data is None else data)
+            if tap is not None:
+                tap(topic.name, now_ns, msg)
         return seq
 
     async def deliver(self, topic: _Topic, seq: int, msg: Message) -> None:
@@ -532,8 +540,13 @@ def git_revision() -> str:
 
 
 def run_metadata(graph: Graph, clock: Clock, start_ns: int) -> dict[str, str]:
-    """The ``capsule_actors.run`` metadata record: everything replay needs."""
-    return {
+    """The ``capsule_actors.run`` metadata record: everything replay needs.
+
+    A wall-clock run adds ``unix_offset_ns`` (Unix time minus its clock's), so a
+    viewer can show log times as dates; a virtual run has none (its bytes stay
+    a function of the seed).
+    """
+    meta = {
         "graph": json.dumps(graph.describe(), sort_keys=True),
         "seed": str(graph.seed),
         "config": json.dumps(graph.config, sort_keys=True),
@@ -542,12 +555,16 @@ def run_metadata(graph: Graph, clock: Clock, start_ns: int) -> dict[str, str]:
         "clock": "virtual" if clock.virtual else "wall",
         "start_ns": str(start_ns),
     }
+    offset = getattr(clock, "unix_offset_ns", None)
+    if not clock.virtual and offset is not None:
+        meta["unix_offset_ns"] = str(offset)
+    return meta
 
 
 async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Path | None = None,
                     clock: Clock | None = None, recorder_full_policy: str | None = None,
                     flush_interval_s: float = 0.1, stop: anyio.Event | None = None,
-                    stop_on_signals: bool = False) -> RunResult:
+                    stop_on_signals: bool = False, tap: Tap | None = None) -> RunResult:
     """Run ``graph`` for ``duration_s`` of clock time (None: until ``stop`` is set or cancelled).
 
     ``stop_on_signals`` (main thread only): SIGINT or SIGTERM stops the graph
@@ -559,14 +576,16 @@ async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Pat
     Raises :class:`GraphError` before starting on a bad graph,
     :class:`~capsule_actors.errors.SystemFault` when supervision escalates, and
     :class:`~capsule_actors.errors.ChannelOverflow` on a fault-policy overflow;
-    the recording is finished in every case.
+    the recording is finished in every case. ``tap`` (topic, log time, message)
+    is called on the loop for every published message, after it is recorded
+    (a live view); it must return at once and never raise.
     """
     if clock is None:
         clock = VirtualClock() if _on_virtual_loop() else WallClock()
     if duration_s is not None and not 0 < duration_s <= MAX_RUN_DURATION_S:  # NaN fails too
         raise GraphError(f"duration_s must be in (0, {MAX_RUN_DURATION_S:g}] s, "
                          f"got {duration_s}")
-    kernel = _Kernel(graph, clock, None)
+    kernel = _Kernel(graph, clock, None, tap)
     kernel.build()  # a bad graph fails here, before any file is created
     signals: list[int] | None = [] if stop_on_signals else None
     recorder = None
