@@ -15,3 +15,18 @@ def runtime_golden() -> Path:
     path = ROOT / "recordings" / "demo.mcap"
     assert path.is_file(), path
     return path
+
+
+@pytest.fixture(scope="session")
+def viz_short_run(tmp_path_factory) -> Path:
+    """A short recorded procedure shared by the Foxglove and figure tests: ``run
+    --quick`` seed 3 with registration, the V-scan model and the cleaning sweep
+    (refractive calibration, fibre offset and scan skipped; ~50 s CPU)."""
+    from capsule_actors.cli import main
+
+    out = tmp_path_factory.mktemp("viz") / "short.mcap"
+    code = main(["run", "--quick", "--no-progress", "--seed", "3",
+                 "--skip", "refractive_calibration", "--skip", "fiber_offset",
+                 "--skip", "equatorial_scan", "--out", str(out), "--json"])
+    assert code == 0
+    return out

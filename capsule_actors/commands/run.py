@@ -48,6 +48,8 @@ MAX_SUMMARY_DECISIONS = 1000  # run --json lists at most this many supervisor de
 DEFAULT_DURATION_S = 900.0  # virtual seconds; a full default run needs far less
 REALTIME_SWITCH_INTERVAL_S = 0.0005  # GIL hand-over for --realtime (see simulate_procedure)
 REALTIME_GC_FULL_AFTER = 1_000_000  # --realtime: young collections between full ones (~never)
+LIVE_HOST = "127.0.0.1"  # --live binds to this machine only unless told otherwise
+LIVE_PORT = 8765  # Foxglove's default WebSocket port
 
 
 def add_parser(subparsers: Any) -> None:
@@ -73,6 +75,13 @@ def add_parser(subparsers: Any) -> None:
                    help="skip a procedure step, repeatable")
     p.add_argument("--compare-open-loop", action="store_true",
                    help="repeat the cleaning sweep without the distance loop (paper's comparison)")
+    p.add_argument("--live", action="store_true",
+                   help="publish the run to Foxglove (WebSocket) while it goes; implies "
+                        "--realtime (docs/visualisation.md)")
+    p.add_argument("--host", default=LIVE_HOST, help=f"--live: address to bind "
+                                                     f"(default {LIVE_HOST})")
+    p.add_argument("--port", type=int, default=LIVE_PORT,
+                   help=f"--live: TCP port (default {LIVE_PORT}; 0: any free one)")
     add_json_options(p, "the summary")
     p.add_argument("--no-progress", action="store_true",
                    help="no live progress display (shown only on a terminal, on stderr)")
@@ -140,12 +149,22 @@ def run(args: argparse.Namespace) -> int:
     weakened = _weakened_limits(args.test_weaken_supervisor)
     out = _out_path(args, scenario.seed)
     steps, missing = available_steps()
-    outcome = simulate_procedure(scenario, out, quick=args.quick, available=steps,
-                                 skip=tuple(args.skip), duration_s=args.duration,
-                                 realtime=args.realtime or devices is not None,
-                                 progress=not args.no_progress and sys.stderr.isatty(),
-                                 compare_open_loop=args.compare_open_loop, devices=devices,
-                                 weakened_limits=weakened)
+    live = _start_live(args) if args.live else None
+    try:
+        outcome = simulate_procedure(scenario, out, quick=args.quick, available=steps,
+                                     skip=tuple(args.skip), duration_s=args.duration,
+                                     realtime=args.realtime or devices is not None or live
+                                     is not None,
+                                     progress=not args.no_progress and sys.stderr.isatty(),
+                                     compare_open_loop=args.compare_open_loop, devices=devices,
+                                     weakened_limits=weakened, live=live)
+    finally:
+        if live is not None:
+            live.stop()
+    if live is not None:
+        outcome["live"] = {"offered": live.offered, "published": live.published,
+                           "dropped": live.dropped,
+                           "error": None if live.error is None else repr(live.error)}
     outcome["missing_algorithms"] = missing
     error = outcome.pop("error")
     if not emit_json(args, schema_name("run"), outcome):
@@ -199,6 +218,24 @@ def _weakened_limits(texts: list[str]) -> tuple[tuple[str, float], ...]:
     return tuple(out)
 
 
+def _start_live(args: argparse.Namespace) -> Any:
+    """The Foxglove WebSocket server of ``--live`` (started before the run, so a
+    viewer can connect first); a port in use is bad input."""
+    from capsule_actors.commands._foxglove import Converter, LivePublisher
+    from capsule_actors.errors import BadInput
+
+    if not 0 <= args.port <= 65535:
+        raise BadInput(f"--port: expected 0..65535, got {args.port}")
+    try:
+        live = LivePublisher(Converter(), args.host, args.port)
+    except RuntimeError as exc:  # the SDK reports a bind failure as RuntimeError
+        raise BadInput(f"--live: cannot serve on {args.host}:{args.port} ({exc})") from None
+    live.start()
+    print(f"capsule-actors run: live view on ws://{args.host}:{live.port} (Foxglove: open "
+          "connection, Foxglove WebSocket); wall clock", file=sys.stderr)
+    return live
+
+
 def _load_devices(path: str | None, faults: list[Any]) -> Any:
     """The ``--devices`` file (None without it); faults may target simulated devices only."""
     from capsule_actors.drivers.devices_config import load_devices
@@ -220,12 +257,15 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
                        progress: bool = False, compare_open_loop: bool = False,
                        overrides: dict[str, Any] | None = None,
                        devices: Any = None,
-                       weakened_limits: tuple[tuple[str, float], ...] = ()) -> dict[str, Any]:
+                       weakened_limits: tuple[tuple[str, float], ...] = (),
+                       live: Any = None) -> dict[str, Any]:
     """Run the procedure on the simulated world; return the measured summary.
 
     ``devices`` (a :class:`~capsule_actors.drivers.devices_config.DevicesConfig`, wall
     clock only): the devices it names are the serial drivers
     (:mod:`capsule_actors.drivers.bench_devices`), the rest simulated.
+    ``live`` (a :class:`~capsule_actors.commands._foxglove.LivePublisher`, wall
+    clock only): every published message is offered to it as it is recorded.
     """
     import anyio
 
@@ -263,11 +303,15 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
         if devices is not None:  # the recording says which devices were real, and where
             graph.config = {**graph.config, "devices": drivers.describe()}
         box["world"] = world
+        if live is not None:
+            assert not clock.virtual, "--live needs the wall clock"
+            live.converter.offset_ns = clock.unix_offset_ns
         wall0 = time.monotonic()
         try:
             box["result"] = await run_graph(graph, duration_s=duration_s, record=out,
                                             clock=clock, stop=monitor.stop,
-                                            stop_on_signals=True)
+                                            stop_on_signals=True,
+                                            tap=None if live is None else live.offer)
         except CapsuleError as exc:  # the recording is closed; summarise, then report it
             if isinstance(exc, GraphError):
                 raise
