@@ -17,6 +17,7 @@ import math
 import time
 import timeit
 from dataclasses import replace
+from typing import Any
 
 MAX_SHIFT_UM = 500.0
 
@@ -49,20 +50,11 @@ def _parse_floats(text: str, name: str) -> list[float]:
     return vals
 
 
-def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from capsule_actors.commands._output import check_json_out, emit_json, schema_name
+def planned_sweep(scenario: Any) -> tuple[Any, Any, Any]:
+    """The cleaning sweep as ``plan`` makes it (alpha 3 deg, calibrated links, the
+    mapped and refitted model, axial correction, the corrected speed) and the
+    closed-loop plant of the scenario's truth: (scene, plant, trajectory)."""
     from capsule_actors.commands.plan import _alpha_record, plan_alpha
-    from capsule_actors.control.distance_control import (
-        DistanceControllerConfig,
-        PIState,
-        ff_error_step,
-        pi_step,
-        reset_to,
-    )
-    from capsule_actors.drivers.sim.scenario import load_scenario
-    from capsule_actors.errors import BadInput
     from capsule_actors.lab import cleaning_speed as cs
     from capsule_actors.lab.mapping import axial_correction, scene_from_scenario
     from capsule_actors.planning.cleaning import (
@@ -72,21 +64,8 @@ def run(args: argparse.Namespace) -> int:
         plan_cleaning,
         time_sweep,
     )
-    from capsule_actors.planning.trajectory import JointTrajectory
     from capsule_actors.planning.waypoints import WaypointConfig
 
-    shifts = _parse_floats(args.shift_um, "--shift-um")
-    if any(abs(s) > MAX_SHIFT_UM for s in shifts) or len(shifts) > 8:
-        raise BadInput(f"--shift-um: at most 8 shifts within +-{MAX_SHIFT_UM:g} µm")
-    window = None
-    if args.window is not None:
-        w = _parse_floats(args.window, "--window")
-        if len(w) != 2 or not 0 <= w[0] < w[1] <= 1:
-            raise BadInput(f"--window: expected F0,F1 with 0 <= F0 < F1 <= 1, got {args.window}")
-        window = (w[0], w[1])
-    check_json_out(args)
-    t_start = time.perf_counter()
-    scenario = load_scenario(args.scenario, seed=args.seed)
     scene, world = scene_from_scenario(scenario, "calibrated")
     res = plan_alpha(scene, 3.0, 0.3)
     _, mapped = _alpha_record(scene, world, res, True, False,
@@ -101,6 +80,38 @@ def run(args: argparse.Namespace) -> int:
     plant = cs.LoopPlant.from_scenario(scenario, world)
     traj = time_sweep(plan.path_q, plan.path_target_in_oct_m, scene.limits, cfg,
                       plan.path_incidence_cos)
+    return scene, plant, traj
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from capsule_actors.commands._output import check_json_out, emit_json, schema_name
+    from capsule_actors.control.distance_control import (
+        DistanceControllerConfig,
+        PIState,
+        ff_error_step,
+        pi_step,
+        reset_to,
+    )
+    from capsule_actors.drivers.sim.scenario import load_scenario
+    from capsule_actors.errors import BadInput
+    from capsule_actors.lab import cleaning_speed as cs
+    from capsule_actors.planning.trajectory import JointTrajectory
+
+    shifts = _parse_floats(args.shift_um, "--shift-um")
+    if any(abs(s) > MAX_SHIFT_UM for s in shifts) or len(shifts) > 8:
+        raise BadInput(f"--shift-um: at most 8 shifts within +-{MAX_SHIFT_UM:g} µm")
+    window = None
+    if args.window is not None:
+        w = _parse_floats(args.window, "--window")
+        if len(w) != 2 or not 0 <= w[0] < w[1] <= 1:
+            raise BadInput(f"--window: expected F0,F1 with 0 <= F0 < F1 <= 1, got {args.window}")
+        window = (w[0], w[1])
+    check_json_out(args)
+    t_start = time.perf_counter()
+    scenario = load_scenario(args.scenario, seed=args.seed)
+    scene, plant, traj = planned_sweep(scenario)
     lead = 0.0
     if window is not None:
         k0 = round(window[0] * (traj.q.shape[0] - 1))
