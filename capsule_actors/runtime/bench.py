@@ -9,7 +9,10 @@ Figures (measured on wall-clock time, asyncio loop; never asserted in tests):
   recorder from the difference between the runtime's inboxes and anyio streams;
 - end-to-end latency (feed publish to sink receipt) at a paced 1 kHz input
   with recording on (and, for reference, bare);
-- loss on the blocking channels (must be zero).
+- loss on the blocking channels (must be zero);
+- with a live view (``live``: a factory of a context manager that yields a
+  :data:`~capsule_actors.runtime.kernel.Tap`), the 1 kHz latency with the tap
+  on and off, in interleaved pairs within the same run.
 """
 
 from __future__ import annotations
@@ -17,7 +20,8 @@ from __future__ import annotations
 import statistics
 import tempfile
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
+from contextlib import AbstractContextManager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -28,7 +32,7 @@ import numpy as np
 from capsule_actors.messages import Message
 from capsule_actors.runtime.clock import WallClock, run_wall
 from capsule_actors.runtime.graph import Graph
-from capsule_actors.runtime.kernel import SinkContext, SourceContext, run_graph
+from capsule_actors.runtime.kernel import SinkContext, SourceContext, Tap, run_graph
 
 CHAIN_LENGTH = 5
 CHAIN_CAPACITY = 64  # per inbox / stream buffer; same for both chains
@@ -112,7 +116,7 @@ def _chain_graph(probe: _Probe, done: anyio.Event, rate_hz: float | None) -> Gra
 
 
 async def _recorded_chain(n: int, rate_hz: float | None, path: Path | None,
-                          latencies: bool) -> dict[str, Any]:
+                          latencies: bool, tap: Tap | None = None) -> dict[str, Any]:
     probe = _Probe(expected=n, latencies_ns=[] if latencies else None)
     done = anyio.Event()
     graph = _chain_graph(probe, done, rate_hz)
@@ -120,7 +124,7 @@ async def _recorded_chain(n: int, rate_hz: float | None, path: Path | None,
         # Throughput: lossless recorder ("block") so the whole log is kept and
         # its cost is counted. Latency: the live default ("drop"), drops reported.
         result = await run_graph(graph, duration_s=None, record=path, stop=done,
-                                 recorder_full_policy="drop" if latencies else "block")
+                                 recorder_full_policy="drop" if latencies else "block", tap=tap)
     stats = result.recorder
     return {"probe": probe, "drops": sum(result.drops.values()),
             "recorded_messages": stats.messages if stats else 0,
@@ -209,12 +213,49 @@ class RuntimeBench:
     latency_bare: dict[str, float]
     latency_recorder_dropped_messages: int
     wall_s: float
+    # With a live view: medians over the interleaved off/on pairs (recording on in both).
+    live_pairs: int = 0
+    latency_live_off: dict[str, float] | None = None
+    latency_live_on: dict[str, float] | None = None
+    live_p99_ratio: float | None = None
+    live_p99_on_us: list[float] | None = None
+    live_p99_off_us: list[float] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
-async def _bench(messages: int, repeats: int, latency_messages: int) -> RuntimeBench:
+LiveFactory = Callable[[], AbstractContextManager[Tap]]
+
+
+def _median_latency(runs: list[dict[str, float]]) -> dict[str, float]:
+    return {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+
+
+async def _live_pairs(pairs: int, latency_messages: int, tmp: Path, live: LiveFactory
+                      ) -> dict[str, Any]:
+    """1 kHz latency with the live tap off and on, alternating, ``pairs`` times."""
+    off: list[dict[str, float]] = []
+    on: list[dict[str, float]] = []
+    for i in range(pairs):
+        plain = await _recorded_chain(latency_messages, LATENCY_RATE_HZ,
+                                      tmp / f"live-off{i}.mcap", True)
+        assert plain["probe"].latencies_ns is not None
+        off.append(_latency_us(plain["probe"].latencies_ns))
+        with live() as tap:
+            tapped = await _recorded_chain(latency_messages, LATENCY_RATE_HZ,
+                                           tmp / f"live-on{i}.mcap", True, tap)
+        assert tapped["probe"].latencies_ns is not None
+        on.append(_latency_us(tapped["probe"].latencies_ns))
+    off_med, on_med = _median_latency(off), _median_latency(on)
+    return {"live_pairs": pairs, "latency_live_off": off_med, "latency_live_on": on_med,
+            "live_p99_ratio": on_med["p99_us"] / off_med["p99_us"],
+            "live_p99_on_us": [r["p99_us"] for r in on],
+            "live_p99_off_us": [r["p99_us"] for r in off]}
+
+
+async def _bench(messages: int, repeats: int, latency_messages: int,
+                 live: LiveFactory | None = None) -> RuntimeBench:
     started = time.perf_counter()  # the benchmark's own duration, not a run's clock
     bare: list[float] = []
     unrecorded: list[float] = []
@@ -236,6 +277,8 @@ async def _bench(messages: int, repeats: int, latency_messages: int) -> RuntimeB
         lat = await _recorded_chain(latency_messages, LATENCY_RATE_HZ, Path(tmp) / "lat.mcap",
                                     True)
         lat_bare = await _bare_chain(latency_messages, LATENCY_RATE_HZ, True)
+        live_figures = ({} if live is None
+                        else await _live_pairs(repeats, latency_messages, Path(tmp), live))
     bare_med = statistics.median(bare)
     rec_med = statistics.median(recorded)
     assert lat["probe"].latencies_ns is not None
@@ -256,11 +299,12 @@ async def _bench(messages: int, repeats: int, latency_messages: int) -> RuntimeB
         latency_recorded=_latency_us(lat["probe"].latencies_ns),
         latency_bare=_latency_us(lat_bare.latencies_ns),
         latency_recorder_dropped_messages=lat["recorder_dropped_messages"],
-        wall_s=time.perf_counter() - started)
+        wall_s=time.perf_counter() - started, **live_figures)
 
 
 def run_runtime_bench(messages: int = THROUGHPUT_MESSAGES, repeats: int = 3,
-                      latency_messages: int = LATENCY_MESSAGES) -> RuntimeBench:
+                      latency_messages: int = LATENCY_MESSAGES,
+                      live: LiveFactory | None = None) -> RuntimeBench:
     """Run the whole benchmark on a standard asyncio loop (wall clock)."""
     assert messages > 0 and repeats > 0 and latency_messages > 0
-    return run_wall(_bench, messages, repeats, latency_messages)
+    return run_wall(_bench, messages, repeats, latency_messages, live)
