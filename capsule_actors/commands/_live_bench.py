@@ -56,6 +56,7 @@ class _Client:
         self.thread = threading.Thread(target=self._run, name="bench-ws-client", daemon=True)
 
     def _run(self) -> None:
+        from websockets.exceptions import ConnectionClosedOK
         from websockets.sync.client import connect
 
         try:
@@ -77,8 +78,11 @@ class _Client:
                                 for i, c in enumerate(op["channels"])]
                         next_id += len(subs)
                         ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+        except ConnectionClosedOK:  # the server stopped at the end of the run
+            pass
         except Exception as exc:  # reported in the bench's figures
             self.error = exc
+        finally:
             self.connected.set()
 
 

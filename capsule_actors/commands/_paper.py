@@ -306,16 +306,22 @@ def draw_capsule_map(rec: Any, path: Path, title: str) -> dict[str, float] | Non
     th, ph = np.meshgrid(np.linspace(0, np.pi, 400), np.linspace(0, 2 * np.pi, 800),
                          indexing="ij")
     plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
-    for ax, (axis, lateral, name) in zip(axes, ((1, 0, "x"), (0, 1, "y")), strict=True):
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8), sharex="col",
+                             gridspec_kw={"height_ratios": [3, 2]})
+    for col, (axis, lateral, name) in enumerate(((1, 0, "x"), (0, 1, "y"))):
+        ax, ax_d = axes[0, col], axes[1, col]
         at = centre[axis]
         s = _section(truth, axis, at)
         ax.plot(s[:, lateral] * 1e3, s[:, 2] * 1e3, ".", ms=1, color="k",
                 label="true capsule (simulator)")
         for label, model, colour in models:
             surf = _section(model.surface_point(th, ph).reshape(-1, 3), axis, at)
+            rms = figures[f"{label} RMS vs truth (µm)"]
             ax.plot(surf[:, lateral] * 1e3, surf[:, 2] * 1e3, ".", ms=0.5, color=colour,
-                    label=f"{label} ({figures[f'{label} RMS vs truth (µm)']:.1f} µm RMS)")
+                    label=f"{label} ({rms:.1f} µm RMS over the whole true capsule)")
+            # dots: the equatorial band puts several depths at one lateral position
+            ax_d.plot(s[:, lateral] * 1e3, model.signed_distance(s) * 1e6, ".", ms=1.5,
+                      color=colour, label=label)
         for kind, colour, label in (("pc_model", "tab:cyan", "V-scan cloud"),
                                     ("model_update", "tab:orange", "intraocular points")):
             if kind in clouds:
@@ -325,13 +331,17 @@ def draw_capsule_map(rec: Any, path: Path, title: str) -> dict[str, float] | Non
                         label=label)
         lo, hi = s[:, 2].min(), s[:, 2].max()
         ax.set_ylim(hi * 1e3 + 0.5, lo * 1e3 - 1.5)  # depth down, the bag and a margin
-        ax.set_xlabel(f"{name} in the OCT frame (mm)")
         ax.set_ylabel("z, depth (mm)")
         other = "y" if name == "x" else "x"
         ax.set_title(f"section {other} = {at * 1e3:.2f} mm", fontsize=8)
-        ax.legend(fontsize=6, loc="lower center", markerscale=4)
-    fig.suptitle(f"{title}: capsule map vs the true surface (paper: {PAPER_LOCALISATION_UM:g} "
-                 "µm localisation)", fontsize=9)
+        ax.legend(fontsize=6, loc="upper center", markerscale=4)
+        ax_d.axhspan(-PAPER_LOCALISATION_UM, PAPER_LOCALISATION_UM, color="0.92",
+                     label=f"±{PAPER_LOCALISATION_UM:g} µm (paper's localisation)")
+        ax_d.axhline(0.0, color="k", lw=0.5)
+        ax_d.set_xlabel(f"{name} in the OCT frame (mm)")
+        ax_d.set_ylabel("true capsule − model (µm, + outside)")
+        ax_d.legend(fontsize=6, loc="upper center", markerscale=4)
+    fig.suptitle(f"{title}: capsule map vs the true surface", fontsize=9)
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
@@ -439,9 +449,10 @@ def draw_alpha(plan: dict[str, Any], path: Path) -> None:
     ax_l.legend(fontsize=7)
     for ax in (ax_c, ax_t, ax_l):
         ax.set_xlabel("joint increment α (°)")
-    fig.suptitle(f"{plan.get('eye_kind', '?')} ({plan.get('scenario', '?')}), seed "
-                 f"{plan.get('seed', '?')}: scanning trajectory against α (paper Fig. "
-                 "tsp_time_distance)", fontsize=9)
+    kind, name = str(plan.get("eye_kind", "?")), str(plan.get("scenario", "?"))
+    scenario = name if kind in name else f"{kind} ({name})"
+    fig.suptitle(f"{scenario}, seed {plan.get('seed', '?')}: scanning trajectory against α "
+                 "(paper Fig. tsp_time_distance)", fontsize=9)
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)

@@ -21,7 +21,7 @@ import statistics
 import tempfile
 import time
 from collections.abc import Callable, Iterable
-from contextlib import AbstractContextManager
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -232,9 +232,17 @@ def _median_latency(runs: list[dict[str, float]]) -> dict[str, float]:
     return {k: statistics.median(r[k] for r in runs) for k in runs[0]}
 
 
-async def _live_pairs(pairs: int, latency_messages: int, tmp: Path, live: LiveFactory
+async def _live_pairs(pairs: int, latency_messages: int, tmp: Path, live: LiveFactory,
+                      setup: Callable[[], AbstractContextManager[Any]] | None = None
                       ) -> dict[str, Any]:
-    """1 kHz latency with the live tap off and on, alternating, ``pairs`` times."""
+    """1 kHz latency with the live tap off and on, alternating, ``pairs`` times
+    (all of them inside ``setup``, e.g. the wall-clock interpreter tuning)."""
+    with setup() if setup is not None else nullcontext():
+        return await _pairs(pairs, latency_messages, tmp, live)
+
+
+async def _pairs(pairs: int, latency_messages: int, tmp: Path, live: LiveFactory
+                 ) -> dict[str, Any]:
     off: list[dict[str, float]] = []
     on: list[dict[str, float]] = []
     for i in range(pairs):
@@ -255,7 +263,9 @@ async def _live_pairs(pairs: int, latency_messages: int, tmp: Path, live: LiveFa
 
 
 async def _bench(messages: int, repeats: int, latency_messages: int,
-                 live: LiveFactory | None = None) -> RuntimeBench:
+                 live: LiveFactory | None = None, live_pairs: int = 5,
+                 live_setup: Callable[[], AbstractContextManager[Any]] | None = None
+                 ) -> RuntimeBench:
     started = time.perf_counter()  # the benchmark's own duration, not a run's clock
     bare: list[float] = []
     unrecorded: list[float] = []
@@ -277,8 +287,8 @@ async def _bench(messages: int, repeats: int, latency_messages: int,
         lat = await _recorded_chain(latency_messages, LATENCY_RATE_HZ, Path(tmp) / "lat.mcap",
                                     True)
         lat_bare = await _bare_chain(latency_messages, LATENCY_RATE_HZ, True)
-        live_figures = ({} if live is None
-                        else await _live_pairs(repeats, latency_messages, Path(tmp), live))
+        live_figures = ({} if live is None else await _live_pairs(
+            live_pairs, latency_messages, Path(tmp), live, live_setup))
     bare_med = statistics.median(bare)
     rec_med = statistics.median(recorded)
     assert lat["probe"].latencies_ns is not None
@@ -304,7 +314,9 @@ async def _bench(messages: int, repeats: int, latency_messages: int,
 
 def run_runtime_bench(messages: int = THROUGHPUT_MESSAGES, repeats: int = 3,
                       latency_messages: int = LATENCY_MESSAGES,
-                      live: LiveFactory | None = None) -> RuntimeBench:
+                      live: LiveFactory | None = None, live_pairs: int = 5,
+                      live_setup: Callable[[], AbstractContextManager[Any]] | None = None
+                      ) -> RuntimeBench:
     """Run the whole benchmark on a standard asyncio loop (wall clock)."""
-    assert messages > 0 and repeats > 0 and latency_messages > 0
-    return run_wall(_bench, messages, repeats, latency_messages, live)
+    assert messages > 0 and repeats > 0 and latency_messages > 0 and live_pairs > 0
+    return run_wall(_bench, messages, repeats, latency_messages, live, live_pairs, live_setup)
