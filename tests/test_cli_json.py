@@ -57,7 +57,8 @@ def test_json_out_writes_the_same_document_and_keeps_the_human_output(
 
 
 def test_bench_runtime_json(capsys: pytest.CaptureFixture[str]) -> None:
-    doc = _json(["bench", "runtime", "--messages", "100", "--repeats", "1"], capsys)
+    doc = _json(["bench", "runtime", "--messages", "100", "--repeats", "1", "--live-pairs", "1"],
+                capsys)
     assert_documented(doc)
 
 
