@@ -95,7 +95,7 @@ def test_paper_figures_from_a_recording(viz_short_run, tmp_path):
 
 def test_alpha_figure_from_a_plan(tmp_path, capsys):
     plan = tmp_path / "plan.json"
-    assert main(["plan", "--alpha-sweep", "3,5", "--no-map", "--json", str(plan)]) == 0
+    assert main(["plan", "--alpha-sweep", "3,5", "--no-map", "--json-out", str(plan)]) == 0
     capsys.readouterr()
     code, _ = _main("plot", "--plan", str(plan), "-o", str(tmp_path / "a"))
     assert code == 0
@@ -103,4 +103,4 @@ def test_alpha_figure_from_a_plan(tmp_path, capsys):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"alphas": []}))
     assert main(["plot", "--plan", str(bad), "-o", str(tmp_path / "b")]) == 2
-    assert "not a 'plan --json' result" in capsys.readouterr().err
+    assert "not a 'plan --json-out' result" in capsys.readouterr().err

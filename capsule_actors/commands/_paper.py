@@ -13,7 +13,7 @@ From a recorded procedure, each drawn when the recording has what it needs:
 * ``calibration.md``: the calibration results of the step reports beside
   the paper's (Tables II, III-V, Sec. V-B).
 
-From ``plan --alpha-sweep ... --json PLAN.json``: ``alpha.png``, tour cost,
+From ``plan --alpha-sweep ... --json-out PLAN.json``: ``alpha.png``, tour cost,
 planning time and scan duration, and the localisation error against the
 trajectory increment α (paper Fig. tsp_time_distance; 53 µm at α = 3°).
 

@@ -44,7 +44,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="also the paper's pictures: tracking, step response, capsule map, "
                         "calibration table")
     p.add_argument("--plan", metavar="PLAN.json", default=None,
-                   help="draw alpha.png from a 'plan --alpha-sweep ... --json' result instead")
+                   help="draw alpha.png from a 'plan --alpha-sweep ... --json-out PLAN.json' "
+                        "result instead")
     p.add_argument("--step-response", action="store_true",
                    help="draw step_response.png from the lab's closed-loop simulation instead "
                         "(a 200 um feed-forward step; --scenario, --seed)")
@@ -289,7 +290,7 @@ def _plan_figure(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise BadInput(f"--plan {args.plan}: cannot read ({exc.strerror or exc})") from None
     except (ValueError, KeyError, TypeError) as exc:
-        raise BadInput(f"--plan {args.plan}: not a 'plan --json' result ({exc})") from None
+        raise BadInput(f"--plan {args.plan}: not a 'plan --json-out' result ({exc})") from None
     from capsule_actors.commands._output import make_output_dir
 
     out = check_output_dir(args.out, "-o", ("alpha.png",))
