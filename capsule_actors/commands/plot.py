@@ -48,7 +48,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         "result instead")
     p.add_argument("--step-response", action="store_true",
                    help="draw step_response.png from the lab's closed-loop simulation instead "
-                        "(a 200 um feed-forward step; --scenario, --seed)")
+                        "(a 200 µm feed-forward step; --scenario, --seed)")
     p.add_argument("--scenario", metavar="FILE", default=None,
                    help="--step-response: scenario TOML (default: the built-in phantom)")
     p.add_argument("--seed", type=int, default=None, help="--step-response: seed override")
