@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from capsule_actors.geometry import Ellipsoid, fiber_face
+from capsule_actors.geometry import Ellipsoid
 from capsule_actors.kinematics import KinematicParams, forward_kinematics
 from capsule_actors.messages import (
     AScanBlock,
@@ -208,8 +208,12 @@ def base_from_tool(cal: Calibration, js: JointState) -> np.ndarray:
 
 
 def fibre_face_in_tool(fiber_offset_m: float) -> np.ndarray:
-    """The fibre face in the tool frame (tip at the origin, shaft along z)."""
-    return fiber_face(np.zeros(3), np.array([0.0, 0.0, 1.0]), fiber_offset_m)
+    """The fibre face in the tool frame (tip at the origin, shaft along z): paper Eq. 7
+    at zero distance, through the calibration's own function."""
+    from capsule_actors.calibration.fiber_offset import tissue_points
+
+    return tissue_points(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), np.zeros(1),
+                         fiber_offset_m)[0]
 
 
 # ------------------------------------------------------------------ builders
