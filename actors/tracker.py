@@ -31,7 +31,7 @@ from collections.abc import Iterable
 from capsule_actors.lab.mapping import layer_edges
 from capsule_actors.messages import AScanBlock, Distance, Message, f32_array
 from capsule_actors.procedure.machine import SensorConfig
-from capsule_actors.sensing.tracker import TrackerConfig, TrackerState, track
+from capsule_actors.sensing.tracker import TrackerConfig, TrackerState, filtered, track
 
 
 class Tracker:
@@ -60,14 +60,16 @@ class Tracker:
             return ()
         assert isinstance(msg, AScanBlock)
         samples = f32_array(msg.samples)
-        self.state, res = track(self.state, samples, msg.sample_spacing_m, self.config)
+        # One low-pass for the edge search and the layers (the same filter of the same samples).
+        lp = filtered(samples, msg.sample_spacing_m, self.config)
+        self.state, res = track(self.state, samples, msg.sample_spacing_m, self.config, lp)
         capsule, led = None, False
         if res.found:
             # The layers of the structure found, as the planner's mapping and the
             # V-scan segmentation read them: behind residual lens material the
             # capsule is its last layer, the lens walked at its index.
             layers = layer_edges(samples, msg.sample_spacing_m, res.optical_distance_m,
-                                 self.config)
+                                 self.config, lp)
             if layers is not None:
                 led = bool(layers.lens_led)
                 capsule = layers.capsule_distance_m(

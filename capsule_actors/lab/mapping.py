@@ -374,16 +374,21 @@ class LayerEdges:
 
 
 def layer_edges(samples: ArrayLike, sample_spacing_m: float, optical_hint_m: float,
-                config: TrackerConfig) -> LayerEdges | None:
+                config: TrackerConfig,
+                low_passed: NDArray[np.float64] | None = None) -> LayerEdges | None:
     """The structure at ``optical_hint_m`` (a tracker find) and its front and last layer.
 
     The structure is the run of the low-passed A-scan above the tracker's
     threshold that contains (or starts just after) the hint. ``None`` when
-    there is none.
+    there is none. ``low_passed``: the tracker's filtered A-scan
+    (:func:`capsule_actors.sensing.tracker.filtered`) when the caller has it.
     """
     raw = ascan.as_ascan(samples)
     dz = float(sample_spacing_m)
-    lp = ascan.low_pass(raw, dz, config.cutoff_length_m, config.filter_order)
+    lp = (ascan.low_pass(raw, dz, config.cutoff_length_m, config.filter_order)
+          if low_passed is None else low_passed)
+    if lp.shape != raw.shape:
+        raise ValueError(f"low_passed: expected shape {raw.shape}, got {lp.shape}")
     thr = ascan.noise_floor(raw, config.tail_fraction) * config.gain
     above = lp > thr
     n = raw.size

@@ -27,6 +27,7 @@ physical distance (:mod:`capsule_actors.sensing.tracker` does that).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -163,8 +164,18 @@ def low_pass(
         raise ValueError(
             f"cutoff_length_m: expected > 2 samples ({2 * spacing:g} m), got {cutoff_length_m!r}"
         )
-    b, a_coef = signal.butter(int(order), wn)
+    b, a_coef = _butter(int(order), wn)
     return signal.filtfilt(b, a_coef, a, method="gust")
+
+
+@lru_cache(maxsize=64)  # (order, cutoff) pairs: a handful per run
+def _butter(order: int, wn: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``signal.butter(order, wn)``, designed once: half the cost of a filtfilt
+    of 1024 samples; read-only, so a caller cannot change the cached design."""
+    b, a = signal.butter(order, wn)
+    b.flags.writeable = False
+    a.flags.writeable = False
+    return b, a
 
 
 def slope(filtered: ArrayLike, sample_spacing_m: float) -> NDArray[np.float64]:

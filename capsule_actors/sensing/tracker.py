@@ -32,7 +32,7 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from capsule_actors.sensing import ascan
 
@@ -156,7 +156,8 @@ def _index_range(lo_m: float, hi_m: float, spacing_m: float, n_max: int) -> tupl
 
 
 def track(
-    state: TrackerState, samples: ArrayLike, sample_spacing_m: float, config: TrackerConfig
+    state: TrackerState, samples: ArrayLike, sample_spacing_m: float, config: TrackerConfig,
+    low_passed: NDArray[np.float64] | None = None,
 ) -> tuple[TrackerState, TrackResult]:
     """Advance the tracker by one A-scan (paper Sec. III-C).
 
@@ -170,6 +171,9 @@ def track(
     sample_spacing_m : float
         Optical depth per sample (m).
     config : TrackerConfig
+    low_passed : ndarray, shape (n,), optional
+        :func:`filtered` of these samples when the caller has it already
+        (the tracker actor shares it with :func:`~capsule_actors.lab.mapping.layer_edges`).
 
     Returns
     -------
@@ -177,9 +181,10 @@ def track(
         The next state and what this A-scan produced.
     """
     raw = ascan.as_ascan(samples)
-    slope = ascan.slope(
-        ascan.low_pass(raw, sample_spacing_m, config.cutoff_length_m, config.filter_order),
-        sample_spacing_m)
+    lp = filtered(raw, sample_spacing_m, config) if low_passed is None else low_passed
+    if lp.shape != raw.shape:
+        raise ValueError(f"low_passed: expected shape {raw.shape}, got {lp.shape}")
+    slope = ascan.slope(lp, sample_spacing_m)
     threshold = ascan.noise_floor(raw, config.tail_fraction) * config.gain
     # Search only the working range: the tail is noise by definition.
     n_work = raw.size - max(1, round(raw.size * config.tail_fraction))
@@ -209,6 +214,13 @@ def track(
     res = TrackResult(True, method, d_opt, d_opt / config.refractive_index, threshold,
                       lo * sample_spacing_m, hi * sample_spacing_m)
     return nxt, res
+
+
+def filtered(samples: ArrayLike, sample_spacing_m: float,
+             config: TrackerConfig) -> NDArray[np.float64]:
+    """The tracker's zero-phase low-pass of an A-scan (its edge search runs on it)."""
+    return ascan.low_pass(samples, sample_spacing_m, config.cutoff_length_m,
+                          config.filter_order)
 
 
 def track_many(
