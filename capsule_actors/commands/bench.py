@@ -12,7 +12,7 @@ import argparse
 
 from capsule_actors.cli import import_optional
 
-TARGETS: tuple[str, ...] = ("runtime", "plan", "control", "serve")
+TARGETS: tuple[str, ...] = ("runtime", "plan", "control", "serve", "sim")
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
