@@ -110,3 +110,24 @@ def test_uncertainty_adds_what_is_common_to_every_pose() -> None:
     assert u["fiber_offset_std_m"] > 60e-6  # > twice the 30 um target: the pig's budget
     still = uncertainty(fit, {"refractive_index": 1.0}, 1.0e-3, 40.0)
     assert still["fiber_offset_std_m"] == pytest.approx(5e-6)
+
+
+def test_standard_error_leaves_out_poses_aimed_past_the_cloud() -> None:
+    """As on the phantom --quick run (seed 3): 4 of 8 poses aimed past the
+    cloud's edge; their rays only come nearest to it, at offsets that say
+    nothing about d_tip. Measured there: spread 43 um with them, 9.6 without."""
+    rng = np.random.default_rng(50)
+    e, cloud = _bowl_cloud(rng)
+    tip, axis, d = _poses(e, rng, n=4)
+    measured = d + 0.3e-3 + rng.normal(0, 5e-6, d.size)
+    # Straight down 0.6 mm beyond the cloud's edge (it ends at 2.5 mm): the
+    # nearest approach is level with the edge; place it at -0.3 mm +- 0.2 mm.
+    far = np.array([[3.1e-3, 0.0, -3e-3], [-3.1e-3, 0.3e-3, -3e-3],
+                    [0.2e-3, 3.1e-3, -3e-3], [-0.3e-3, -3.1e-3, -3e-3]])
+    edge_z = np.array([cloud[np.argmin(np.linalg.norm(cloud[:, :2] - f[:2], axis=1)), 2]
+                       for f in far])
+    d_far = edge_z - far[:, 2] + 0.3e-3 + np.array([-0.2e-3, 0.2e-3, -0.1e-3, 0.1e-3])
+    fit = fit_fiber_offset(np.vstack([tip, far]), np.vstack([axis, np.tile([0, 0, 1.0], (4, 1))]),
+                           np.concatenate([measured, d_far]), cloud)
+    assert fit.ok, fit.reason
+    assert fit.pose_spread_m < 12e-6, fit.pose_spread_m

@@ -43,6 +43,11 @@ MIN_POINTS = 3
 # ray crosses the pupillary capsule once there (the poses' scatter on the pig
 # is tens of um); further out a ray may meet another piece of the cloud.
 PER_POSE_WINDOW_M = 0.5e-3
+# A ray that meets the cloud passes within about the grid step of a point (25
+# um V-scan spacing); one aimed past the cloud's edge (6 of the phantom's 20
+# poses, 4 of the pig --quick's 8) only comes nearest to the edge, and its
+# "crossing" says nothing about d_tip: its scatter is left out.
+CROSSING_TOLERANCE_M = 50e-6
 MAX_POINTS = 100_000
 MAX_CLOUD = 20_000_000
 
@@ -70,7 +75,8 @@ class FiberOffsetFit:
     fiber_offset_std_m : float
         Standard error of ``fiber_offset_m`` from the poses' scatter: the
         spread of each pose's own best offset (its ray's crossing of the
-        cloud, within PER_POSE_WINDOW_M of the estimate) over sqrt(poses).
+        cloud, within PER_POSE_WINDOW_M of the estimate; poses whose ray
+        passes the cloud by are left out) over sqrt(poses).
         What is common to every pose (the index's scaling of the V-scan, the
         eye's displacement between the V-scan and the A-scans) is not in it.
     pose_spread_m : float
@@ -216,6 +222,9 @@ def _pose_scatter(grid: NDArray[np.float64], dist: NDArray[np.float64], best_m: 
                   ) -> tuple[float, float]:
     """(robust spread, standard error) of the poses' own best offsets near ``best_m``."""
     near = np.abs(grid - best_m) <= PER_POSE_WINDOW_M
+    crosses = dist[near].min(axis=0) <= CROSSING_TOLERANCE_M
+    if crosses.sum() >= MIN_POINTS:  # a ray past the cloud's edge has no crossing
+        dist = dist[:, crosses]
     own = grid[near][np.argmin(dist[near], axis=0)]
     # The std of the poses within 4 robust sigmas (the MAD alone is a poor
     # estimate from 20 poses), the grid's 10 um quantisation as a floor.
