@@ -7,7 +7,8 @@ Outputs
     ``fit_result_modeler`` (FitResult).
 Kinds
     ``pc_model``: the next ``params.volumes`` (default 1) Volumes whose ``seq``
-    is the request id are stitched in depth (:func:`stitch_in_depth`: deeper
+    is the request id are stitched in depth
+    (:func:`capsule_actors.imaging.stitching.stitch_in_depth`: deeper
     windows of a gel-filled eye) and calibrated as the imaging experiments do
     (:func:`capsule_actors.imaging.refraction.spatially_calibrate_vscan`: segmentation
     with the display's edge-bias correction when the Volume carries its scale,
@@ -40,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from capsule_actors.imaging.stitching import stitch_in_depth
 from capsule_actors.messages import Message, Volume
 from capsule_actors.procedure.machine import FitRequest, FitResult, f8_array, f8_bytes
 
@@ -49,26 +51,8 @@ MAX_VOLUMES = 8  # deeper volumes stitched for one pc_model fit
 MIN_MEDIUM_INDEX = 1.0 + 1e-6
 
 
-def stitch_in_depth(parts: list[Volume]) -> tuple[np.ndarray | None, str]:
-    """The volumes' voxels stacked in depth (the first's grid and origin), or
-    (None, reason). Each deeper volume contributes the voxels below what the
-    stack already covers; its offset is rounded to whole axial voxels (the Z
-    actuator's 1 um steps leave at most half a voxel of misregistration)."""
-    first = parts[0]
-    dz = float(first.voxel_size_m[2])
-    stack = [np.frombuffer(first.voxels, dtype=np.uint8).reshape(first.shape)]
-    n_z = first.shape[2]
-    for vol in parts[1:]:
-        if vol.shape[:2] != first.shape[:2] or tuple(vol.voxel_size_m) != \
-                tuple(first.voxel_size_m) or tuple(vol.origin_m[:2]) != tuple(first.origin_m[:2]):
-            return None, "the volumes have different lateral grids"
-        start = round((first.origin_m[2] + n_z * dz - vol.origin_m[2]) / dz)
-        if not 0 <= start <= vol.shape[2]:
-            return None, f"a deeper volume does not overlap the stack (offset {start} voxels)"
-        part = np.frombuffer(vol.voxels, dtype=np.uint8).reshape(vol.shape)[:, :, start:]
-        stack.append(part)
-        n_z += part.shape[2]
-    return (np.concatenate(stack, axis=2) if len(stack) > 1 else stack[0]), ""
+def _voxels(vol: Volume) -> np.ndarray:
+    return np.frombuffer(vol.voxels, dtype=np.uint8).reshape(vol.shape)
 
 
 def _ellipsoid_values(fit: Any) -> dict[str, Any]:
@@ -129,7 +113,8 @@ class Modeler:
         )
 
         empty = np.zeros((0, 3))
-        voxels, why = stitch_in_depth(parts)
+        voxels, why = stitch_in_depth([_voxels(v) for v in parts],
+                                      [v.voxel_size_m for v in parts], [v.origin_m for v in parts])
         if voxels is None:
             return False, f"stitching: {why}", {}, empty
         first = parts[0]

@@ -80,7 +80,7 @@ SETPOINT_PERIOD_S = 0.01  # the controller's set-point period: credit for the fi
 # long enough for the tracker to have re-locked on fresh blocks.
 DROP_HOLD_S = 0.5
 DROP_HOLD_NS = round(DROP_HOLD_S * 1e9)
-HOLD_ON_DROP_TOPICS = ("ascan_raw", "ascan")
+HOLD_ON_DROP_TOPICS = ("ascan_raw", "ascan")  # the distance feedback's latest-value path
 
 
 class Supervisor:

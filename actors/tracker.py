@@ -10,8 +10,8 @@ Outputs
     metal tooltip after it; ``found`` False when the window search kept its
     previous value; ``stamp_ns`` is the A-scan's acquisition time. On a find
     also ``capsule_distance_m`` / ``lens_led``: the last layer of the
-    structure found (:func:`capsule_actors.lab.mapping.layer_edges`; the capsule
-    behind residual lens, the lens walked at ``refraction.LENS_INDEX``), the
+    structure found (:func:`capsule_actors.sensing.layers.layer_edges`; the capsule
+    behind residual lens, the lens walked at ``media.LENS_INDEX``), the
     surface the V-scan segmentation takes as the capsule.
 State
     :class:`capsule_actors.sensing.tracker.TrackerState`, the tracker config.
@@ -28,9 +28,9 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from capsule_actors.lab.mapping import layer_edges
 from capsule_actors.messages import AScanBlock, Distance, Message, f32_array
 from capsule_actors.procedure.machine import SensorConfig
+from capsule_actors.sensing.layers import layer_edges
 from capsule_actors.sensing.tracker import TrackerConfig, TrackerState, filtered, track
 
 

@@ -14,6 +14,13 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 
+def fiber_face(tip_m: ArrayLike, axis: ArrayLike, fiber_offset_m: float) -> NDArray[np.float64]:
+    """The fibre face ``tip + fiber_offset_m * axis``: the fibre end sits ``d_tip`` along
+    the shaft from the tooltip forward kinematics reports (paper Sec. IV-C).
+    ``tip_m`` and ``axis`` (unit) are (..., 3) in one frame."""
+    return np.asarray(tip_m, dtype=np.float64) + fiber_offset_m * np.asarray(axis, dtype=np.float64)
+
+
 def make_transform(rotation: ArrayLike, translation_m: ArrayLike) -> NDArray[np.float64]:
     """4x4 homogeneous transform from a 3x3 rotation and a translation (m)."""
     r = np.asarray(rotation, dtype=np.float64)

@@ -31,7 +31,7 @@ import numpy as np
 from capsule_actors.kinematics import JointLimits
 from capsule_actors.messages import JointCommand, JointState
 
-PA_PER_MMHG = 133.322387415
+PA_PER_MMHG = 133.322387415  # conventional millimetre of mercury
 LEVELS: tuple[str, ...] = ("info", "warn", "retract", "fault")
 _RANK = {name: i for i, name in enumerate(LEVELS)}
 ASCAN_PERIOD_S = 0.05  # ~20 Hz A-scans (paper Sec. VI-D)

@@ -35,6 +35,7 @@ import msgspec
 import numpy as np
 
 from capsule_actors.actors.steps import AWAITING_EYE, OPEN_LOOP
+from capsule_actors.actors.supervisor import HOLD_ON_DROP_TOPICS
 from capsule_actors.errors import DeviceError
 from capsule_actors.messages import (
     AScanBlock,
@@ -99,7 +100,6 @@ ACTOR_MODULE = "capsule_actors.actors"
 # ------------------------------------------------------------------ overflow events
 SUPERVISOR_SAFETY_INPUTS = ("joint_state", "distance", "distance_estimate", "pressure",
                             "switch_command", "switch_state")
-HOLD_ON_DROP_TOPICS = ("ascan_raw", "ascan")  # the distance feedback's latest-value path
 # The only drops the supervisor hears of (on the "overflow" topic): its own safety
 # inputs and the A-scan path into acquisition and tracker.
 OVERFLOW_EDGES = (*(f"{t}->supervisor" for t in SUPERVISOR_SAFETY_INPUTS),

@@ -320,7 +320,7 @@ async def _move_to_start(robot: BenchRobot, q0: np.ndarray, stage0: np.ndarray) 
 
 
 async def _prepare_iop(bench: BenchDrivers, scenario: Any) -> None:
-    from capsule_actors.drivers.protocols import PA_PER_MMHG
+    from capsule_actors.safety import PA_PER_MMHG
 
     iop: SerialIOP = bench.iop
     cfg = bench.devices.devices["iop"]

@@ -375,7 +375,6 @@ def parse_switch_frame(frame: bytes, expect_cmd: int, n_channels: int = SWITCH_C
 # ------------------------------------------------------------------- IOP (ASCII)
 
 IOP_START = b"$"
-PA_PER_MMHG = 133.322387415  # conventional millimetre of mercury
 IOP_TARGET_MAX_PA = 10_000  # ~75 mmHg: above any clinical infusion pressure
 IOP_READING_MIN_PA = -5_000  # gauge pressure; a reading below this is not plausible
 IOP_READING_MAX_PA = 20_000

@@ -35,10 +35,10 @@ from capsule_actors.calibration.refractive_index import (
     fit_refractive_index,
     fit_refractive_index_motion,
 )
+from capsule_actors.safety import ASCAN_PERIOD_S
 
 PIG = Path(__file__).resolve().parents[1] / "capsule_actors" / "data" / "pig.toml"
 N_GEL = 1.384
-ASCAN_PERIOD_S = 0.05  # 20 Hz
 SETTLE_S = 0.25
 PER_STEP = 30
 NOISE_M = 5.6e-6

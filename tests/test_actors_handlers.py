@@ -156,7 +156,7 @@ def _lens_ascan(seq, front_m, lens_m, capsule_m=30e-6):
 
 
 def test_tracker_reports_the_capsule_behind_lens_material():
-    from capsule_actors.imaging.refraction import LENS_INDEX
+    from capsule_actors.media import LENS_INDEX
 
     tr = Tracker(initial_distance_m=1e-3)
     tr.handle(SensorConfig(stamp_ns=0, refractive_index=1.333, fiber_offset_m=-0.3e-3,
@@ -183,24 +183,25 @@ def test_capsule_distances_drop_unresolved_lens_fronts():
     assert capsule_distances(rows)[1].tolist() == [True, True, True, False, True]
 
 
-def test_modeler_stitches_deeper_volumes_in_depth():
-    from capsule_actors.actors.modeler import stitch_in_depth
-
-    from capsule_actors.messages import Volume
+def test_deeper_volumes_stitch_in_depth():
+    from capsule_actors.imaging.stitching import stitch_in_depth
 
     dz = 10e-6
+    size = (1e-4, 1e-4, dz)
     deep = np.arange(4 * 3 * 20, dtype=np.uint8).reshape(4, 3, 20)
 
-    def vol(z0, k0):
-        return Volume(stamp_ns=0, seq=1, shape=(4, 3, 10), voxel_size_m=(1e-4, 1e-4, dz),
-                      origin_m=(0.0, 0.0, z0), z_actuator_m=z0,
-                      voxels=np.ascontiguousarray(deep[:, :, k0:k0 + 10]).tobytes())
+    def parts(*z0_k0):
+        return ([deep[:, :, k0:k0 + 10] for _, k0 in z0_k0], [size] * len(z0_k0),
+                [(0.0, 0.0, z0) for z0, _ in z0_k0])
 
-    stack, why = stitch_in_depth([vol(5e-3, 0), vol(5e-3 + 5 * dz + 0.4e-6, 5),
-                                  vol(5e-3 + 10 * dz, 10)])
+    stack, why = stitch_in_depth(*parts((5e-3, 0), (5e-3 + 5 * dz + 0.4e-6, 5),
+                                        (5e-3 + 10 * dz, 10)))
     assert why == "" and np.array_equal(stack, deep)
-    stack, why = stitch_in_depth([vol(5e-3, 0), vol(5e-3 + 12 * dz, 10)])
+    stack, why = stitch_in_depth(*parts((5e-3, 0), (5e-3 + 12 * dz, 10)))
     assert stack is None and "overlap" in why
+    vox, sizes, origins = parts((5e-3, 0), (5e-3 + 5 * dz, 5))
+    stack, why = stitch_in_depth(vox, sizes, [origins[0], (1e-4, 0.0, origins[1][2])])
+    assert stack is None and "lateral" in why
 
 
 def test_pc_modelling_images_deeper_while_the_capsule_runs_out_of_the_window():

@@ -12,12 +12,8 @@ from capsule_actors.drivers.sim.scenario import load_scenario
 
 from capsule_actors.geometry import Ellipsoid
 from capsule_actors.lab import cleaning_speed as cs
-from capsule_actors.lab.mapping import (
-    AxialCorrection,
-    axial_correction,
-    scene_from_scenario,
-    simulate_mapping,
-)
+from capsule_actors.lab.mapping import axial_correction, scene_from_scenario, simulate_mapping
+from capsule_actors.planning.axial_correction import AxialCorrection
 from capsule_actors.planning.cleaning import CleaningConfig, plan_cleaning
 from capsule_actors.planning.waypoints import WaypointConfig, generate_waypoints
 
@@ -98,7 +94,7 @@ def test_unresolved_finds_do_not_enter_the_correction(biased) -> None:
 
 
 def test_a_misread_offset_is_found_by_its_neighbours() -> None:
-    from capsule_actors.lab.mapping import consistent_offsets
+    from capsule_actors.planning.axial_correction import consistent_offsets
 
     g = np.array([[a, b] for a in np.linspace(0, 0.5, 9) for b in np.linspace(0, 0.5, 9)])
     rng = np.random.default_rng(1)

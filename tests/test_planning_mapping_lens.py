@@ -78,7 +78,8 @@ def test_layer_edges_find_the_capsule_behind_the_residual_lens(pig_scan) -> None
     from capsule_actors.drivers.sim.ascan_model import synthesize_ascan
     from capsule_actors.drivers.sim.eye import SURFACE_CAPSULE, SURFACE_RESIDUAL_LENS
 
-    from capsule_actors.lab.mapping import _fiber_rays, layer_edges
+    from capsule_actors.lab.mapping import _fiber_rays
+    from capsule_actors.sensing.layers import layer_edges
     from capsule_actors.sensing.tracker import TrackerState, track
 
     _, scene, world, q, _ = pig_scan

@@ -7,14 +7,18 @@ from typing import Any
 import numpy as np
 from capsule_actors.actors.steps.context import (
     OPEN_LOOP,
-    PLANNED_WINDOW_M,
     SETTLE_S,
     Script,
     StepContext,
 )
 from capsule_actors.actors.steps.poses import ROW_FRONT, scene
 
-from capsule_actors.lab.mapping import MIN_CORRECTION_POINTS, AxialCorrection, consistent_offsets
+from capsule_actors.geometry import fiber_face
+from capsule_actors.planning.axial_correction import (
+    MIN_CORRECTION_POINTS,
+    AxialCorrection,
+    consistent_offsets,
+)
 from capsule_actors.planning.cleaning import (
     CORRECTED_SENSITIVITY_RATE_PER_S,
     CORRECTED_SURFACE_SPEED_M_S,
@@ -22,6 +26,7 @@ from capsule_actors.planning.cleaning import (
     plan_cleaning,
 )
 from capsule_actors.planning.waypoints import WaypointConfig
+from capsule_actors.sensing.tracker import PLANNED_WINDOW_M
 
 
 def cleaning(ctx: StepContext) -> Script:
@@ -83,13 +88,13 @@ def cleaning(ctx: StepContext) -> Script:
 
 def _axial_correction(ctx: StepContext, capsule: Any) -> Any:
     """The scan's measured-minus-modelled fibre distance per waypoint on the current
-    model (:class:`capsule_actors.lab.mapping.AxialCorrection`), or None (no scan,
+    model (:class:`capsule_actors.planning.axial_correction.AxialCorrection`), or None (no scan,
     too few points, or ``axial_correction`` false in the config)."""
     rows = ctx.results.get("scan_rows")
     if rows is None or not ctx.config.get("axial_correction", True):
         return None
     offset = float(ctx.results.get("scan_fiber_offset_m", 0.0))
-    faces = rows[:, 0:3] + offset * rows[:, 3:6]
+    faces = fiber_face(rows[:, 0:3], rows[:, 3:6], offset)
     _, t = capsule.ray_intersect(faces, rows[:, 3:6])
     off = rows[:, ROW_FRONT] - t
     ok = np.isfinite(off)

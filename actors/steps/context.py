@@ -41,10 +41,6 @@ OPEN_LOOP = "open-loop comparison pass"  # procedure_status detail during that p
 SETTLE_S = 0.25  # inner loop (18 Hz) settles in ~50 ms; the tracker needs 2-3 A-scans
 DISTANCES_PER_POSE = 5  # median of 5 A-scans (0.25 s at 20 Hz)
 DISTANCE_WAIT_S = 2.0  # a pose whose tracker finds nothing for 2 s is skipped
-# Where the plan puts the tissue (1 mm stand-off), the model is good to a few
-# hundred um: search +-0.5 mm around it, clear of the fibre face (a window
-# reaching 0.2 mm locked onto the near-field signal: a false 200 um retract).
-PLANNED_WINDOW_M = 0.5e-3
 FRESH_ASCAN_S = 0.2  # after a switch echo: the first whole intraocular A-scans are in
 
 Script = Generator[Any, Any, tuple[bool, str, dict[str, Any]]]

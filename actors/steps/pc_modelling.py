@@ -6,16 +6,16 @@ import json
 
 from capsule_actors.actors.steps.context import Script, StepContext
 
-from capsule_actors.lab.experiments import MAX_EXTRA_VOLUMES, MAX_TRUNCATED_FRACTION
+from capsule_actors.imaging.stitching import MAX_EXTRA_VOLUMES, capsule_in_window, keeps_attempt
 from capsule_actors.procedure.machine import FitResult, f8_array
 
 
 def pc_modelling(ctx: StepContext) -> Script:
     """Step 2: V-scan, segmentation, Snell/Fermat correction, ellipsoid fit (Sec. IV-B).
 
-    As the imaging experiments do (:func:`capsule_actors.lab.experiments.spatial_calibration`):
+    The rule of :mod:`capsule_actors.imaging.stitching` (the lab's imaging study too):
     while the capsule's A-scans run out of the window in more than
-    ``MAX_TRUNCATED_FRACTION`` of its columns (what was found may be lens
+    ``stitching.MAX_TRUNCATED_FRACTION`` of its columns (what was found may be lens
     material with the capsule below the window: a gel-filled eye), the step
     images again with one more volume, the Z actuator half a window deeper
     each, and the modeller stitches them; a failed deeper attempt keeps the
@@ -36,10 +36,10 @@ def pc_modelling(ctx: StepContext) -> Script:
             break
         attempt = yield from ctx.fit("modeler", "pc_model", params=dict(params, volumes=k + 1),
                                      volume_z_m=zs)
-        if attempt.ok or res is None or not res.ok:
+        if keeps_attempt(None if res is None else res.ok, attempt.ok):
             res = attempt
-        if res.ok and json.loads(res.values_json).get(
-                "capsule_truncated_fraction", 0.0) <= MAX_TRUNCATED_FRACTION:
+        if res.ok and capsule_in_window(json.loads(res.values_json).get(
+                "capsule_truncated_fraction", 0.0)):
             break
     yield from ctx.switch_to(1)
     assert res is not None

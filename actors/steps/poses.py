@@ -8,17 +8,17 @@ from typing import Any
 import numpy as np
 from capsule_actors.actors.steps.context import (
     FRESH_ASCAN_S,
-    PLANNED_WINDOW_M,
     SETTLE_S,
     StepContext,
     median_distance,
 )
 
 from capsule_actors.geometry import Ellipsoid
-from capsule_actors.lab.mapping import capsule_resolved
 from capsule_actors.messages import Distance
 from capsule_actors.planning.scan_outward import model_offsets_m, transit_poses
 from capsule_actors.planning.waypoints import PupilAperture, WaypointConfig, generate_waypoints
+from capsule_actors.sensing.layers import capsule_resolved
+from capsule_actors.sensing.tracker import PLANNED_WINDOW_M
 
 
 def scene(ctx: StepContext) -> tuple[Any, Any]:
@@ -161,7 +161,7 @@ def capsule_distances(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     structure, behind residual lens material), so the A-scan distances fitted
     against it and turned into capsule points must be to the same surface:
     the last layer the tracker actor reports (``Distance.capsule_distance_m``).
-    As in the planner's mapping (:func:`capsule_actors.lab.mapping.simulate_mapping`):
+    The rule of :func:`capsule_actors.sensing.layers.capsule_resolved` (the lab's mapping too):
     when most poses see lens material in front of the capsule, the lens lines
     the bag, so a pose without it saw a lens front whose capsule was not
     resolved: not a capsule distance (False in the mask).

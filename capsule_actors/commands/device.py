@@ -195,7 +195,7 @@ async def _robot(driver: SerialRobot, args: argparse.Namespace) -> str:
 
 
 async def _iop(driver: SerialIOP, args: argparse.Namespace) -> str:
-    from capsule_actors.drivers.protocols import PA_PER_MMHG
+    from capsule_actors.safety import PA_PER_MMHG
 
     if args.action == "set":
         target_pa = args.mmhg * PA_PER_MMHG

@@ -34,9 +34,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.optimize import brentq
 
+from capsule_actors.safety import ASCAN_PERIOD_S
+
 OUTER_PERIOD_S = 0.1  # paper: the distance loop runs at 10 Hz
 INNER_BANDWIDTH_HZ = 18.0  # paper: motor PID bandwidth
-ASCAN_PERIOD_S = 0.05  # paper: ~20 Hz A-scans (100 lines averaged)
 # Measurement latency: half an A-scan of averaging (the mean age of the lines)
 # plus up to one A-scan period before the controller samples it.
 MEASUREMENT_DELAY_S = 1.5 * ASCAN_PERIOD_S

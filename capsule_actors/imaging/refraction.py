@@ -39,6 +39,7 @@ from scipy.optimize import least_squares
 
 from capsule_actors.geometry import Ellipsoid
 from capsule_actors.imaging.oct_display import DisplayScale
+from capsule_actors.media import LENS_INDEX
 
 BEAM_DIRECTION = np.array([0.0, 0.0, 1.0])
 # A sphere needs 4 points; a fit from a handful is too fragile to trust.
@@ -47,8 +48,6 @@ _OUTLIER_SIGMAS = 3.0
 _MAX_REFITS = 5
 # Refractive indices below 1 or absurdly high are programmer errors.
 _INDEX_RANGE = (1.0, 3.0)
-# Lens material (residual lens): paper Table II.
-LENS_INDEX = 1.40
 
 
 @dataclass(frozen=True)

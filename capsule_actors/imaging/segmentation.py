@@ -672,7 +672,7 @@ def truncated_fraction(layer: LayerPoints) -> float:
     lens material: the front seen is then another surface), or be an opaque
     layer whose decaying tail the window cuts off (the phantom's capsule near
     the window's bottom). One A-scan cannot tell the two apart; a caller that
-    can image deeper should (:func:`capsule_actors.lab.experiments.spatial_calibration`).
+    can image deeper should (:mod:`capsule_actors.imaging.stitching`).
     """
     if layer.truncated is None or layer.n_points == 0:
         return 0.0

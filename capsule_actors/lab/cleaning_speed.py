@@ -61,7 +61,7 @@ from capsule_actors.control.distance_control import (
 from capsule_actors.drivers.sim.ascan_model import synthesize_ascan
 from capsule_actors.drivers.sim.robot_model import ArmModel, ServoDesign, design_servo
 from capsule_actors.drivers.sim.tissue_motion import TissueMotion
-from capsule_actors.geometry import apply_rotation, apply_transform
+from capsule_actors.geometry import apply_rotation, apply_transform, fiber_face
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
 from capsule_actors.lab.mapping import MappingWorld
 from capsule_actors.planning.cleaning import CleaningConfig, time_sweep
@@ -184,7 +184,7 @@ def _true_fiber(q: NDArray[np.float64], plant: LoopPlant) -> tuple[NDArray, NDAr
     poses = forward_kinematics(q, w.params, plant.stage_m)
     axes = apply_rotation(w.oct_from_base, poses[..., :3, 2])
     axes = axes / np.linalg.norm(axes, axis=-1, keepdims=True)
-    faces = apply_transform(w.oct_from_base, poses[..., :3, 3]) + w.fiber_offset_m * axes
+    faces = fiber_face(apply_transform(w.oct_from_base, poses[..., :3, 3]), axes, w.fiber_offset_m)
     return faces, axes
 
 

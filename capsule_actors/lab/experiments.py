@@ -53,15 +53,20 @@ from capsule_actors.calibration.registration import (
 )
 from capsule_actors.drivers.sim.ascan_model import AScanConfig, synthesize_ascan
 from capsule_actors.drivers.sim.eye import EyeModel
-from capsule_actors.drivers.sim.scenario import MEDIUM_INDEX
 from capsule_actors.drivers.sim.vscan_model import ToolGeometry, VScanConfig, render_vscan
-from capsule_actors.geometry import apply_transform, invert_transform
+from capsule_actors.geometry import apply_transform, fiber_face, invert_transform
 from capsule_actors.imaging.capsule_model import (
     CapsulePrior,
     estimate_pupil,
     fit_capsule_ellipsoid,
 )
-from capsule_actors.imaging.refraction import LENS_INDEX, spatially_calibrate_vscan
+from capsule_actors.imaging.refraction import spatially_calibrate_vscan
+from capsule_actors.imaging.stitching import (
+    MAX_EXTRA_VOLUMES,
+    capsule_in_window,
+    keeps_attempt,
+    stitch_in_depth,
+)
 from capsule_actors.imaging.tooltip import detect_tooltip
 from capsule_actors.kinematics import (
     JointLimits,
@@ -70,7 +75,7 @@ from capsule_actors.kinematics import (
     inverse_kinematics,
 )
 from capsule_actors.lab.localization import LocalizationErrors, localization_errors
-from capsule_actors.lab.mapping import capsule_resolved, layer_edges
+from capsule_actors.media import LENS_INDEX, MEDIUM_INDEX
 from capsule_actors.planning.waypoints import (
     REGION_PUPILLARY,
     PupilAperture,
@@ -79,6 +84,7 @@ from capsule_actors.planning.waypoints import (
     generate_waypoints,
 )
 from capsule_actors.sensing import ascan
+from capsule_actors.sensing.layers import capsule_resolved, layer_edges
 from capsule_actors.sensing.tracker import TrackerConfig, TrackerState, track
 
 MEDIA: tuple[str, ...] = ("air", "gel", "water", "bss", "lens", "vitreous")
@@ -179,7 +185,7 @@ class _World:
         """True fibre face and direction (OCT frame) at true joints ``q``."""
         t = self.tool_in_oct(q)
         axis = t[:3, 2] / np.linalg.norm(t[:3, 2])
-        return t[:3, 3] + axis * self.fiber_offset_true_m, axis
+        return fiber_face(t[:3, 3], axis, self.fiber_offset_true_m), axis
 
     def ascan(self, q: NDArray[np.float64], rng: np.random.Generator):
         origin, axis = self.fiber_ray(q)
@@ -533,18 +539,10 @@ class _Setup:
                    0.5 * float(scenario.robot.tool_diameter_m), JointLimits(), fmin, fmax)
 
 
-# The posterior capsule of a gel-filled eye lies deeper (optically) than one
-# 9.4 mm window reaches with the cornea in view; the Z actuator then moves the
-# window down by half its depth per extra volume and the volumes are stitched
-# (shifts are whole axial pixels, so the voxel grids stay aligned; the
-# actuator's resolution is ~1 um). At most this many extra volumes.
-MAX_EXTRA_VOLUMES = 3
-# A posterior capsule whose A-scans run out of the window in more than this
-# share of its columns may be another surface (lens material whose capsule
-# lies deeper: measured on the pig in gel, 95 % of the "capsule" columns were
-# the lens front with the capsule below the window): one volume deeper is
-# taken. A few columns may touch the window's end by speckle.
-MAX_TRUNCATED_FRACTION = 0.05
+# Deeper volumes: the Z actuator moves the window down by half its depth per
+# extra volume (whole axial pixels, so the voxel grids stay aligned; the
+# actuator's resolution is ~1 um), stitched and retried by the product's rule
+# (capsule_actors.imaging.stitching).
 
 
 def _stitched_vscan(world: _World, setup: _Setup, n_extra: int,
@@ -555,11 +553,13 @@ def _stitched_vscan(world: _World, setup: _Setup, n_extra: int,
     first = render_vscan(world.eye, None, cfg, setup.z_actuator_m, rng)
     vox = np.asarray(first.voxel_size_m)
     shift = int(0.5 * cfg.depth_range_m / vox[2])
-    parts = [first.voxels]
-    for k in range(1, n_extra + 1):
-        nxt = render_vscan(world.eye, None, cfg, setup.z_actuator_m + k * shift * vox[2], rng)
-        parts.append(nxt.voxels[:, :, -shift:])
-    return np.concatenate(parts, axis=2), first.voxel_size_m, first.origin_m, first.display
+    parts = [first] + [render_vscan(world.eye, None, cfg,
+                                    setup.z_actuator_m + k * shift * vox[2], rng)
+                       for k in range(1, n_extra + 1)]
+    voxels, why = stitch_in_depth([p.voxels for p in parts], [p.voxel_size_m for p in parts],
+                                  [p.origin_m for p in parts])
+    assert voxels is not None, why  # one grid, offsets of whole voxels
+    return voxels, first.voxel_size_m, first.origin_m, first.display
 
 
 def spatial_calibration(world: _World, setup: _Setup, refractive_index: float,
@@ -581,9 +581,9 @@ def spatial_calibration(world: _World, setup: _Setup, refractive_index: float,
         voxels, vox, origin, display = _stitched_vscan(world, setup, k, rng)
         attempt = spatially_calibrate_vscan(voxels, vox, origin, setup.cornea_index,
                                             refractive_index, display=display)
-        if attempt.ok or cal is None or not cal.ok:
+        if keeps_attempt(None if cal is None else cal.ok, attempt.ok):
             cal, n_extra = attempt, k
-        if cal.ok and cal.capsule_truncated_fraction <= MAX_TRUNCATED_FRACTION:
+        if cal.ok and capsule_in_window(cal.capsule_truncated_fraction):
             break
     assert cal is not None
     if not cal.ok:

@@ -16,8 +16,8 @@ At each waypoint the window-search tracker (:mod:`capsule_actors.sensing.tracker
 is started at the distance the model predicts (+-0.5 mm) and run over
 A-scans until three find the tissue (the procedure's protocol); where the
 structure found is lens material lining the bag, its last layer is the
-capsule (:func:`layer_edges`). The capsule point is then estimated with
-the paper's Eq. (tissueEst): ``p = tip + z (d_tip + d)`` from the planner's
+capsule (:func:`capsule_actors.sensing.layers.layer_edges`). The capsule point is then
+estimated with the paper's Eq. (tissueEst): ``p = tip + z (d_tip + d)`` from the planner's
 forward kinematics and registration. Its localisation error is the
 Euclidean distance to the true capsule surface
 (:attr:`~capsule_actors.drivers.sim.eye.EyeModel.capsule_surface`: the ellipsoid, or the
@@ -56,18 +56,19 @@ from numpy.typing import ArrayLike, NDArray
 
 from capsule_actors.drivers.sim.ascan_model import AScanConfig, synthesize_ascan
 from capsule_actors.drivers.sim.eye import EyeModel
-from capsule_actors.geometry import Ellipsoid, apply_rotation, apply_transform
+from capsule_actors.geometry import Ellipsoid, apply_rotation, apply_transform, fiber_face
 from capsule_actors.imaging.capsule_model import (
     CapsuleFit,
     CapsulePrior,
     fit_capsule_ellipsoid,
     update_capsule_fit,
 )
-from capsule_actors.imaging.refraction import LENS_INDEX
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
+from capsule_actors.planning.axial_correction import MIN_CORRECTION_POINTS, AxialCorrection
 from capsule_actors.planning.waypoints import REGION_EQUATORIAL, REGION_PUPILLARY, PupilAperture
-from capsule_actors.sensing import ascan
-from capsule_actors.sensing.tracker import TrackerConfig, TrackerState, track
+from capsule_actors.safety import ASCAN_PERIOD_S
+from capsule_actors.sensing.layers import capsule_resolved, layer_edges
+from capsule_actors.sensing.tracker import PLANNED_WINDOW_M, TrackerConfig, TrackerState, track
 
 VSCAN_SIGMA_M = 42e-6  # paper Table III: RMS error after spatial calibration
 VSCAN_SPACING_M = 0.1e-3  # 100 um between transpupillary capsule points (V-scan step 50 um)
@@ -306,7 +307,7 @@ def _fiber_rays(q: NDArray[np.float64], params: KinematicParams, oct_from_base: 
                 stage_m: NDArray, fiber_offset_m: float) -> tuple[NDArray, NDArray]:
     poses = forward_kinematics(q, params, stage_m)
     axes = apply_rotation(oct_from_base, poses[:, :3, 2])
-    faces = apply_transform(oct_from_base, poses[:, :3, 3]) + fiber_offset_m * axes
+    faces = fiber_face(apply_transform(oct_from_base, poses[:, :3, 3]), axes, fiber_offset_m)
     return faces, axes
 
 
@@ -314,124 +315,9 @@ def _fiber_rays(q: NDArray[np.float64], params: KinematicParams, oct_from_base: 
 # (actors/steps/poses.py): the tracker re-centred on the planned distance with a
 # +-0.5 mm window, A-scans until ``FOUND_PER_WAYPOINT`` found the tissue or
 # ``MAX_ASCANS_PER_WAYPOINT`` (2 s at 20 Hz) passed; the median is used.
-PLANNED_WINDOW_M = 0.5e-3
-ASCAN_PERIOD_S = 0.05  # 100 lines at 2 kHz
 FOUND_PER_WAYPOINT = 3
 MAX_ASCANS_PER_WAYPOINT = 40
-# Layers of one structure along an A-scan (residual lens material lining the
-# capsule): samples of the low-passed signal below the tracker's threshold
-# for fewer than _BRIDGE_SAMPLES do not end it (speckle dips); it is at most
-# _MAX_STRUCTURE_M long (optical). A thin bright layer at its end (the
-# posterior capsule behind the lens) is looked for in its last _TAIL_M and
-# counts when its peak exceeds _TAIL_RATIO x the median and the maximum of
-# the structure's first _TAIL_M (an opaque layer, the phantom's capsule, is
-# brightest at its front and decays). Measured on the pig A-scans: lens
-# ~30-45, capsule peak ~100-250, noise floor 1 (so 2x leaves room for the
-# lens speckle after the 40 um low-pass). Same rule as the V-scan
-# segmentation's "last layer of a structure".
-_BRIDGE_SAMPLES = 3
-_MAX_STRUCTURE_M = 2.0e-3
-_TAIL_M = 75e-6
-_TAIL_RATIO = 2.0
 EDGE_MODES = ("capsule", "first")
-
-
-def capsule_resolved(found: ArrayLike, lens_led: ArrayLike) -> NDArray[np.bool_]:
-    """Which finds are capsule distances, given which were led by lens material.
-
-    When most finds show lens material in front of the capsule, the lens lines
-    the bag, so a find without it is a lens front whose capsule was not
-    resolved (a long oblique path through the layer): not a capsule distance.
-    Otherwise (no residual lens, or only a few fragments) every find is one.
-    """
-    f = np.asarray(found, dtype=bool)
-    led = f & np.asarray(lens_led, dtype=bool)
-    return led if 2 * int(led.sum()) > int(f.sum()) else f.copy()
-
-
-@dataclass(frozen=True)
-class LayerEdges:
-    """Edges of the structure an A-scan found (optical distances from the fibre face, m).
-
-    ``front_m`` its first rising edge (what the tracker follows); ``last_m``
-    the rising edge of its last layer (the capsule behind lens material;
-    equal to ``front_m`` when the structure has one layer); ``lens_led``
-    whether a weaker layer leads into it.
-    """
-
-    front_m: float
-    last_m: float
-    lens_led: bool
-
-    def capsule_distance_m(self, hint_optical_m: float, medium_index: float) -> float:
-        """Physical distance to the capsule for the tracker find at ``hint_optical_m``:
-        the medium walked at ``medium_index``, a leading lens layer at
-        :data:`~capsule_actors.imaging.refraction.LENS_INDEX`."""
-        d = hint_optical_m / medium_index
-        if self.lens_led:
-            d += max(self.last_m - hint_optical_m, 0.0) / LENS_INDEX
-        return d
-
-
-def layer_edges(samples: ArrayLike, sample_spacing_m: float, optical_hint_m: float,
-                config: TrackerConfig,
-                low_passed: NDArray[np.float64] | None = None) -> LayerEdges | None:
-    """The structure at ``optical_hint_m`` (a tracker find) and its front and last layer.
-
-    The structure is the run of the low-passed A-scan above the tracker's
-    threshold that contains (or starts just after) the hint. ``None`` when
-    there is none. ``low_passed``: the tracker's filtered A-scan
-    (:func:`capsule_actors.sensing.tracker.filtered`) when the caller has it.
-    """
-    raw = ascan.as_ascan(samples)
-    dz = float(sample_spacing_m)
-    lp = (ascan.low_pass(raw, dz, config.cutoff_length_m, config.filter_order)
-          if low_passed is None else low_passed)
-    if lp.shape != raw.shape:
-        raise ValueError(f"low_passed: expected shape {raw.shape}, got {lp.shape}")
-    thr = ascan.noise_floor(raw, config.tail_fraction) * config.gain
-    above = lp > thr
-    n = raw.size
-    k = int(np.clip(round(optical_hint_m / dz), 0, n - 1))
-    if not above[k]:
-        nxt = np.flatnonzero(above[k:k + _BRIDGE_SAMPLES + 4])
-        if nxt.size == 0:
-            return None
-        k += int(nxt[0])
-    lo = k
-    while lo > 0:  # back to the structure's front (across short dips)
-        prev = above[max(0, lo - 1 - _BRIDGE_SAMPLES):lo]
-        if not prev.any():
-            break
-        lo = max(0, lo - 1 - _BRIDGE_SAMPLES) + int(np.flatnonzero(prev)[0])
-    cap = lo + round(_MAX_STRUCTURE_M / dz)
-    hi = k
-    while hi < min(n - 1, cap):
-        ahead = above[hi + 1:hi + 2 + _BRIDGE_SAMPLES]
-        if not ahead.any():
-            break
-        hi = hi + 1 + int(np.flatnonzero(ahead)[-1])
-    g = ascan.slope(lp, dz)
-    e = max(1, round(config.edge_half_width_m / dz))
-
-    def edge_before(i: int) -> float:
-        a, b = max(0, i - e), min(n, i + 1)
-        j = a + int(np.argmax(g[a:b]))
-        if not 0 < j < n - 1:
-            return j * dz
-        den = g[j - 1] - 2.0 * g[j] + g[j + 1]
-        off = float(np.clip(0.5 * (g[j - 1] - g[j + 1]) / den, -0.5, 0.5)) if den < 0 else 0.0
-        return (j + off) * dz
-
-    front = edge_before(min(n - 1, lo + e // 2))
-    t = max(2, round(_TAIL_M / dz))
-    if hi - lo + 1 < 2 * t:
-        return LayerEdges(front, front, False)
-    head = lp[lo:lo + t]
-    tail_peak = lo + (hi - t + 1 - lo) + int(np.argmax(lp[hi - t + 1:hi + 1]))
-    if lp[tail_peak] > _TAIL_RATIO * float(np.median(head)) and lp[tail_peak] > float(head.max()):
-        return LayerEdges(front, edge_before(tail_peak), True)
-    return LayerEdges(front, front, False)
 
 
 def simulate_mapping(
@@ -467,8 +353,9 @@ def simulate_mapping(
         distance the model predicts (it grows by the tracker's rule on a miss).
     edge : ``"capsule"`` | ``"first"``
         Which edge is the capsule point: the last layer of the structure
-        found (the capsule behind residual lens, :func:`layer_edges`; the
-        lens layer walked at ``refraction.LENS_INDEX``), or the tracker's
+        found (the capsule behind residual lens,
+        :func:`~capsule_actors.sensing.layers.layer_edges`; the
+        lens layer walked at ``media.LENS_INDEX``), or the tracker's
         first surface (the old behaviour).
     arrival_s, eye_offset_m : optional
         Tissue motion during the scan: the time (s) the arm reaches each
@@ -558,65 +445,6 @@ def simulate_mapping(
     return MappingResult(points_in_oct_m=points, found=found, error_m=err, region=reg,
                          n_ascans=n_ascans, lens_led=lens_led, unresolved=unresolved,
                          front_distance_m=front)
-
-
-@dataclass(frozen=True)
-class AxialCorrection:
-    """Measured minus modelled distance to the first tissue surface along the beam.
-
-    At each scanned waypoint ``aims_rad`` (k, 2) ``(theta1, theta2)`` the
-    tracker measured the distance to the tissue it follows (the residual lens
-    where it lines the bag); ``offset_m`` (k,) is that minus the distance the
-    capsule model predicts along the same planned axis. Added to a pose's
-    ``d3`` it moves the tip along the beam so that the stand-off is measured
-    to the tissue, not the model: what remains for the distance loop is the
-    interpolation error between waypoints and the motion of the eye.
-    :meth:`at` interpolates linearly between the waypoints (Delaunay, in
-    joint angles) and takes the nearest waypoint outside their hull.
-    """
-
-    aims_rad: NDArray[np.float64]
-    offset_m: NDArray[np.float64]
-
-    def at(self, aims_rad: ArrayLike) -> NDArray[np.float64]:
-        from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
-
-        a = np.asarray(aims_rad, dtype=np.float64)
-        if a.ndim != 2 or a.shape[1] != 2:
-            raise ValueError(f"aims_rad: expected (m, 2), got {a.shape}")
-        out = LinearNDInterpolator(self.aims_rad, self.offset_m)(a)
-        miss = ~np.isfinite(out)
-        if np.any(miss):
-            out[miss] = NearestNDInterpolator(self.aims_rad, self.offset_m)(a[miss])
-        return np.asarray(out, dtype=np.float64)
-
-
-MIN_CORRECTION_POINTS = 4
-# A measured offset is an outlier when it differs from the median of its
-# nearest waypoints (in joint angles) by more than _OUTLIER_MADS robust
-# sigmas of those differences and by more than _OUTLIER_FLOOR_M (neighbours
-# 3 deg apart at 60-75 deg incidence differ by ~0.1-0.2 mm along the beam;
-# the misread that motivated this was 1.3 mm, see docs/planning.md).
-_NEIGHBOURS = 6
-_OUTLIER_MADS = 5.0
-_OUTLIER_FLOOR_M = 0.25e-3
-
-
-def consistent_offsets(aims_rad: ArrayLike, offset_m: ArrayLike) -> NDArray[np.bool_]:
-    """Which offsets agree with their neighbours (for scans that cannot mark a
-    find unresolved, e.g. the procedure's distances without A-scans)."""
-    from scipy.spatial import cKDTree
-
-    a = np.asarray(aims_rad, dtype=np.float64)
-    o = np.asarray(offset_m, dtype=np.float64)
-    if a.ndim != 2 or a.shape[1] != 2 or o.shape != (a.shape[0],):
-        raise ValueError(f"aims_rad, offset_m: expected (k, 2), (k,); got {a.shape}, {o.shape}")
-    if len(o) <= _NEIGHBOURS:
-        return np.ones(len(o), dtype=bool)
-    _, idx = cKDTree(a).query(a, k=_NEIGHBOURS + 1)
-    r = o - np.median(o[idx[:, 1:]], axis=1)
-    scale = 1.4826 * float(np.median(np.abs(r - np.median(r))))
-    return np.abs(r) <= max(_OUTLIER_MADS * scale, _OUTLIER_FLOOR_M)
 
 
 def axial_correction(scene: PlanningScene, q: ArrayLike, mapping: MappingResult,
@@ -718,18 +546,13 @@ def refit_with_mapping(
 __all__ = [
     "REGION_EQUATORIAL",
     "REGION_PUPILLARY",
-    "AxialCorrection",
-    "LayerEdges",
     "MappingResult",
     "MappingWorld",
     "ModellingError",
     "PlanningScene",
     "SimulatedRegistration",
     "axial_correction",
-    "capsule_resolved",
-    "consistent_offsets",
     "eye_motion",
-    "layer_edges",
     "refit_with_mapping",
     "scene_from_scenario",
     "simulate_mapping",

@@ -486,7 +486,7 @@ def plan_cleaning(
     ``axial_correction`` (optional): maps aims ``(m, 2)`` ``(theta1, theta2)``
     to a ``d3`` offset (m) added to the model's insertion -- the measured
     minus modelled tissue distance of the scan
-    (:class:`capsule_actors.lab.mapping.AxialCorrection`), so the feed-forward
+    (:class:`capsule_actors.planning.axial_correction.AxialCorrection`), so the feed-forward
     holds the stand-off to the tissue the scan saw. Samples the offset
     pushes out of the joint limits leave the region (eroded like any other).
 

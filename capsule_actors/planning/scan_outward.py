@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from capsule_actors.geometry import fiber_face
 from capsule_actors.kinematics import JointLimits
 from capsule_actors.planning.tour import JOINT_WEIGHTS, Tour, joint_costs, path_cost, solve_local
 
@@ -406,7 +407,7 @@ def model_offsets_m(model: Any, tips_m: ArrayLike, axes: ArrayLike, fiber_offset
     tips = np.asarray(tips_m, dtype=np.float64).reshape(-1, 3)
     ax = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
     d = np.asarray(fiber_distances_m, dtype=np.float64).reshape(-1)
-    _, t = model.ray_intersect(tips + fiber_offset_m * ax, ax)
+    _, t = model.ray_intersect(fiber_face(tips, ax, fiber_offset_m), ax)
     return np.asarray(d - np.asarray(t, dtype=np.float64), dtype=np.float64)
 
 

@@ -37,6 +37,10 @@ from numpy.typing import ArrayLike, NDArray
 from capsule_actors.sensing import ascan
 
 Method = Literal["edge", "threshold", "none"]
+# Where a plan puts the tissue (1 mm stand-off) the model is good to a few
+# hundred um: search +-0.5 mm around it, clear of the fibre face (a window
+# reaching 0.2 mm locked onto the near-field signal: a false 200 um retract).
+PLANNED_WINDOW_M = 0.5e-3
 
 
 @dataclass(frozen=True)

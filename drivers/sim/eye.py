@@ -61,6 +61,7 @@ from capsule_actors.drivers.sim.optics import (
 from numpy.typing import ArrayLike, NDArray
 
 from capsule_actors.geometry import Ellipsoid, apply_rotation, apply_transform, transform_from_euler
+from capsule_actors.media import AIR_INDEX, LENS_INDEX
 
 # Surface codes used in traces; index into SURFACE_NAMES.
 SURFACE_NONE = 0
@@ -73,9 +74,6 @@ SURFACE_TOOL = 6
 SURFACE_NAMES: tuple[str, ...] = (
     "none", "cornea_outer", "cornea_inner", "iris", "residual_lens", "capsule", "tool",
 )
-AIR_INDEX = 1.0
-# Refractive index of (residual) lens material: paper Table II nominal value.
-LENS_INDEX = 1.40
 # Self-intersection guard after a hit (1 nm, far below any feature size).
 _T_MIN_M = 1e-9
 MAX_TRACE_EVENTS = 12

@@ -46,14 +46,11 @@ from numpy.typing import NDArray
 from capsule_actors.errors import ScenarioError
 from capsule_actors.geometry import apply_transform, invert_transform, transform_from_euler
 from capsule_actors.kinematics import KinematicParams
+from capsule_actors.media import MEDIUM_INDEX
+from capsule_actors.safety import PA_PER_MMHG
 
-PA_PER_MMHG = 133.322387415  # conventional millimetre of mercury (same as protocols.py)
 EYE_KINDS: tuple[str, ...] = ("phantom", "pig")
 CAPSULE_SHAPES: tuple[str, ...] = ("ellipsoid", "lens")  # same as eye.CAPSULE_SHAPES
-# Paper Table II, nominal refractive indices (vitreous: 1.3345-1.336, midpoint 1.335).
-MEDIUM_INDEX: dict[str, float] = {
-    "air": 1.000, "gel": 1.384, "water": 1.333, "bss": 1.3345, "lens": 1.40, "vitreous": 1.335,
-}
 CUSTOM_MEDIUM = "custom"  # name used when the file gives medium_index instead of medium
 MAX_VOLUME_VOXELS = 128 * 1024 * 1024  # 128 MiB of uint8 per V-scan is the rendering cap
 # The built-in scenarios are ~5 KiB; a file 200x that is not a scenario (or is a mistake).

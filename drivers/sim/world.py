@@ -49,7 +49,7 @@ from capsule_actors.drivers.sim.truth import AScanTruth, VolumeTruth
 from numpy.typing import NDArray
 
 from capsule_actors.errors import DeviceDisconnected
-from capsule_actors.geometry import apply_rotation
+from capsule_actors.geometry import apply_rotation, fiber_face
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
 from capsule_actors.messages import JointState
 
@@ -275,10 +275,11 @@ class SimWorld:
         return self._oct_from_base @ base_from_tool
 
     def true_fiber_ray(self, t_s: float | None = None) -> tuple[NDArray, NDArray]:
-        """Fibre face and axis in the OCT frame: tooltip + fiber_offset * tool z (Eq. 4)."""
+        """Fibre face and axis in the OCT frame: the product's
+        :func:`capsule_actors.geometry.fiber_face` on the true pose."""
         h = self.true_oct_from_tool(t_s)
         axis = h[:3, 2] / np.linalg.norm(h[:3, 2])
-        return h[:3, 3] + self.scenario.noise.fiber_offset_m * axis, axis
+        return fiber_face(h[:3, 3], axis, self.scenario.noise.fiber_offset_m), axis
 
     def true_surface(self, t_s: float | None = None) -> tuple[float, float, str]:
         """Hidden truth: what the fibre looks at, ``(distance_m, optical_m, surface)``.
