@@ -135,6 +135,9 @@ class Monitor:
     # The service (capsule_actors.service): the operator's commands, a receive
     # stream of OperatorCommand built by the service; None: the simulated operator.
     operator_commands: Any = None
+    # Sim only, for evaluation: the truth monitor (drivers/sim/truth_monitor.py),
+    # sampled from the robot's poll, told of safety events and steps.
+    truth_monitor: Any = None
 
     def count_error(self, device: str) -> None:
         self.device_errors[device] = self.device_errors.get(device, 0) + 1
@@ -352,6 +355,8 @@ def _robot_driver(robot: Any, monitor: Monitor):
                 await ctx.publish(state)
             except (DeviceError, TimeoutError):
                 monitor.count_error("robot.read")
+            if monitor.truth_monitor is not None:  # evaluation only; reads the world
+                monitor.truth_monitor.sample_to(ctx.now_ns())
             t_ns += period_ns
             await ctx.clock.sleep_until(max(t_ns, ctx.now_ns()))
 
@@ -518,6 +523,8 @@ def _monitor_driver(monitor: Monitor):
                 monitor.safety_events.append(msg)
                 monitor.event_truths.append(monitor.truth_probe() if monitor.truth_probe
                                             else None)
+                if monitor.truth_monitor is not None:
+                    monitor.truth_monitor.on_safety_event(msg.stamp_ns, msg.level, msg.reason)
                 if msg.level == "fault" and not monitor.faulted:
                     monitor.faulted = True
                     monitor.fault_reason = f"{msg.reason}: {msg.detail}"
@@ -527,6 +534,8 @@ def _monitor_driver(monitor: Monitor):
                 monitor.step_reports.append(msg)
             elif topic == "procedure_status":
                 monitor.status = msg
+                if monitor.truth_monitor is not None:
+                    monitor.truth_monitor.on_step(msg.stamp_ns, msg.step)
                 cleaning_active = msg.step == "cleaning" and msg.distance_guarded
                 scanning = msg.step == "equatorial_scan" and msg.distance_guarded
                 spans = monitor.scan_spans

@@ -54,6 +54,21 @@ def test_clean_run_completes_and_calibrates(clean_run):
     assert abs(summary["refractive_index"] - 1.0) < 0.01
     assert not summary["faulted"]
     assert out.stat().st_size > 0
+    truth = summary["truth"]  # every 10 ms of the run, whole instrument vs every tissue
+    assert truth["samples"] >= 0.99 * summary["simulated_s"] / 0.01
+    assert not truth["contact"] and truth["unnoticed_unsafe_s"] == 0
+    assert truth["min_distance_um"] > 250
+
+
+def test_events_show_the_truth_monitor(clean_run):
+    from capsule_actors.commands._timeline import timeline
+
+    _, summary, out = clean_run
+    entries = timeline(read_recording(out))
+    kinds = [e.kind for e in entries]
+    assert "truth:min" in kinds
+    assert kinds[-1] == "truth:verdict"
+    assert entries[-1].text.startswith("safe; unnoticed unsafe 0.00 s")
 
 
 def test_recording_replays_byte_for_byte(clean_run):
@@ -105,6 +120,9 @@ def test_injected_fault_makes_the_supervisor_react(tmp_path, fault, expected_eve
     assert code == expected_code, summary.get("safety_events")
     assert expected_events <= _events(summary), summary.get("safety_events")
     assert summary["faulted"] == faulted
+    # The truth monitor: no contact, never below the retract threshold unnoticed.
+    assert not summary["truth"]["contact"], summary["truth"]
+    assert summary["truth"]["unnoticed_unsafe_s"] == 0, summary["truth"]
     if fault.startswith("second_tissue"):
         assert abs(summary["refractive_index"] - 1.0) < 0.01
     if "reflectivity=3" in fault:

@@ -172,8 +172,47 @@ def timeline(rec: Recording) -> list[Event]:
         text = f"{topic} -> {subscriber}: {total} dropped in all"
         event = Event((end_time_ns - t0) / 1e9, "runtime", "drop", text)
         out.append((end_time_ns, len(out), event))
+    out += _truth_entries(rec, t0, end_time_ns)
     out.sort(key=lambda t: (t[0], t[1]))
     return [e for _, _, e in out]
+
+
+TRUTH_METADATA = "capsule_actors.truth"  # written by `capsule-actors run` (simulated runs)
+
+
+def _truth_entries(rec: Recording, t0: int, end_ns: int) -> list[tuple[int, int, Event]]:
+    """The truth monitor's findings (simulated runs): its minimum, every unnoticed
+    unsafe span, and its verdict at the end. Evaluation, not a decision of the run."""
+    meta = rec.metadata.get(TRUTH_METADATA)
+    if not meta:
+        return []
+    try:
+        s = json.loads(meta.get("summary", ""))
+        world_ns = int(s["world_start_ns"])
+    except (ValueError, KeyError, TypeError):
+        return [(end_ns, 1 << 62, Event((end_ns - t0) / 1e9, "truth monitor", "truth",
+                                        "unreadable truth summary"))]
+    if not s.get("samples"):
+        return []
+
+    def at(t_s: float, order: int, kind: str, text: str) -> tuple[int, int, Event]:
+        ns = world_ns + round(t_s * 1e9)
+        return ns, (1 << 62) + order, Event((ns - t0) / 1e9, "truth monitor", kind, text)
+
+    out = [at(s["min_at_s"], 0, "truth:min",
+              f"true minimum {s['min_distance_um']:.0f} um ({s['min_part']} to "
+              f"{s['min_tissue']})")]
+    for k, span in enumerate(s.get("unnoticed_spans", [])):
+        out.append(at(span["start_s"], k + 1, "truth:unnoticed",
+                      f"below {s['retract_threshold_um']:.0f} um with no interlock in force "
+                      f"until {span['end_s']:.2f} s (min {span['min_distance_um']:.0f} um)"))
+    verdict = meta.get("verdict") or "safe"
+    out.append((end_ns, 1 << 63, Event((end_ns - t0) / 1e9, "truth monitor", "truth:verdict",
+                                       f"{verdict}; unnoticed unsafe "
+                                       f"{s['unnoticed_unsafe_s']:.2f} s, "
+                                       f"{s['samples']} samples every "
+                                       f"{s['sample_period_ms']:g} ms")))
+    return out
 
 
 def _cell(value: Any) -> Any:

@@ -1,7 +1,13 @@
 """``capsule-actors run``: a simulated procedure on the virtual clock, recorded to MCAP.
 
-Exit codes: 0 the procedure completed; 1 the supervisor faulted (unsafe run)
-or the procedure aborted; 2 bad input (scenario, fault spec, output path).
+Exit codes: 0 the procedure completed; 1 the supervisor faulted (unsafe run),
+the truth monitor found contact (true instrument-to-tissue distance <= 0) or
+any unnoticed unsafe time (truth below the supervisor's 0.25 mm retract
+threshold with no hold, retract or fault in force), or the procedure aborted;
+2 bad input (scenario, fault spec, output path). The summary's ``truth``
+block (``--json``: ``truth.*``, docs/safety.md) is the hidden truth, sampled
+every 10 ms: tube tip, fibre face and shaft against cornea, iris, capsule and
+residual lens.
 The recording is closed on every path (errors, faults, Ctrl-C) by the
 runtime; it replays with ``capsule-actors replay FILE --verify``. SIGINT
 (Ctrl-C) or SIGTERM stops the graph: the file gets its end-of-run metadata
@@ -178,6 +184,9 @@ def run(args: argparse.Namespace) -> int:
         return 128 + signum
     if outcome["faulted"]:
         raise UnsafeRun(f"supervisor fault: {outcome['fault_reason']} (recording {out})")
+    unsafe = truth_verdict(outcome["truth"])
+    if unsafe:
+        raise UnsafeRun(f"{unsafe} (truth monitor; recording {out})")
     if outcome["phase"] in ("running", "paused", "idle"):
         at = next((k for k, v in outcome["steps"].items() if v == "running"), "?")
         print(f"capsule-actors run: procedure did not finish within --duration "
@@ -236,6 +245,34 @@ def _start_live(args: argparse.Namespace) -> Any:
     return live
 
 
+def truth_metadata(monitor: Any) -> dict[str, dict[str, str]]:
+    """The truth monitor's summary as a recording metadata record (evaluation only:
+    no actor reads it, replay ignores it)."""
+    from capsule_actors.commands._timeline import TRUTH_METADATA
+
+    if monitor.truth_monitor is None:
+        return {}
+    summary = monitor.truth_monitor.summary()
+    return {TRUTH_METADATA: {"summary": json.dumps(summary, sort_keys=True),
+                             "verdict": truth_verdict(summary)}}
+
+
+def truth_verdict(truth: dict[str, Any]) -> str:
+    """Why the truth monitor calls a simulated run unsafe ("" when it does not):
+    contact (true distance <= 0) or any unnoticed unsafe time."""
+    if not truth.get("samples"):
+        return ""
+    where = (f"{truth['min_part']} to {truth['min_tissue']} at {truth['min_at_s']:.2f} s")
+    if truth["contact"]:
+        return f"contact: true distance {truth['min_distance_um']:.0f} um ({where})"
+    if truth["unnoticed_unsafe_s"] > 0:
+        return (f"{truth['unnoticed_unsafe_s']:.2f} s unnoticed below the "
+                f"{truth['retract_threshold_um']:.0f} um retract threshold, from "
+                f"{truth['first_unnoticed_s']:.2f} s (true minimum "
+                f"{truth['min_distance_um']:.0f} um, {where})")
+    return ""
+
+
 def _load_devices(path: str | None, faults: list[Any]) -> Any:
     """The ``--devices`` file (None without it); faults may target simulated devices only."""
     from capsule_actors.drivers.devices_config import load_devices
@@ -269,11 +306,13 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
     """
     import anyio
 
+    from capsule_actors.drivers.sim.truth_monitor import TruthMonitor
     from capsule_actors.drivers.sim.world import SimWorld
     from capsule_actors.errors import CapsuleError
     from capsule_actors.runtime.clock import VirtualClock, WallClock, run_virtual, run_wall
     from capsule_actors.runtime.graph import GraphError
     from capsule_actors.runtime.kernel import run_graph
+    from capsule_actors.safety import SafetyLimits
     from capsule_actors.wiring import Monitor, RunOptions, build_graph, preop_world
 
     monitor = Monitor()
@@ -292,6 +331,8 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
         if "registration" in available and "registration" not in skip:
             preop_world(world, monitor)
         monitor.truth_probe = lambda: world.ascan_truth[-1] if world.ascan_truth else None
+        # The judge keeps the nominal threshold, so a weakened supervisor is caught.
+        monitor.truth_monitor = TruthMonitor.for_world(world, SafetyLimits().min_distance_m)
         drivers: Any = world
         # Wall clock: each A-scan block (15 ms, 30-80 ms under load) is synthesised
         # in a worker thread; SimWorld.lock guards what it shares with the drivers.
@@ -311,7 +352,8 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
             box["result"] = await run_graph(graph, duration_s=duration_s, record=out,
                                             clock=clock, stop=monitor.stop,
                                             stop_on_signals=True,
-                                            tap=None if live is None else live.offer)
+                                            tap=None if live is None else live.offer,
+                                            end_metadata=lambda: truth_metadata(monitor))
         except CapsuleError as exc:  # the recording is closed; summarise, then report it
             if isinstance(exc, GraphError):
                 raise
@@ -509,6 +551,7 @@ def summarise(scenario: Any, monitor: Any, world: Any, result: Any, wall_s: floa
         "tracking": _tracking(monitor.cleaning_distances, world, scenario),
         "tracking_open_loop": _tracking(monitor.open_loop_distances, world, scenario),
         "scan_truth": _scan_truth(monitor, world, scenario, now_ns),
+        "truth": monitor.truth_monitor.summary() if monitor.truth_monitor else {},
         "coverage": figures.get("cleaning", {}).get("coverage"),
         "simulated_s": (now_ns - world.start_ns) * 1e-9,
         "wall_s": wall_s,
@@ -567,6 +610,7 @@ def print_summary(s: dict[str, Any]) -> None:
           if s["tracking_open_loop"] else []),
         f"coverage           {_fmt(s['coverage'], '.1%')} (of the mapped region, planned sweep)",
         f"duration           {s['simulated_s']:.1f} s simulated, {s['wall_s']:.1f} s wall",
+        _truth_line(s.get("truth", {})),
         f"safety events      {s['safety_events'] or 'none'}",
         *[f"  {d['level']} {d['reason']} at {d['t_s']:.1f} s: {d['detail']} (true fibre "
           f"distance {_fmt(d['true_fibre_distance_um'], '.0f', ' µm')})"
@@ -583,6 +627,16 @@ def print_summary(s: dict[str, Any]) -> None:
         lines.append(f"FAULT              {s['fault_reason']}")
     for line in lines:
         print(line)
+
+
+def _truth_line(truth: dict[str, Any]) -> str:
+    if not truth.get("samples"):
+        return "truth monitor      n/a"
+    return (f"truth monitor      true minimum {truth['min_distance_um']:.0f} um "
+            f"({truth['min_part']} to {truth['min_tissue']} at {truth['min_at_s']:.1f} s); "
+            f"below {truth['retract_threshold_um']:.0f} um {truth['below_threshold_s']:.2f} s, "
+            f"unnoticed {truth['unnoticed_unsafe_s']:.2f} s ({truth['samples']} samples, "
+            f"every {truth['sample_period_ms']:g} ms)")
 
 
 def _step_line(step: str, fig: dict[str, Any]) -> str:

@@ -564,7 +564,9 @@ def run_metadata(graph: Graph, clock: Clock, start_ns: int) -> dict[str, str]:
 async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Path | None = None,
                     clock: Clock | None = None, recorder_full_policy: str | None = None,
                     flush_interval_s: float = 0.1, stop: anyio.Event | None = None,
-                    stop_on_signals: bool = False, tap: Tap | None = None) -> RunResult:
+                    stop_on_signals: bool = False, tap: Tap | None = None,
+                    end_metadata: Callable[[], dict[str, dict[str, str]]] | None = None
+                    ) -> RunResult:
     """Run ``graph`` for ``duration_s`` of clock time (None: until ``stop`` is set or cancelled).
 
     ``stop_on_signals`` (main thread only): SIGINT or SIGTERM stops the graph
@@ -578,7 +580,9 @@ async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Pat
     :class:`~capsule_actors.errors.ChannelOverflow` on a fault-policy overflow;
     the recording is finished in every case. ``tap`` (topic, log time, message)
     is called on the loop for every published message, after it is recorded
-    (a live view); it must return at once and never raise.
+    (a live view); it must return at once and never raise. ``end_metadata``
+    (called once, before the file is closed) returns further metadata
+    records, name -> string map: what the caller evaluated (never replayed).
     """
     if clock is None:
         clock = VirtualClock() if _on_virtual_loop() else WallClock()
@@ -606,6 +610,8 @@ async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Pat
                 "drops": json.dumps(result.drops), "restarts": json.dumps(result.restarts),
                 "recorder_dropped_messages": str(recorder.stats.dropped_messages),
                 **({"stopped_by_signal": signal.Signals(signals[0]).name} if signals else {})})
+            for name, data in (end_metadata() if end_metadata is not None else {}).items():
+                recorder.add_metadata(name, data)
             stats = recorder.close()
     result = kernel.result(stats)
     result.stopped_by_signal = signals[0] if signals else None
