@@ -18,7 +18,9 @@ Failure
     ``warn`` (hold) pauses the trajectory clock; ``info/clear`` resumes it from
     the measured position; ``retract``/``fault`` abort the request (status
     "aborted") and reset the PI. A move that does not arrive within its
-    expected time + 3 s is reported "aborted". The distance loop only uses
+    expected time + 3 s, not counting the time it was held, is reported
+    "aborted"; how long a hold may last is the supervisor's decision
+    (``hold_timeout``), not this deadline's. The distance loop only uses
     estimates younger than 200 ms that passed the smoother's gate; otherwise
     the last correction is held (the supervisor's interlocks cover the rest).
 Distance loop
@@ -65,6 +67,9 @@ ARRIVAL_TOLERANCE = np.array([2e-5, 2e-5, 5e-6, 2e-5])  # rad, rad, m, rad
 SETTLE_TICKS = 10  # 100 ms inside the tolerance
 MOVE_TIMEOUT_MARGIN_S = 3.0
 FOLLOW_PAUSE_BUDGET_S = 30.0  # total hold time a trajectory may accumulate
+# A held move's time does not run: the supervisor's hold timeout (3 s, one clock
+# across brief clears) decides. This is only a backstop should no decision come.
+MOVE_PAUSE_BACKSTOP_S = 30.0
 RESYNC_LAG_S = 0.2  # commanded pose this far ahead of the arm (at full speed): start over
 REFUSAL_PREFIX = "command_"  # safety.check_command's findings: a refused set-point, no hold
 # An A-scan block is stamped at its end; the tissue it saw is that of the block's middle.
@@ -90,6 +95,7 @@ class Controller:
         self.q_meas: np.ndarray | None = None
         self.estimate: DistanceEstimate | None = None
         self.paused = False
+        self.paused_since_ns = 0
         self.traj: np.ndarray | None = None
         self.t_s = 0.0
         self.correction_m = 0.0
@@ -134,9 +140,13 @@ class Controller:
             self.q_cmd = None
             return []
         if msg.level == "warn":
+            if not self.paused:
+                self.paused_since_ns = now_ns
             self.paused = True
             return []
         if msg.level == "info" and msg.reason == "clear":
+            if self.paused and self.mode == "move":  # the hold's time is not the move's
+                self.deadline_ns += now_ns - self.paused_since_ns
             self.paused = False
             self.q_cmd = None  # re-synchronise on the measured position
             return []
@@ -189,9 +199,12 @@ class Controller:
     # ------------------------------------------------------------ periodic
 
     def _on_tick(self, tick: Tick, now_ns: int) -> list[tuple[str, Message]]:
-        if self.mode == "move" and self.paused and now_ns > self.deadline_ns:
-            self.mode = "idle"  # held past the move's deadline: give up, say so
-            return [self._status("aborted", now_ns, "held by the supervisor past the deadline")]
+        if self.mode == "move" and self.paused \
+                and now_ns - self.paused_since_ns > MOVE_PAUSE_BACKSTOP_S * 1e9:
+            self.mode = "idle"  # the supervisor never decided: give up, say so
+            return [self._status("aborted", now_ns,
+                                 f"held {MOVE_PAUSE_BACKSTOP_S:g} s with no decision "
+                                 "from the supervisor")]
         if self.q_meas is None or self.paused or self.mode == "idle":
             return []
         if self.q_cmd is None or self._diverged():

@@ -31,7 +31,10 @@ Overflow policy
     the hold timeout turns a lasting one into a retract. Other drops are
     counted (``drops_seen``) and change nothing.
 Failure
-    ``warn`` holds (only pure withdrawal passes), ``retract`` backs out along
+    ``warn`` holds (only pure withdrawal passes) and a hold that has not
+    cleared within ``hold_max_s`` (one clock across clears shorter than
+    ``hold_clear_reset_s``) retracts (``hold_timeout``): the supervisor, not a
+    controller deadline, decides when a hold has lasted too long. ``retract`` backs out along
     the shaft and refuses motion until clear for ``retract_hold_s``, ``fault``
     retracts and refuses everything for the rest of the run (the run command
     halts the arm and exits 1). This actor is never restarted: its
@@ -115,7 +118,9 @@ class Supervisor:
         self.eye_in_place = True  # until the procedure says the step is pre-op, in air
         self.active: dict[str, str] = {}  # reason -> level
         self.holding = False
-        self.hold_since_ns = 0
+        self.hold_since_ns = 0  # the hold clock (hold_timeout): see _start_hold
+        self.hold_cleared_ns: int | None = None  # when the last hold (not a retract) cleared
+        self.retracting = False  # the hold in force came from a retract
         self.retract_until_ns = -1
         self.faulted = False
         self.first_ns: int | None = None
@@ -196,6 +201,7 @@ class Supervisor:
             self.retract_until_ns = now_ns + round(self.limits.retract_hold_s * 1e9)
             self.holding = True
             self.hold_since_ns = now_ns
+            self.retracting = True
         return out + self._evaluate(now_ns)
 
     def _on_drop(self, drop: Drop) -> None:
@@ -266,6 +272,7 @@ class Supervisor:
             return out
         if level == "retract":
             self.hold_since_ns = now_ns
+            self.retracting = True
             if now_ns >= self.retract_until_ns and self.js is not None:
                 out.append(("robot_command", retract_command(self.js, self.limits, now_ns)))
             self.retract_until_ns = now_ns + round(self.limits.retract_hold_s * 1e9)
@@ -275,7 +282,7 @@ class Supervisor:
             if not self.holding and self.js is not None:
                 out.append(("robot_command", hold_command(self.js, now_ns)))
                 self.last_forwarded = None
-                self.hold_since_ns = now_ns
+                self._start_hold(now_ns)
             self.holding = True
             if now_ns - self.hold_since_ns > self.limits.hold_max_s * 1e9 and self.js is not None:
                 f = Finding("retract", "hold_timeout",
@@ -285,6 +292,7 @@ class Supervisor:
                 out.append(("robot_command", retract_command(self.js, self.limits, now_ns)))
                 self.retract_until_ns = now_ns + round(self.limits.retract_hold_s * 1e9)
                 self.hold_since_ns = now_ns
+                self.retracting = True
             return out
         if self.operator_hold:
             if not self.holding and self.js is not None:
@@ -295,9 +303,22 @@ class Supervisor:
             return out
         if self.holding and now_ns >= self.retract_until_ns:
             self.holding = False
+            # After a retract the step starts over: a later hold gets a fresh clock.
+            self.hold_cleared_ns = None if self.retracting else now_ns
+            self.retracting = False
             out.append(("safety_event", SafetyEvent(stamp_ns=now_ns, level="info", reason="clear",
                                                     detail="all interlocks clear")))
         return out
+
+    def _start_hold(self, now_ns: int) -> None:
+        """A hold begins. Its clock (``hold_max_s`` to a ``hold_timeout`` retract) is
+        the one that ran before, unless the last hold has been clear for
+        ``hold_clear_reset_s``: a hold that clears for a moment and recurs is
+        the same hold (pig: it cleared briefly and the step's move gave up)."""
+        reset_ns = round(self.limits.hold_clear_reset_s * 1e9)
+        if self.hold_cleared_ns is None or now_ns - self.hold_cleared_ns >= reset_ns:
+            self.hold_since_ns = now_ns
+        self.hold_cleared_ns = None
 
     def _gate(self, cmd: JointCommand, now_ns: int) -> list[tuple[str, Message]]:
         if self.faulted or now_ns < self.retract_until_ns or self.js is None:

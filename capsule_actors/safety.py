@@ -104,6 +104,9 @@ class SafetyLimits:
     # ambiguity is not resolving by itself, and the tool should not wait close
     # to tissue (the procedure then restarts the step).
     hold_max_s: float = 3.0
+    # One clock for a hold: a clear shorter than this (the retract's own settle
+    # time) does not restart it, so a hold that flickers still times out.
+    hold_clear_reset_s: float = 1.0
     # The inner loop overshoots a set-point by tens of um: a reading this far
     # past a limit is a transient, not a runaway (rad, rad, m, rad).
     joint_limit_tolerance: tuple[float, float, float, float] = (2e-3, 2e-3, 100e-6, 2e-3)
@@ -120,7 +123,8 @@ class SafetyLimits:
         if not 0 < self.iop_stale_hold_s < self.iop_stale_retract_s:
             raise ValueError("need 0 < iop_stale_hold_s < iop_stale_retract_s")
         for name in ("joint_stale_s", "following_error_max_m", "switch_echo_timeout_s",
-                     "retract_distance_m", "retract_hold_s", "frozen_encoder_s"):
+                     "retract_distance_m", "retract_hold_s", "frozen_encoder_s",
+                     "hold_max_s", "hold_clear_reset_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected finite > 0, got {v!r}")

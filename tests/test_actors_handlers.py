@@ -244,3 +244,32 @@ def test_pc_modelling_images_deeper_while_the_capsule_runs_out_of_the_window():
     assert ok and figures["n_volumes"] == 3
     assert [f[0] for f in fits] == [1, 2, 3]
     assert np.allclose(fits[2][1], [10e-3, 14.7e-3, 19.4e-3])
+
+
+def test_controller_held_move_does_not_time_out_on_its_own():
+    """A hold does not use a move's time: the supervisor's hold timeout decides
+    (the move's own deadline used to abort it, racing the supervisor)."""
+    c = Controller()
+    q = np.array([-0.8, 0.1, 5e-3, 0.0])
+    c.handle(_js(0, q), 0)
+    target = q + np.array([0.0, 0.0, 1e-3, 0.0])  # 0.4 s of travel: deadline 3.4 s
+    c.handle(MotionRequest(stamp_ns=0, request_id=9, mode="move", theta1_rad=target[0],
+                           theta2_rad=target[1], d3_m=target[2], theta4_rad=target[3],
+                           speed_fraction=0.5), 0)
+    status, meas = [], q.copy()
+    for k in range(1, 1200):  # 12 s, held from 0.02 s to 2.5 s and from 2.6 s to 8 s
+        t = k * 10 * MS
+        if k in (2, 260):
+            c.handle(SafetyEvent(stamp_ns=t, level="warn", reason="distance_low"), t)
+        if k in (250, 800):
+            c.handle(SafetyEvent(stamp_ns=t, level="info", reason="clear"), t)
+        for topic, m in c.handle(Tick(stamp_ns=t, seq=k, period_ns=10 * MS), t):
+            if topic == "motion_status":
+                status.append((t, m))
+            else:
+                meas = np.array([m.theta1_rad, m.theta2_rad, m.d3_m, m.theta4_rad])
+        c.handle(_js(t, meas), t)
+        if status:
+            break
+    assert [m.state for _, m in status] == ["arrived"]
+    assert status[0][0] > 800 * 10 * MS  # after the second hold cleared

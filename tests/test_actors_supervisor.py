@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from capsule_actors.actors.supervisor import Supervisor
 
 from capsule_actors.messages import (
@@ -253,3 +254,50 @@ def test_operator_retract_backs_out_and_a_fault_stays_latched():
     for command in ("resume", "retract", "hold"):
         assert list(faulted.handle(_op(command, 20 * MS), 20 * MS)) == []
     assert faulted.faulted
+
+
+def _guarded_tick(sup, t, distance_m):
+    """One 10 ms period of a guarded step: an A-scan distance, its estimate, joints, a tick."""
+    sup.handle(Distance(stamp_ns=t, seq=t // MS, distance_m=distance_m, found=True,
+                        window_m=1e-4), t)
+    sup.handle(DistanceEstimate(stamp_ns=t, distance_m=distance_m, velocity_m_s=0,
+                                sigma_m=5e-6), t)
+    sup.handle(_js(t), t)
+    if t % (100 * MS) == 0:
+        sup.handle(Pressure(stamp_ns=t, iop_pa=15 * PA_PER_MMHG), t)
+    return [(t, e) for e in _events(_tick(sup, t))]
+
+
+def _hold_pattern(sup, spans_s):
+    """Drive ``(seconds, distance_m)`` spans; every (t_s, event) seen."""
+    seen, t = [], 0
+    for seconds, d in spans_s:
+        for _ in range(round(seconds / 0.01)):
+            t += 10 * MS
+            seen += [(tk * 1e-9, e) for tk, e in _guarded_tick(sup, t, d)]
+    return seen
+
+
+def test_a_hold_that_clears_for_a_moment_and_recurs_keeps_its_clock():
+    """Pig: the hold cleared briefly, recurred, and the move's own deadline gave up
+    2.7-3.0 s after the hold began. One clock: the hold timeout retracts 3 s after
+    the first hold began, across a 0.3 s clear; the hold is the supervisor's."""
+    sup = _ready()
+    sup.handle(_status(True), 0)
+    seen = _hold_pattern(sup, [(0.5, 1e-3), (1.5, 0.4e-3), (0.3, 1e-3), (3.0, 0.4e-3)])
+    holds = [t for t, e in seen if e == ("warn", "distance_low")]
+    clears = [t for t, e in seen if e == ("info", "clear")]
+    timeouts = [t for t, e in seen if e == ("retract", "hold_timeout")]
+    assert len(holds) == 2 and len(clears) == 1  # held, cleared for 0.3 s, held again
+    assert timeouts, seen
+    assert timeouts[0] - holds[0] == pytest.approx(3.0, abs=0.02)  # not 3 s after the 2nd
+
+
+def test_a_hold_clear_for_long_enough_starts_a_fresh_clock():
+    sup = _ready()
+    sup.handle(_status(True), 0)
+    seen = _hold_pattern(sup, [(0.5, 1e-3), (1.5, 0.4e-3), (1.2, 1e-3), (3.5, 0.4e-3)])
+    holds = [t for t, e in seen if e == ("warn", "distance_low")]
+    timeouts = [t for t, e in seen if e == ("retract", "hold_timeout")]
+    assert len(holds) == 2
+    assert timeouts and timeouts[0] - holds[1] == pytest.approx(3.0, abs=0.02)
