@@ -63,7 +63,7 @@ def test_clean_run_completes_and_calibrates(clean_run):
 def test_events_show_the_truth_monitor(clean_run):
     from capsule_actors.commands._timeline import timeline
 
-    _, summary, out = clean_run
+    _, _, out = clean_run
     entries = timeline(read_recording(out))
     kinds = [e.kind for e in entries]
     assert "truth:min" in kinds

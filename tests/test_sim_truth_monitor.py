@@ -7,8 +7,6 @@ import argparse
 
 import numpy as np
 import pytest
-
-from capsule_actors.commands import run as run_cmd
 from capsule_actors.drivers.sim.eye import EyeModel, EyeParameters
 from capsule_actors.drivers.sim.scenario import load_scenario
 from capsule_actors.drivers.sim.truth_monitor import (
@@ -20,6 +18,8 @@ from capsule_actors.drivers.sim.truth_monitor import (
     tissue_distances,
 )
 from capsule_actors.drivers.sim.world import SimWorld
+
+from capsule_actors.commands import run as run_cmd
 from capsule_actors.errors import UnsafeRun
 
 CAPSULE = TISSUES.index("capsule")

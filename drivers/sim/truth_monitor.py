@@ -14,9 +14,9 @@ displaced by the tissue motion at that instant:
 
 Distances are signed: negative means the instrument is inside a tissue (the
 cornea or iris solid, the residual-lens layer, or through the posterior
-capsule). The shaft's own passage through the cornea at the incision is not
-contact: cornea checks skip the shaft within :data:`INCISION_EXCLUSION_M` of
-the RCM.
+capsule). The instrument's own passage through the cornea at the incision
+is not contact: cornea checks skip every point within
+:data:`INCISION_EXCLUSION_M` of the RCM (a retract draws the tip back there).
 
 *Unnoticed unsafe time*: grid samples whose true distance is below the
 supervisor's own retract threshold (``SafetyLimits.min_distance_m``) while
@@ -52,7 +52,9 @@ MAX_BACKFILL_SAMPLES = 900  # 9 s: within the world's 10 s pose history
 RIM_POINTS = 12  # the tube's end rim: chord sagitta r (1 - cos 15 deg) = 11 um at r = 0.32 mm
 SHAFT_SPACING_M = 0.2e-3  # worst-case overestimate sqrt(d^2 + 0.1^2) - d: 10 um at d = 0.5 mm
 MERIDIAN_SPACING_M = 5e-6  # the bag's profile sampled: d is over by <= (2.5 um)^2 / 2d
-INCISION_EXCLUSION_M = 2.0e-3  # the shaft crosses the cornea here (0.8-0.9 mm thick, oblique)
+# The instrument crosses the cornea at the RCM (0.8-0.9 mm thick, oblique; a retract
+# draws the tip back into it): that tunnel is the incision, not contact.
+INCISION_EXCLUSION_M = 2.0e-3
 MAX_SPANS = 20  # unnoticed spans listed in the summary (the first ones)
 PARTS: tuple[str, ...] = ("tube_tip", "fibre_face", "shaft")
 TISSUES: tuple[str, ...] = ("cornea", "iris", "capsule", "residual_lens")
@@ -301,8 +303,7 @@ class TruthMonitor:
             points = points - (offsets @ eye.oct_from_eye[:3, :3].T)[:, None, :]
         k_n, n = points.shape[:2]
         d = tissue_distances(eye, points.reshape(-1, 3)).reshape(k_n, n, len(TISSUES))
-        d[..., _TISSUE["cornea"]] = np.where(near_rcm & (part == _PART["shaft"]), np.inf,
-                                             d[..., _TISSUE["cornea"]])
+        d[..., _TISSUE["cornea"]] = np.where(near_rcm, np.inf, d[..., _TISSUE["cornea"]])
         d = d - inflate[None, :, None]
         flat = d.reshape(k_n, -1)
         best = np.argmin(flat, axis=1)
