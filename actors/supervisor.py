@@ -62,18 +62,20 @@ from capsule_actors.procedure.machine import ProcedureStatus
 from capsule_actors.runtime.records import Drop, Tick
 from capsule_actors.safety import (
     Finding,
+    MotionTrack,
     SafetyLimits,
     allowed_while_holding,
     check_command,
     check_distance,
     check_iop,
     check_joint_state,
+    check_motion,
     check_switch,
-    encoder_frozen,
     hold_command,
     overflow_finding,
     rank,
     retract_command,
+    track_motion,
     worst,
 )
 
@@ -103,7 +105,7 @@ class Supervisor:
         kw.update(weakened_limits or {})
         self.limits = SafetyLimits(**kw)
         self.js: JointState | None = None
-        self.frozen_since_ns: int | None = None
+        self.track = MotionTrack()  # the expected arm motion (commanded vs measured)
         self.last_forwarded: JointCommand | None = None
         self.ascan_ns: int | None = None
         self.distance_m: float | None = None
@@ -152,12 +154,7 @@ class Supervisor:
         if isinstance(msg, OperatorCommand):
             return self._operator(msg, now_ns)
         if isinstance(msg, JointState):
-            if self.js is not None and encoder_frozen(self.js, msg, self.last_sent,
-                                                      self.limits):
-                if self.frozen_since_ns is None:
-                    self.frozen_since_ns = self.js.stamp_ns
-            else:
-                self.frozen_since_ns = None
+            self.track = track_motion(self.track, msg, self.last_sent, self.limits)
             self.js = msg
         elif isinstance(msg, Distance):
             self.ascan_ns = msg.stamp_ns
@@ -229,7 +226,9 @@ class Supervisor:
                                f"{drop.topic} -> {drop.subscriber} #{drop.topic_seq} dropped "
                                f"({drop.policy}): distance feedback incomplete"))
         if self.js is not None or now_ns - (self.first_ns or now_ns) > JOINT_STATE_GRACE_NS:
-            out += check_joint_state(self.js, now_ns, lim, self.frozen_since_ns)
+            out += check_joint_state(self.js, now_ns, lim)
+            if self.js is not None:
+                out += check_motion(self.track, self.js.stamp_ns, lim)
         if self.eye_in_place:
             out += check_iop(self.iop_pa, lim, self._iop_age_s(now_ns))
         out += check_switch(self.switch_requested, self.switch_echo, self.switch_requested_ns,

@@ -17,8 +17,10 @@ fault    retract, halt, and end the run as unsafe (CLI exit 1)
 
 Rules: minimum tool-to-tissue distance, stale A-scan and stale joint-state
 deadlines, filter gating (a second tissue or garbage in the window), joint
-position and velocity limits of commands, following error, robot-reported
-faults, the IOP band, the optical-switch echo, and channel overflows.
+position and velocity limits of commands, following error (robot-reported,
+and commanded vs measured: :func:`track_motion`, :func:`check_motion`, with
+a stalled joint and a frozen encoder), robot-reported faults, the IOP band,
+the optical-switch echo, and channel overflows.
 """
 
 from __future__ import annotations
@@ -85,9 +87,23 @@ class SafetyLimits:
     joint_limits: JointLimits = field(default_factory=JointLimits)
     velocity_margin: float = 1.05  # 5 % over the speed limit is a planning bug
     following_error_max_m: float = 200e-6  # scenario robot.following_error_limit_um
-    # Encoder freeze: commanded motion but no measured motion for this long.
+    # Encoder freeze: every reading bit-identical this long while the ramp moved.
     frozen_encoder_s: float = 0.2
-    frozen_min_command_m: float = 50e-6  # commanded-vs-measured gap that must show motion
+    frozen_min_ramp_m: float = 10e-6  # ramp motion (tip) over the frozen run: 10 counts
+    # Commanded vs measured (tip units: angles x the shaft's lever, docs/safety.md):
+    # the measured joint must lie between where the set-point generator's ramp
+    # was within the last ``follow_latency_s`` and the target. A normal phantom
+    # run stays within 44 um, above 30 um for at most 40 ms.
+    follow_latency_s: float = 0.05  # command and encoder latency tolerated (5 polls)
+    divergence_fast_m: float = 100e-6
+    divergence_fast_s: float = 0.05
+    divergence_slow_m: float = 30e-6
+    divergence_slow_s: float = 0.3
+    # A joint that does not move when commanded: over stall_window_s the ramp
+    # moved >= stall_min_motion_m and the reading < stall_max_motion_m (2 counts).
+    stall_window_s: float = 0.2
+    stall_min_motion_m: float = 20e-6
+    stall_max_motion_m: float = 2e-6
     iop_target_pa: float = 15.0 * PA_PER_MMHG
     iop_hold_band_pa: float = 5.0 * PA_PER_MMHG
     iop_retract_band_pa: float = 8.0 * PA_PER_MMHG
@@ -122,9 +138,14 @@ class SafetyLimits:
             raise ValueError("need 0 < iop_hold_band_pa < iop_retract_band_pa")
         if not 0 < self.iop_stale_hold_s < self.iop_stale_retract_s:
             raise ValueError("need 0 < iop_stale_hold_s < iop_stale_retract_s")
+        if not 0 < self.divergence_slow_m < self.divergence_fast_m:
+            raise ValueError("need 0 < divergence_slow_m < divergence_fast_m")
+        if not 0 <= self.stall_max_motion_m < self.stall_min_motion_m:
+            raise ValueError("need 0 <= stall_max_motion_m < stall_min_motion_m")
         for name in ("joint_stale_s", "following_error_max_m", "switch_echo_timeout_s",
                      "retract_distance_m", "retract_hold_s", "frozen_encoder_s",
-                     "hold_max_s", "hold_clear_reset_s"):
+                     "hold_max_s", "hold_clear_reset_s", "follow_latency_s",
+                     "divergence_fast_s", "divergence_slow_s", "stall_window_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected finite > 0, got {v!r}")
@@ -158,8 +179,8 @@ def check_distance(distance_m: float | None, consecutive_gated: int, ascan_stamp
     return out
 
 
-def check_joint_state(state: JointState | None, now_ns: int, limits: SafetyLimits,
-                      frozen_since_ns: int | None = None) -> list[Finding]:
+def check_joint_state(state: JointState | None, now_ns: int, limits: SafetyLimits
+                      ) -> list[Finding]:
     """Stale encoders, reported faults, following error, position outside limits."""
     if state is None:
         return [Finding("fault", "joint_stale", "no joint state received")]
@@ -182,24 +203,157 @@ def check_joint_state(state: JointState | None, now_ns: int, limits: SafetyLimit
         if not bool(np.all((q >= lo) & (q <= hi))):
             out.append(Finding("retract", "joint_limit",
                                f"measured position outside the joint limits: {q.tolist()}"))
-    if frozen_since_ns is not None and _age_s(now_ns, frozen_since_ns) > limits.frozen_encoder_s:
-        out.append(Finding("fault", "encoder_frozen",
-                           f"commanded motion, encoders unchanged for "
-                           f"{_age_s(now_ns, frozen_since_ns):.3f} s"))
     return out
 
 
-def encoder_frozen(previous: JointState | None, current: JointState,
-                   last_command: JointCommand | None, limits: SafetyLimits) -> bool:
-    """True when the arm should be moving (command far from the reading) but
-    the reading is bit-identical to the previous one."""
-    if previous is None or last_command is None:
-        return False
-    gap = np.abs(joints_of_command(last_command) - joints_of(current))
-    moving_expected = gap[2] > limits.frozen_min_command_m or \
-        np.any(gap[[0, 1, 3]] > limits.frozen_min_command_m / 10e-3)  # ~rad at 10 mm lever
-    unchanged = bool(np.array_equal(joints_of(previous), joints_of(current)))
-    return bool(moving_expected) and unchanged
+# ------------------------------------------------------------------ motion tracking
+
+MIN_LEVER_M = 5e-3  # angles are judged at the tip, at least 5 mm from the RCM (as the robot)
+TRACK_HISTORY_LEN = 64  # joint states kept: 0.64 s at 100 Hz, beyond every window here
+
+
+@dataclass(frozen=True)
+class MotionTrack:
+    """What the supervisor expects the arm to do (pure state, updated per joint state).
+
+    ``profile``: the set-point generator's ramp towards ``target`` at the
+    velocity limits, as the robot's controller runs it; ``history``: recent
+    ``(stamp_ns, measured (4,), profile (4,))``; ``fast_since_ns`` /
+    ``slow_since_ns``: since when the divergence has exceeded each threshold.
+    """
+
+    target: tuple[float, ...] | None = None
+    profile: tuple[float, ...] | None = None
+    history: tuple[tuple[int, tuple[float, ...], tuple[float, ...]], ...] = ()
+    fast_since_ns: int | None = None
+    slow_since_ns: int | None = None
+    divergence_m: float = 0.0
+    frozen_since_ns: int | None = None
+
+
+def _lever(q: np.ndarray) -> np.ndarray:
+    """Metres at the tip per unit of each joint (theta4 rolls the tool about its axis)."""
+    lever = max(float(q[2]), MIN_LEVER_M)
+    return np.array([lever, lever, 1.0, 0.0])
+
+
+def track_motion(track: MotionTrack, state: JointState, command: JointCommand | None,
+                 limits: SafetyLimits) -> MotionTrack:
+    """Advance the expected motion to ``state``'s time and compare (pure).
+
+    ``command``: the last set-point sent to the robot (None before the first).
+    """
+    q = joints_of(state)
+    if not np.all(np.isfinite(q)):
+        return track  # joint_invalid faults on it
+    last = track.history[-1] if track.history else None
+    dt_s = 0.0 if last is None else max((state.stamp_ns - last[0]) * 1e-9, 0.0)
+    target = q if command is None else joints_of_command(command)
+    profile = q if track.profile is None else np.asarray(track.profile)
+    step = limits.joint_limits.velocity * dt_s
+    profile = profile + np.clip(target - profile, -step, step)
+    history = (*track.history, (state.stamp_ns, tuple(q), tuple(profile)))[-TRACK_HISTORY_LEN:]
+    div = _divergence_m(history, target, state.stamp_ns, limits)
+    frozen = _frozen(track, last, state)
+    return MotionTrack(
+        target=tuple(target), profile=tuple(profile), history=history,
+        fast_since_ns=_since(track.fast_since_ns, div > limits.divergence_fast_m,
+                             state.stamp_ns),
+        slow_since_ns=_since(track.slow_since_ns, div > limits.divergence_slow_m,
+                             state.stamp_ns),
+        divergence_m=div, frozen_since_ns=frozen)
+
+
+def _since(since_ns: int | None, condition: bool, now_ns: int) -> int | None:
+    if not condition:
+        return None
+    return now_ns if since_ns is None else since_ns
+
+
+def _divergence_m(history: tuple, target: np.ndarray, now_ns: int,
+                  limits: SafetyLimits) -> float:
+    """How far (tip units) the reading lies outside the band between the ramp's
+    positions of the last ``follow_latency_s`` and the target."""
+    t0 = now_ns - round(limits.follow_latency_s * 1e9)
+    recent = np.array([p for t, _, p in history if t >= t0])
+    q = np.asarray(history[-1][1])
+    lo = np.minimum(recent.min(axis=0), target)
+    hi = np.maximum(recent.max(axis=0), target)
+    outside = np.maximum(np.maximum(lo - q, q - hi), 0.0)
+    return float(np.max(outside * _lever(q)))
+
+
+def _frozen(track: MotionTrack, last: tuple | None, state: JointState) -> int | None:
+    """Start of the run of bit-identical readings ``state`` belongs to (None: it moved)."""
+    if last is None or not np.array_equal(np.asarray(last[1]), joints_of(state)):
+        return None
+    return track.frozen_since_ns if track.frozen_since_ns is not None else last[0]
+
+
+def _ramp_motion_m(history: tuple, since_ns: int) -> float:
+    """Largest tip-unit motion of the ramp since ``since_ns``, over the joints."""
+    rows = [(np.asarray(p), np.asarray(q)) for t, q, p in history if t >= since_ns]
+    if len(rows) < 2:
+        return 0.0
+    prof = np.array([p for p, _ in rows])
+    return float(np.max((prof.max(axis=0) - prof.min(axis=0)) * _lever(rows[-1][1])))
+
+
+def check_motion(track: MotionTrack, now_ns: int, limits: SafetyLimits) -> list[Finding]:
+    """Following error (commanded vs measured divergence), a stalled joint, a frozen
+    encoder: each a ``fault`` (retract, halt)."""
+    out: list[Finding] = []
+    div_um = track.divergence_m * 1e6
+    if track.fast_since_ns is not None and \
+            _age_s(now_ns, track.fast_since_ns) >= limits.divergence_fast_s:
+        out.append(Finding("fault", "following_divergence",
+                           f"measured {div_um:.0f} um off the commanded motion for "
+                           f"{_age_s(now_ns, track.fast_since_ns):.2f} s"))
+    elif track.slow_since_ns is not None and \
+            _age_s(now_ns, track.slow_since_ns) >= limits.divergence_slow_s:
+        out.append(Finding("fault", "following_divergence",
+                           f"measured {div_um:.0f} um off the commanded motion for "
+                           f"{_age_s(now_ns, track.slow_since_ns):.2f} s"))
+    if track.frozen_since_ns is not None and \
+            _age_s(now_ns, track.frozen_since_ns) >= limits.frozen_encoder_s and \
+            _ramp_motion_m(track.history, track.frozen_since_ns) >= limits.frozen_min_ramp_m and \
+            _off_target_m(track).max() >= limits.frozen_min_ramp_m:
+        out.append(Finding("fault", "encoder_frozen",
+                           f"commanded motion, every encoder unchanged for "
+                           f"{_age_s(now_ns, track.frozen_since_ns):.3f} s"))
+    stalled = _stalled_joint(track, now_ns, limits)
+    if stalled is not None:
+        out.append(Finding("fault", "joint_stall", stalled))
+    return out
+
+
+def _off_target_m(track: MotionTrack) -> np.ndarray:
+    """Per joint, how far (tip units) the latest reading is from the target."""
+    if track.target is None or not track.history:
+        return np.zeros(4)
+    q = np.asarray(track.history[-1][1])
+    return np.abs(np.asarray(track.target) - q) * _lever(q)
+
+
+def _stalled_joint(track: MotionTrack, now_ns: int, limits: SafetyLimits) -> str | None:
+    """A joint whose ramp moved over the stall window while its reading did not."""
+    t0 = now_ns - round(limits.stall_window_s * 1e9)
+    rows = [(t, np.asarray(q), np.asarray(p)) for t, q, p in track.history if t >= t0]
+    if len(rows) < 2 or rows[0][0] - t0 > round(0.1 * limits.stall_window_s * 1e9):
+        return None  # not a full window of readings yet
+    lever = _lever(rows[-1][1])
+    prof = np.array([p for _, _, p in rows])
+    meas = np.array([q for _, q, _ in rows])
+    ramp = (prof.max(axis=0) - prof.min(axis=0)) * lever
+    moved = (meas.max(axis=0) - meas.min(axis=0)) * lever
+    off = _off_target_m(track)  # a reading already at the target is not stalled
+    still = (ramp >= limits.stall_min_motion_m) & (moved < limits.stall_max_motion_m) & \
+        (off >= limits.stall_min_motion_m)
+    if not np.any(still):
+        return None
+    j = int(np.argmax(still))
+    return (f"joint {j} commanded {ramp[j] * 1e6:.0f} um, moved {moved[j] * 1e6:.1f} um "
+            f"in {limits.stall_window_s:g} s")
 
 
 def check_command(cmd: JointCommand, previous: JointCommand | None, limits: SafetyLimits,

@@ -18,9 +18,11 @@ from capsule_actors.safety import (
     check_iop,
     check_joint_state,
     check_switch,
-    encoder_frozen,
+    MotionTrack,
+    check_motion,
     overflow_finding,
     retract_command,
+    track_motion,
     worst,
 )
 
@@ -80,16 +82,63 @@ def test_joint_state_rules():
         {("fault", "joint_invalid")}
 
 
-def test_encoder_freeze_detection():
-    prev, cur = _js(0, d3=5e-3), _js(10 * MS, d3=5e-3)
-    assert not encoder_frozen(prev, cur, _cmd(d3=5.01e-3), L)  # 10 µm gap: could be settled
-    assert encoder_frozen(prev, cur, _cmd(d3=5.2e-3), L)
-    assert not encoder_frozen(prev, _js(10 * MS, d3=5.001e-3), _cmd(d3=5.2e-3), L)
-    assert not encoder_frozen(None, cur, _cmd(d3=5.2e-3), L)
-    findings = check_joint_state(cur, 300 * MS, L, frozen_since_ns=0)
-    assert ("fault", "encoder_frozen") in _levels(findings)
-    assert ("fault", "encoder_frozen") not in _levels(
-        check_joint_state(_js(300 * MS), 300 * MS, L, frozen_since_ns=150 * MS))
+def _drive(commands_d3, measured_d3, t0_ms=0, period_ms=10, **js_kw):
+    """Feed paired commands and readings, one every ``period_ms``; the findings seen."""
+    track, seen = MotionTrack(), []
+    for k, (c, m) in enumerate(zip(commands_d3, measured_d3, strict=True)):
+        t = (t0_ms + k * period_ms) * MS
+        track = track_motion(track, _js(t, d3=m, **js_kw), _cmd(t, d3=c), L)
+        seen.append({(f.level, f.reason) for f in check_motion(track, t, L)})
+    return track, seen
+
+
+def test_an_arm_that_follows_its_ramp_raises_nothing():
+    # 2.5 mm/s (half the d3 limit) for 0.5 s, the reading 20 ms behind the ramp.
+    ramp = [5e-3 + 25e-6 * k for k in range(50)]
+    _, seen = _drive(ramp, [ramp[max(k - 2, 0)] for k in range(50)])
+    assert not set().union(*seen)
+    # A faster robot (reading at the target at once) is not a divergence either.
+    _, seen = _drive([6e-3] * 30, [5e-3] + [6e-3] * 29)
+    assert not set().union(*seen)
+
+
+def test_divergence_beyond_the_band_faults():
+    # Commanded 1 mm at the ramp's 5 mm/s; the reading creeps at 0.5 mm/s (weak drive).
+    creep = [5e-3 + 5e-6 * k for k in range(40)]
+    track, seen = _drive([6e-3] * 40, creep)
+    first = next(k for k, f in enumerate(seen) if ("fault", "following_divergence") in f)
+    # Outside the band (the ramp of 50 ms ago) by 45 um per 10 ms, less 250 um: over
+    # 100 um from the 8th reading, held 50 ms.
+    assert first == 13
+    # Just inside the slow band (30 um) never faults; just outside does after 0.3 s.
+    _, seen = _drive([5e-3 + 29e-6] * 60, [5e-3] * 60)
+    assert not any(("fault", "following_divergence") in f for f in seen)
+    _, seen = _drive([5e-3 + 31e-6] * 60, [5e-3] * 60)
+    first = next(k for k, f in enumerate(seen) if ("fault", "following_divergence") in f)
+    assert first == 36  # off the band once the start leaves the 50 ms latency window, + 0.3 s
+
+
+def test_a_joint_that_does_not_move_when_commanded_is_a_stall():
+    # d3 commanded on at 0.2 mm/s; the reading stays put while theta1 still moves.
+    track = MotionTrack()
+    seen = set()
+    for k in range(40):
+        t = k * 10 * MS
+        js = _js(t, d3=5e-3, theta1_rad=-0.8 + 1e-5 * k)
+        cmd = _cmd(t, d3=5e-3 + 2e-6 * k, t1=-0.8 + 1e-5 * k)
+        track = track_motion(track, js, cmd, L)
+        seen |= {(f.level, f.reason) for f in check_motion(track, t, L)}
+    assert ("fault", "joint_stall") in seen
+    assert ("fault", "encoder_frozen") not in seen  # theta1's reading moves
+
+
+def test_frozen_encoders_while_the_ramp_moves_fault_and_a_still_arm_does_not():
+    # A refractive step: 50 um deeper, every reading stuck (the old 50 um gap rule missed it).
+    _, seen = _drive([5.05e-3] * 30, [5e-3] * 30)
+    frozen = [k for k, f in enumerate(seen) if ("fault", "encoder_frozen") in f]
+    assert frozen and frozen[0] * 10 >= 200  # after frozen_encoder_s
+    _, seen = _drive([5e-3] * 60, [5e-3] * 60)  # at rest, readings identical: fine
+    assert not set().union(*seen)
 
 
 def test_command_limits_and_velocity():
