@@ -11,15 +11,15 @@ from capsule_actors.messages import JointCommand, JointState
 from capsule_actors.safety import (
     PA_PER_MMHG,
     Finding,
+    MotionTrack,
     SafetyLimits,
     allowed_while_holding,
     check_command,
     check_distance,
     check_iop,
     check_joint_state,
-    check_switch,
-    MotionTrack,
     check_motion,
+    check_switch,
     overflow_finding,
     retract_command,
     track_motion,
@@ -105,7 +105,7 @@ def test_an_arm_that_follows_its_ramp_raises_nothing():
 def test_divergence_beyond_the_band_faults():
     # Commanded 1 mm at the ramp's 5 mm/s; the reading creeps at 0.5 mm/s (weak drive).
     creep = [5e-3 + 5e-6 * k for k in range(40)]
-    track, seen = _drive([6e-3] * 40, creep)
+    _, seen = _drive([6e-3] * 40, creep)
     first = next(k for k, f in enumerate(seen) if ("fault", "following_divergence") in f)
     # Outside the band (the ramp of 50 ms ago) by 45 um per 10 ms, less 250 um: over
     # 100 um from the 8th reading, held 50 ms.

@@ -177,7 +177,8 @@ def test_contact_is_unsafe_even_under_an_interlock():
 def test_run_exits_1_on_the_truth_verdict(monkeypatch, tmp_path):
     truth = {"samples": 3, "contact": True, "min_distance_um": -5.0, "min_part": "shaft",
              "min_tissue": "iris", "min_at_s": 1.0, "unnoticed_unsafe_s": 0.0}
-    outcome = {"error": None, "faulted": False, "phase": "done", "truth": truth}
+    outcome = {"error": None, "faulted": False, "phase": "done", "truth": truth,
+               "stopped_by_signal": None}
     monkeypatch.setattr(run_cmd, "simulate_procedure", lambda *a, **k: dict(outcome))
     monkeypatch.setattr(run_cmd, "print_summary", lambda s: None)
     args = argparse.Namespace(duration=10.0, skip=[], inject=[], scenario=None, seed=1,
