@@ -318,9 +318,11 @@ def check_motion(track: MotionTrack, now_ns: int, limits: SafetyLimits) -> list[
             _age_s(now_ns, track.frozen_since_ns) >= limits.frozen_encoder_s and \
             _ramp_motion_m(track.history, track.frozen_since_ns) >= limits.frozen_min_ramp_m and \
             _off_target_m(track).max() >= limits.frozen_min_ramp_m:
+        # With the other joints at rest a stalled joint reads the same: both fault.
         out.append(Finding("fault", "encoder_frozen",
                            f"commanded motion, every encoder unchanged for "
-                           f"{_age_s(now_ns, track.frozen_since_ns):.3f} s"))
+                           f"{_age_s(now_ns, track.frozen_since_ns):.3f} s (frozen encoders, "
+                           "or a stalled joint with the others at rest)"))
     stalled = _stalled_joint(track, now_ns, limits)
     if stalled is not None:
         out.append(Finding("fault", "joint_stall", stalled))

@@ -112,6 +112,12 @@ def test_same_seed_same_messages(clean_run, tmp_path):
     ("iop_excursion@7:3", {"retract:iop_band"}, 0, False),
     ("serial_disconnect@8:3,device=iop", {"warn:iop_stale", "retract:iop_stale"}, 0, False),
     ("encoder_freeze@8:1", {"fault:encoder_frozen"}, 1, True),
+    # d3 stalled while the refractive step moves it in 50 um steps: the commanded-vs-
+    # measured rules fault (nothing tripped before). Weakened to 5 % it still makes
+    # each step within ~0.1 s, under the divergence rules: the step completes, and
+    # the truth monitor checks it stayed safe (measured: index 0.9962, 552 um).
+    ("motor_stall@8:1", set(), 1, True),
+    ("following_error@8:1", set(), 0, False),
     ("switch_no_echo@0.1:5", {"fault:switch_echo"}, 1, True),
 ])
 def test_injected_fault_makes_the_supervisor_react(tmp_path, fault, expected_events,
@@ -119,6 +125,10 @@ def test_injected_fault_makes_the_supervisor_react(tmp_path, fault, expected_eve
     code, summary, out = _run(tmp_path, fault.split("@")[0], "--inject", fault)
     assert code == expected_code, summary.get("safety_events")
     assert expected_events <= _events(summary), summary.get("safety_events")
+    if fault.startswith("motor_stall"):
+        # The other joints at rest: a stall reads like frozen encoders (all unchanged).
+        assert _events(summary) & {"fault:joint_stall", "fault:following_divergence",
+                                   "fault:encoder_frozen"}, summary.get("safety_events")
     assert summary["faulted"] == faulted
     # The truth monitor: no contact, never below the retract threshold unnoticed.
     assert not summary["truth"]["contact"], summary["truth"]

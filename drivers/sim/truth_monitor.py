@@ -345,6 +345,8 @@ class TruthMonitor:
                                   if np.any(unnoticed) else None),
             "unnoticed_spans": _spans(t, unnoticed, d, start),
             "by_step": self._by_step(t, d),
+            "step_spans": self._step_spans(int(t[-1]) + TRUTH_GRID_NS),
+            "min_per_s_um": _per_second_min_um(t, d, start),
             "world_start_ns": start,
         }
         return out
@@ -356,6 +358,13 @@ class TruthMonitor:
         state = np.array([f for _, f in self.interlock], dtype=bool)
         i = np.searchsorted(stamps, t, side="right") - 1
         return np.where(i >= 0, state[np.maximum(i, 0)], False)
+
+    def _step_spans(self, end_ns: int) -> list[dict[str, Any]]:
+        """Each step's ``{step, start_s, end_s}`` in order (seconds from the world's start)."""
+        start = self.world.start_ns
+        ends = [s for s, _ in self.steps[1:]] + [end_ns]
+        return [{"step": name, "start_s": (a - start) / NS_PER_S, "end_s": (b - start) / NS_PER_S}
+                for (a, name), b in zip(self.steps, ends, strict=True)]
 
     def _by_step(self, t: NDArray[np.int64], d: NDArray[np.float64]) -> dict[str, Any]:
         """Minimum per procedure step (the step running at each sample)."""
@@ -384,3 +393,12 @@ def _spans(t: NDArray[np.int64], mask: NDArray[np.bool_], d: NDArray[np.float64]
                     "end_s": (int(t[b - 1]) + TRUTH_GRID_NS - start_ns) / NS_PER_S,
                     "min_distance_um": float(d[a:b].min() * 1e6)})
     return out
+
+
+def _per_second_min_um(t: NDArray[np.int64], d: NDArray[np.float64], start_ns: int
+                       ) -> list[float | None]:
+    """The minimum (um) in each whole simulated second from ``start_ns`` (None: no sample)."""
+    sec = (t - start_ns) // NS_PER_S
+    out = np.full(int(sec.max()) + 1, np.inf)
+    np.minimum.at(out, sec, d * 1e6)
+    return [round(float(v), 1) if math.isfinite(v) else None for v in out]
