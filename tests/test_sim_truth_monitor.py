@@ -147,7 +147,11 @@ def test_unnoticed_time_counts_only_while_no_interlock_is_in_force():
     monitor.on_safety_event(8 * TRUTH_GRID_NS, "warn", "distance_low")
     monitor.on_safety_event(9 * TRUTH_GRID_NS, "warn", "command_velocity")  # holds nothing
     monitor.on_safety_event(12 * TRUTH_GRID_NS, "info", "clear")
+    monitor.on_step(0, "cleaning")
     s = monitor.summary()
+    assert s["step_spans"] == [{"step": "cleaning", "start_s": 0.0, "end_s": 0.2}]
+    assert s["min_per_s_um"] == [200.0]
+    assert s["by_step"] == {"cleaning": {"min_distance_um": pytest.approx(200.0)}}
     assert s["below_threshold_s"] == pytest.approx(0.10)
     assert s["unnoticed_unsafe_s"] == pytest.approx(0.06)  # 5, 6, 7, 12, 13, 14
     assert [sp["start_s"] for sp in s["unnoticed_spans"]] == pytest.approx([0.05, 0.12])

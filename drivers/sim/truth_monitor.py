@@ -361,6 +361,8 @@ class TruthMonitor:
 
     def _step_spans(self, end_ns: int) -> list[dict[str, Any]]:
         """Each step's ``{step, start_s, end_s}`` in order (seconds from the world's start)."""
+        if not self.steps:
+            return []
         start = self.world.start_ns
         ends = [s for s, _ in self.steps[1:]] + [end_ns]
         return [{"step": name, "start_s": (a - start) / NS_PER_S, "end_s": (b - start) / NS_PER_S}
