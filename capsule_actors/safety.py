@@ -100,7 +100,8 @@ class SafetyLimits:
     divergence_slow_m: float = 30e-6
     divergence_slow_s: float = 0.3
     # A joint that does not move when commanded: over stall_window_s the ramp
-    # moved >= stall_min_motion_m and the reading < stall_max_motion_m (2 counts).
+    # moved >= stall_min_motion_m (until follow_latency_s ago) and the reading
+    # < stall_max_motion_m (2 counts).
     stall_window_s: float = 0.2
     stall_min_motion_m: float = 20e-6
     stall_max_motion_m: float = 2e-6
@@ -140,6 +141,8 @@ class SafetyLimits:
             raise ValueError("need 0 < iop_stale_hold_s < iop_stale_retract_s")
         if not 0 < self.divergence_slow_m < self.divergence_fast_m:
             raise ValueError("need 0 < divergence_slow_m < divergence_fast_m")
+        if not self.follow_latency_s < min(self.stall_window_s, self.frozen_encoder_s):
+            raise ValueError("need follow_latency_s < stall_window_s and frozen_encoder_s")
         if not 0 <= self.stall_max_motion_m < self.stall_min_motion_m:
             raise ValueError("need 0 <= stall_max_motion_m < stall_min_motion_m")
         for name in ("joint_stale_s", "following_error_max_m", "switch_echo_timeout_s",
@@ -290,9 +293,9 @@ def _frozen(track: MotionTrack, last: tuple | None, state: JointState) -> int | 
     return track.frozen_since_ns if track.frozen_since_ns is not None else last[0]
 
 
-def _ramp_motion_m(history: tuple, since_ns: int) -> float:
-    """Largest tip-unit motion of the ramp since ``since_ns``, over the joints."""
-    rows = [(np.asarray(p), np.asarray(q)) for t, q, p in history if t >= since_ns]
+def _ramp_motion_m(history: tuple, since_ns: int, until_ns: int) -> float:
+    """Largest tip-unit motion of the ramp over ``[since_ns, until_ns]``, over the joints."""
+    rows = [(np.asarray(p), np.asarray(q)) for t, q, p in history if since_ns <= t <= until_ns]
     if len(rows) < 2:
         return 0.0
     prof = np.array([p for p, _ in rows])
@@ -303,6 +306,8 @@ def check_motion(track: MotionTrack, now_ns: int, limits: SafetyLimits) -> list[
     """Following error (commanded vs measured divergence), a stalled joint, a frozen
     encoder: each a ``fault`` (retract, halt)."""
     out: list[Finding] = []
+    # Motion the ramp made in the last follow_latency_s need not show in the readings yet.
+    latency_ns = round(limits.follow_latency_s * 1e9)
     div_um = track.divergence_m * 1e6
     if track.fast_since_ns is not None and \
             _age_s(now_ns, track.fast_since_ns) >= limits.divergence_fast_s:
@@ -316,7 +321,8 @@ def check_motion(track: MotionTrack, now_ns: int, limits: SafetyLimits) -> list[
                            f"{_age_s(now_ns, track.slow_since_ns):.2f} s"))
     if track.frozen_since_ns is not None and \
             _age_s(now_ns, track.frozen_since_ns) >= limits.frozen_encoder_s and \
-            _ramp_motion_m(track.history, track.frozen_since_ns) >= limits.frozen_min_ramp_m and \
+            _ramp_motion_m(track.history, track.frozen_since_ns,
+                           now_ns - latency_ns) >= limits.frozen_min_ramp_m and \
             _off_target_m(track).max() >= limits.frozen_min_ramp_m:
         # With the other joints at rest a stalled joint reads the same: both fault.
         out.append(Finding("fault", "encoder_frozen",
@@ -338,14 +344,18 @@ def _off_target_m(track: MotionTrack) -> np.ndarray:
 
 
 def _stalled_joint(track: MotionTrack, now_ns: int, limits: SafetyLimits) -> str | None:
-    """A joint whose ramp moved over the stall window while its reading did not."""
+    """A joint whose ramp moved over the stall window (up to ``follow_latency_s`` ago:
+    newer motion need not show yet) while its reading did not."""
     t0 = now_ns - round(limits.stall_window_s * 1e9)
+    t1 = now_ns - round(limits.follow_latency_s * 1e9)
     rows = [(t, np.asarray(q), np.asarray(p)) for t, q, p in track.history if t >= t0]
     if len(rows) < 2 or rows[0][0] - t0 > round(0.1 * limits.stall_window_s * 1e9):
         return None  # not a full window of readings yet
     lever = _lever(rows[-1][1])
-    prof = np.array([p for _, _, p in rows])
+    prof = np.array([p for t, _, p in rows if t <= t1])
     meas = np.array([q for _, q, _ in rows])
+    if prof.shape[0] < 2:
+        return None
     ramp = (prof.max(axis=0) - prof.min(axis=0)) * lever
     moved = (meas.max(axis=0) - meas.min(axis=0)) * lever
     off = _off_target_m(track)  # a reading already at the target is not stalled

@@ -102,6 +102,16 @@ def test_an_arm_that_follows_its_ramp_raises_nothing():
     assert not set().union(*seen)
 
 
+def test_a_move_from_rest_whose_reading_starts_late_is_not_a_fault():
+    # At rest 1 s (readings bit-identical), then a 2 mm retract; the reading starts
+    # moving 30 ms later and then follows the ramp (the dropout run's false stall).
+    rest = [5e-3] * 100
+    ramp = [5e-3 - min(50e-6 * k, 2e-3) for k in range(60)]
+    reading = [5e-3] * 3 + ramp[:57]
+    _, seen = _drive(rest + [3e-3] * 60, rest + reading)
+    assert not set().union(*seen)
+
+
 def test_divergence_beyond_the_band_faults():
     # Commanded 1 mm at the ramp's 5 mm/s; the reading creeps at 0.5 mm/s (weak drive).
     creep = [5e-3 + 5e-6 * k for k in range(40)]
