@@ -191,3 +191,12 @@ def test_run_exits_1_on_the_truth_verdict(monkeypatch, tmp_path):
                               json=False)
     with pytest.raises(UnsafeRun, match="contact: true distance -5 um"):
         run_cmd.run(args)
+
+
+def test_bench_faults_refuses_an_unknown_kind_or_step(capsys):
+    from capsule_actors.cli import main
+
+    assert main(["bench", "faults", "--kind", "no_such_fault"]) == 2
+    assert main(["bench", "faults", "--step", "teleport"]) == 2
+    err = capsys.readouterr().err
+    assert "no_such_fault" in err and "teleport" in err and "Traceback" not in err
