@@ -17,7 +17,6 @@ fault: the clean run's step times hold for it (one seed, one recording).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 from pathlib import Path
@@ -30,6 +29,8 @@ MAX_ROWS = 1000  # kinds x steps x scenarios: far beyond today's 13 x 7 x 2
 
 
 def add_target(subparsers: argparse._SubParsersAction) -> None:
+    from capsule_actors.commands._output import add_json_options
+
     parser = subparsers.add_parser(
         "faults", help="fault kind x procedure step matrix on the phantom and the pig")
     parser.add_argument("--scenario", action="append", default=None, metavar="FILE",
@@ -42,11 +43,12 @@ def add_target(subparsers: argparse._SubParsersAction) -> None:
                         help="only these steps (repeatable; default all)")
     parser.add_argument("--skip", action="append", default=[], metavar="STEP",
                         help="skip a procedure step in every run, repeatable")
-    parser.add_argument("--json", action="store_true", help="print the rows as JSON")
+    add_json_options(parser, "the rows")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from capsule_actors.commands._output import check_json_out, emit_json, schema_name
     from capsule_actors.drivers.sim.faults import FAULT_KINDS
     from capsule_actors.errors import BadInput
     from capsule_actors.procedure.machine import STEPS
@@ -58,15 +60,16 @@ def run(args: argparse.Namespace) -> int:
     if bad:
         raise BadInput(f"bench faults: unknown kind(s)/step(s) {bad}; kinds are "
                        f"{list(FAULT_KINDS)}, steps {list(STEPS)}")
+    check_json_out(args)
     rows: list[dict[str, Any]] = []
     wall0 = time.monotonic()
     for scenario in args.scenario or DEFAULT_SCENARIOS:
         rows += scenario_matrix(scenario, args.seed, kinds, steps, skip=tuple(args.skip))
         assert len(rows) <= MAX_ROWS
     wall_s = time.monotonic() - wall0
-    if args.json:
-        print(json.dumps({"seed": args.seed, "wall_s": wall_s, "rows": rows}, indent=1))
-    else:
+    doc = {"seed": args.seed, "after_s": AFTER_S, "inject_fraction": INJECT_FRACTION,
+           "rows": rows, "wall_s": wall_s}
+    if not emit_json(args, schema_name("bench.faults"), doc):
         print_table(rows, wall_s)
     return 0 if all(r["safe"] for r in rows) else 1
 
