@@ -87,8 +87,8 @@ def test_key_patterns() -> None:
 
 def test_every_schema_in_the_docs_has_a_command() -> None:
     expected = {"run", "info", "events", "faults", "scenario", "plan", "reproduce",
-                "bench.runtime", "bench.plan", "bench.control", "bench.serve", "bench.sim", "ctl",
-                "ctl.event"}
+                "bench.runtime", "bench.plan", "bench.control", "bench.serve", "bench.sim",
+                "bench.faults", "ctl", "ctl.event"}
     assert {s.removeprefix("capsule-actors.").removesuffix("/1") for s in documented()} == expected
 
 

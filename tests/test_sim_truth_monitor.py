@@ -188,7 +188,7 @@ def test_run_exits_1_on_the_truth_verdict(monkeypatch, tmp_path):
     args = argparse.Namespace(duration=10.0, skip=[], inject=[], scenario=None, seed=1,
                               devices=None, out=str(tmp_path / "x.mcap"), quick=True,
                               realtime=False, no_progress=True, compare_open_loop=False,
-                              json=False)
+                              json=False, json_out=None, test_weaken_supervisor=[])
     with pytest.raises(UnsafeRun, match="contact: true distance -5 um"):
         run_cmd.run(args)
 
