@@ -3,8 +3,6 @@ the instrument's parts, unnoticed unsafe time, and the run command's verdict."""
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import pytest
 from capsule_actors.drivers.sim.eye import EyeModel, EyeParameters
@@ -20,7 +18,6 @@ from capsule_actors.drivers.sim.truth_monitor import (
 from capsule_actors.drivers.sim.world import SimWorld
 
 from capsule_actors.commands import run as run_cmd
-from capsule_actors.errors import UnsafeRun
 
 CAPSULE = TISSUES.index("capsule")
 CORNEA = TISSUES.index("cornea")
@@ -178,19 +175,19 @@ def test_contact_is_unsafe_even_under_an_interlock():
     assert run_cmd.truth_verdict(s).startswith("contact: true distance -10 um")
 
 
-def test_run_exits_1_on_the_truth_verdict(monkeypatch, tmp_path):
+def test_run_exits_1_on_the_truth_verdict(monkeypatch, tmp_path, capsys):
+    from capsule_actors.cli import main
+
     truth = {"samples": 3, "contact": True, "min_distance_um": -5.0, "min_part": "shaft",
              "min_tissue": "iris", "min_at_s": 1.0, "unnoticed_unsafe_s": 0.0}
     outcome = {"error": None, "faulted": False, "phase": "done", "truth": truth,
                "stopped_by_signal": None}
     monkeypatch.setattr(run_cmd, "simulate_procedure", lambda *a, **k: dict(outcome))
     monkeypatch.setattr(run_cmd, "print_summary", lambda s: None)
-    args = argparse.Namespace(duration=10.0, skip=[], inject=[], scenario=None, seed=1,
-                              devices=None, out=str(tmp_path / "x.mcap"), quick=True,
-                              realtime=False, no_progress=True, compare_open_loop=False,
-                              json=False, json_out=None, test_weaken_supervisor=[])
-    with pytest.raises(UnsafeRun, match="contact: true distance -5 um"):
-        run_cmd.run(args)
+    code = main(["run", "--quick", "--no-progress", "--out", str(tmp_path / "x.mcap")])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "contact: true distance -5 um (shaft to iris at 1.00 s) (truth monitor" in err
 
 
 def test_bench_faults_refuses_an_unknown_kind_or_step(capsys):
