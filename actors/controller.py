@@ -57,7 +57,7 @@ from capsule_actors.messages import (
     Message,
     SafetyEvent,
 )
-from capsule_actors.procedure.machine import MotionRequest, MotionStatus, f8_array
+from capsule_actors.procedure.machine import MotionMode, MotionRequest, MotionStatus, f8_array
 from capsule_actors.runtime.records import Tick
 
 TICK_PERIOD_S = 0.01  # 100 Hz set-points to the 1 kHz inner loop
@@ -167,7 +167,7 @@ class Controller:
             out.append(self._status("aborted", now_ns, "superseded"))
         self.request = msg
         self.settled = 0
-        if msg.mode == "move":
+        if msg.mode == MotionMode.MOVE:
             target = np.array([msg.theta1_rad, msg.theta2_rad, msg.d3_m, msg.theta4_rad])
             if not (bool(self.limits.contains(target)) and 0 < msg.speed_fraction <= 1):
                 self.mode = "idle"
@@ -177,7 +177,7 @@ class Controller:
             travel_s = 0.0 if start is None else float(
                 np.max(np.abs(target - start) / (self.limits.velocity * msg.speed_fraction)))
             self.deadline_ns = now_ns + round((travel_s + MOVE_TIMEOUT_MARGIN_S) * 1e9)
-        elif msg.mode == "follow":
+        elif msg.mode == MotionMode.FOLLOW:
             traj = f8_array(msg.trajectory, 5)
             if traj.shape[0] < 2 or not np.all(np.diff(traj[:, 0]) > 0):
                 self.mode = "idle"
@@ -192,7 +192,7 @@ class Controller:
             self.correction_m = self.correction_target_m = 0.0
             self.ff_history.clear()
             self.used_estimate_ns = None
-        else:  # hold / stop
+        else:  # MotionMode.STOP
             self.mode = "idle"
         return out
 

@@ -41,8 +41,8 @@ from capsule_actors.messages import (
     SafetyEvent,
     SwitchState,
 )
+from capsule_actors.procedure.config import ProcedureConfig
 from capsule_actors.procedure.machine import (
-    STEPS,
     FitResult,
     MotionStatus,
     ProcedureState,
@@ -63,9 +63,9 @@ class Procedure:
                SafetyEvent)
 
     def __init__(self, config: dict[str, Any] | None = None) -> None:
-        self.config = dict(config or {})
-        available = set(self.config.get("available_steps", STEPS))
-        self.state: ProcedureState = initial_state(available, set(self.config.get("skip", ())))
+        # A JSON object on the wire (recorded with the graph); typed once here.
+        self.config = ProcedureConfig.from_dict(dict(config or {}))
+        self.state: ProcedureState = initial_state(set(self.config.skip))
         self.ctx = steps.StepContext(self.config)
         self.script: Generator[Any, Any, Any] | None = None
         self.waiting: Any = None
@@ -130,8 +130,7 @@ class Procedure:
         self.ctx.emit("procedure_status", ProcedureStatus(
             stamp_ns=self.ctx.now_ns, phase=st.phase, step=st.current_step or "",
             step_states=st.steps, distance_guarded=self.ctx.guarded and st.phase == "running",
-            detail=detail, eye_in_place=self.ctx.eye_placed or not self.ctx.config.get(
-                "preop_in_air", False)))
+            detail=detail, eye_in_place=self.ctx.eye_placed or not self.ctx.config.preop_in_air))
 
     # ------------------------------------------------------------ scripts
 
@@ -152,7 +151,7 @@ class Procedure:
     def _advance(self, value: Any) -> None:
         """Resume the script with ``value`` until it waits on something not yet there."""
         assert self.script is not None
-        for _ in range(100_000):  # a script that never waits is a bug
+        for _ in range(steps.MAX_IMMEDIATE_WAITS + 1):  # one resumption per wait resolved at once
             try:
                 self.waiting = self.script.send(value)
             except StopIteration as stop:
@@ -163,7 +162,8 @@ class Procedure:
             value = self.ctx.immediate(self.waiting)
             if value is steps.NOT_YET:
                 return
-        raise AssertionError("step script did not wait in 100000 resumptions")
+        raise AssertionError(f"step script resolved more than {steps.MAX_IMMEDIATE_WAITS} waits "
+                             "in a row without a message: it never waits")
 
     def _finish(self, ok: bool, reason: str, figures: dict[str, Any]) -> None:
         step = self.state.current_step

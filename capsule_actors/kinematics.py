@@ -32,7 +32,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
-JOINT_NAMES: tuple[str, str, str, str] = ("theta1_rad", "theta2_rad", "d3_m", "theta4_rad")
 N_JOINTS = 4
 # DH table columns for joints 1-3: d_m, theta_offset_rad, a_m, alpha_rad.
 # Joint 4 row: d_m, theta_offset_rad, b_m, beta_rad, a_m, alpha_rad.

@@ -25,6 +25,7 @@ the optical-switch echo, and channel overflows.
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field
 
@@ -34,7 +35,19 @@ from capsule_actors.kinematics import JointLimits
 from capsule_actors.messages import JointCommand, JointState
 
 PA_PER_MMHG = 133.322387415  # conventional millimetre of mercury
-LEVELS: tuple[str, ...] = ("info", "warn", "retract", "fault")
+
+
+class Level(enum.StrEnum):
+    """Severity of a finding, in order; the wire carries the value string (a
+    plain "warn" compares equal to Level.WARN)."""
+
+    INFO = "info"
+    WARN = "warn"
+    RETRACT = "retract"
+    FAULT = "fault"
+
+
+LEVELS: tuple[Level, ...] = tuple(Level)
 _RANK = {name: i for i, name in enumerate(LEVELS)}
 ASCAN_PERIOD_S = 0.05  # ~20 Hz A-scans (paper Sec. VI-D)
 JOINT_PERIOD_S = 0.01  # joint states are polled at 100 Hz

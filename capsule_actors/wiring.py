@@ -51,7 +51,6 @@ from capsule_actors.messages import (
     Volume,
 )
 from capsule_actors.procedure.machine import (
-    STEPS,
     FitRequest,
     FitResult,
     MotionRequest,
@@ -151,7 +150,6 @@ class Monitor:
 class RunOptions:
     seed: int
     quick: bool = False
-    available_steps: tuple[str, ...] = STEPS
     skip_steps: tuple[str, ...] = ()
     preop_in_air: bool = True  # registration before the eye is placed (simulation)
     compare_open_loop: bool = False  # repeat the sweep without the distance loop
@@ -172,7 +170,6 @@ def procedure_config(scenario: Any, options: RunOptions) -> dict[str, Any]:
     fov_max = [half_x, half_y, tp.z_actuator_m + tp.depth_range_m]
     cfg: dict[str, Any] = {
         "seed": options.seed,
-        "available_steps": list(options.available_steps),
         "skip": list(options.skip_steps),
         "oct_from_base_guess": setup_guess(scenario).ravel().tolist(),
         "fov_min_m": fov_min, "fov_max_m": fov_max,
@@ -553,3 +550,4 @@ def _monitor_driver(monitor: Monitor):
             if monitor.on_update is not None:
                 monitor.on_update(topic, msg)
     return run
+

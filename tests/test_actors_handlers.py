@@ -210,10 +210,12 @@ def test_pc_modelling_images_deeper_while_the_capsule_runs_out_of_the_window():
     from capsule_actors.actors.steps import StepContext
     from capsule_actors.actors.steps.pc_modelling import pc_modelling
 
+    from capsule_actors.procedure.config import ProcedureConfig
     from capsule_actors.procedure.machine import FitRequest, FitResult, VolumeRequest
 
-    ctx = StepContext({"fov_min_m": [0, 0, 10e-3], "fov_max_m": [0, 0, 19.4e-3],
-                       "z_actuator_range_m": 40e-3, "cornea_index": 1.38})
+    ctx = StepContext(ProcedureConfig(oct_from_base_guess=tuple(np.eye(4).ravel()),
+                                      fov_min_m=(0, 0, 10e-3), fov_max_m=(0, 0, 19.4e-3),
+                                      z_actuator_range_m=40e-3, cornea_index=1.38))
     gen = pc_modelling(ctx)
     assert next(gen) == ("switch", 2)
     ctx.switch_echo = 2

@@ -14,8 +14,6 @@ from capsule_actors.procedure.machine import (
     step_finished,
 )
 
-ALL = set(STEPS)
-
 
 def _run_all(state):
     while not state.finished:
@@ -24,7 +22,7 @@ def _run_all(state):
 
 
 def test_runs_every_step_in_the_paper_order():
-    state = start(initial_state(ALL))
+    state = start(initial_state())
     seen = []
     while not state.finished:
         seen.append(state.current_step)
@@ -34,8 +32,8 @@ def test_runs_every_step_in_the_paper_order():
     assert all(s == "done" for s in state.steps)
 
 
-def test_missing_algorithm_skips_it_and_its_dependants():
-    state = _run_all(start(initial_state(ALL - {"pc_modelling"})))
+def test_a_skipped_step_skips_its_dependants():
+    state = _run_all(start(initial_state({"pc_modelling"})))
     assert state.phase == "done"
     assert state.step_state("pc_modelling") == "skipped"
     for dependant in ("fiber_offset", "equatorial_scan", "model_update", "cleaning"):
@@ -46,7 +44,7 @@ def test_missing_algorithm_skips_it_and_its_dependants():
 
 
 def test_failure_aborts():
-    state = start(initial_state(ALL))
+    state = start(initial_state())
     state = step_finished(state, "registration", False, "residual 2 mm")
     assert state.phase == "aborted"
     assert "residual" in state.abort_reason
@@ -54,12 +52,12 @@ def test_failure_aborts():
 
 
 def test_stale_report_is_ignored():
-    state = start(initial_state(ALL))
+    state = start(initial_state())
     assert step_finished(state, "cleaning", True) == state
 
 
 def test_retract_pauses_and_clear_restarts_the_step_up_to_a_limit():
-    state = start(initial_state(ALL))
+    state = start(initial_state())
     for attempt in range(1, MAX_STEP_ATTEMPTS):
         state = safety(state, "retract", "distance")
         assert state.phase == "paused"
@@ -71,14 +69,14 @@ def test_retract_pauses_and_clear_restarts_the_step_up_to_a_limit():
 
 
 def test_fault_aborts_and_operator_commands():
-    state = start(initial_state(ALL))
+    state = start(initial_state())
     assert safety(state, "fault", "encoder").phase == "aborted"
     assert safety(state, "warn").phase == "running"
     paused = operator(state, "pause")
     assert paused.phase == "paused"
     assert operator(paused, "resume").phase == "running"
     assert operator(state, "abort").abort_reason == "operator abort"
-    idle = initial_state(ALL)
+    idle = initial_state()
     assert idle.phase == "idle"
     assert operator(idle, "start").current_step == "registration"
 
@@ -89,7 +87,7 @@ def test_unknown_step_rejected():
 
 
 def test_operator_hold_is_not_resumed_by_a_supervisor_clear():
-    state = operator(initial_state(set(STEPS)), "start")
+    state = operator(initial_state(), "start")
     held = operator(state, "hold")
     assert (held.phase, held.operator_hold) == ("paused", True)
     assert safety(held, "clear").phase == "paused"
@@ -100,7 +98,7 @@ def test_operator_hold_is_not_resumed_by_a_supervisor_clear():
 
 
 def test_operator_retract_ends_the_procedure():
-    state = operator(initial_state(set(STEPS)), "start")
+    state = operator(initial_state(), "start")
     for command in ("retract", "abort"):
         done = operator(operator(state, "hold"), command)
         assert done.phase == "aborted"

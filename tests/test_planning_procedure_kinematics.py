@@ -4,6 +4,7 @@ with the scenario's hidden link errors."""
 
 from __future__ import annotations
 
+import msgspec
 import numpy as np
 from capsule_actors.actors.steps import StepContext
 from capsule_actors.actors.steps.registration import _calibrate
@@ -13,6 +14,10 @@ from capsule_actors.calibration.registration import choose_registration_poses, r
 from capsule_actors.geometry import apply_rotation, apply_transform
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
 from capsule_actors.messages import JointState
+from capsule_actors.procedure.config import ProcedureConfig
+
+_CONFIG = ProcedureConfig(oct_from_base_guess=tuple(np.eye(4).ravel()), fov_min_m=(0, 0, 0),
+                          fov_max_m=(0, 0, 1e-2), cornea_index=1.376)
 
 
 def _setup(n_poses: int, seed: int):
@@ -38,7 +43,7 @@ def _setup(n_poses: int, seed: int):
     tips = tips + rng.normal(0.0, 4e-6, tips.shape)
     nom = forward_kinematics(q, KinematicParams.nominal(), stage)
     rows = np.hstack([tips, axes, nom[:, :3, 3], nom[:, :3, 2]])
-    ctx = StepContext({})
+    ctx = StepContext(_CONFIG)
     ctx.js = JointState(stamp_ns=0, theta1_rad=0.0, theta2_rad=0.0, d3_m=0.0, theta4_rad=0.0,
                         stage_x_m=float(stage[0]), stage_y_m=float(stage[1]),
                         stage_z_m=float(stage[2]))
@@ -72,7 +77,7 @@ def test_registration_step_calibrates_the_kinematics_used_afterwards() -> None:
 
 def test_calibration_can_be_disabled() -> None:
     ctx, rows, q, _ = _setup(8, 4)
-    ctx.config["kinematic_calibration"] = False
+    ctx.config = msgspec.structs.replace(ctx.config, kinematic_calibration=False)
     before = ctx.results["oct_from_base"].copy()
     assert _calibrate(ctx, rows, q)["kinematics"] == "nominal"
     assert np.array_equal(ctx.params.as_vector(), KinematicParams.nominal().as_vector())
@@ -93,12 +98,12 @@ def test_cleaning_step_corrects_the_feed_forward_by_the_scan() -> None:
     d = 4e-3 + 1e-5 * np.arange(5)
     q = np.column_stack([np.arange(5) * 0.1, np.arange(5) * 0.05 % 0.13, np.zeros(5),
                          np.zeros(5)])
-    ctx = StepContext({})
+    ctx = StepContext(_CONFIG)
     ctx.results["scan_rows"] = np.column_stack([tips, axes, d, q])
     ctx.results["scan_fiber_offset_m"] = offset
     corr = _axial_correction(ctx, sphere)
     assert corr is not None
     assert np.allclose(corr.offset_m, 1e-5 * np.arange(5))
     assert np.array_equal(corr.aims_rad, q[:, :2])
-    ctx.config["axial_correction"] = False
+    ctx.config = msgspec.structs.replace(ctx.config, axial_correction=False)
     assert _axial_correction(ctx, sphere) is None

@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 from capsule_actors.drivers.sim.scenario import load_scenario
 
-from capsule_actors.commands.run import available_steps, simulate_procedure
+from capsule_actors.commands.run import simulate_procedure
 from capsule_actors.runtime import read_recording, verify_recording
 
 TINY = {"registration_poses": 4, "refractive_steps": 6, "fiber_poses": 4, "scan_alpha_deg": 8.0,
@@ -19,12 +19,8 @@ TINY = {"registration_poses": 4, "refractive_steps": 6, "fiber_poses": 4, "scan_
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    steps, missing = available_steps()
-    if missing:
-        pytest.skip(f"algorithms missing: {missing}")
     out = tmp_path_factory.mktemp("pipeline") / "tiny.mcap"
-    summary = simulate_procedure(load_scenario(None, seed=5), out, quick=True, available=steps,
-                                 overrides=TINY)
+    summary = simulate_procedure(load_scenario(None, seed=5), out, quick=True, overrides=TINY)
     return summary, out
 
 
@@ -70,11 +66,8 @@ def test_an_uncertain_index_is_not_applied(tmp_path):
     pig's pulsation gave +-1.8-2.3 % with per-step medians): it visits the d3
     positions again, up to its pass limit, then the procedure stops there
     instead of building a capsule model and a stand-off on it."""
-    steps, missing = available_steps()
-    if missing:
-        pytest.skip(f"algorithms missing: {missing}")
     summary = simulate_procedure(load_scenario(None, seed=3), tmp_path / "strict.mcap",
-                                 quick=True, available=steps, skip=("registration",),
+                                 quick=True, skip=("registration",),
                                  overrides={"refractive_steps": 6,
                                             "refractive_max_rel_std": 1e-6,
                                             "refractive_max_passes": 2})

@@ -13,6 +13,7 @@ from collections.abc import Callable
 from capsule_actors.actors.steps.cleaning import cleaning
 from capsule_actors.actors.steps.context import (
     AWAITING_EYE,
+    MAX_IMMEDIATE_WAITS,
     NOT_YET,
     OPEN_LOOP,
     Script,
@@ -25,7 +26,7 @@ from capsule_actors.actors.steps.pc_modelling import pc_modelling
 from capsule_actors.actors.steps.refractive import refractive_calibration
 from capsule_actors.actors.steps.registration import registration
 
-__all__ = ["AWAITING_EYE", "NOT_YET", "OPEN_LOOP", "SCRIPTS", "StepContext"]
+__all__ = ["AWAITING_EYE", "MAX_IMMEDIATE_WAITS", "NOT_YET", "OPEN_LOOP", "SCRIPTS", "StepContext"]
 
 SCRIPTS: dict[str, Callable[[StepContext], Script]] = {
     "registration": registration,

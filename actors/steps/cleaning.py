@@ -10,6 +10,7 @@ from capsule_actors.actors.steps.context import (
     SETTLE_S,
     Script,
     StepContext,
+    Wait,
 )
 from capsule_actors.actors.steps.poses import ROW_FRONT, scene
 
@@ -32,9 +33,9 @@ from capsule_actors.sensing.tracker import PLANNED_WINDOW_M
 def cleaning(ctx: StepContext) -> Script:
     """Sinusoidal sweep with the PI distance loop holding 1 mm (Sec. VI-D)."""
     capsule, pupil = scene(ctx)
-    yield ("joints",)
+    yield (Wait.JOINTS,)
     corr = _axial_correction(ctx, capsule)
-    options = dict(ctx.config.get("cleaning", {}))
+    options = dict(ctx.config.cleaning)
     if corr is not None:  # measured safe with the corrected feed-forward (cleaning.py)
         options.setdefault("sensitivity_rate_per_s", CORRECTED_SENSITIVITY_RATE_PER_S)
         options.setdefault("surface_speed_m_s", CORRECTED_SURFACE_SPEED_M_S)
@@ -47,8 +48,8 @@ def cleaning(ctx: StepContext) -> Script:
         return False, f"cleaning plan: {exc}", {}
     traj = plan.trajectory
     q = traj.q
-    max_s = float(ctx.config.get("cleaning_max_s", 1e9))
-    k = min(q.shape[0], int(max_s * traj.rate_hz) + 1)
+    max_s = ctx.config.cleaning_max_s
+    k = q.shape[0] if max_s is None else min(q.shape[0], int(max_s * traj.rate_hz) + 1)
     t = np.arange(k) / traj.rate_hz
     rows = np.column_stack([t, q[:k]])
     offset = ctx.results.get("fiber_offset_m", 0.0)
@@ -69,7 +70,7 @@ def cleaning(ctx: StepContext) -> Script:
                "truncated": bool(k < q.shape[0]), "axial_correction": corr is not None,
                "axial_correction_rms_m": None if corr is None
                else float(np.sqrt(np.mean(corr.offset_m ** 2)))}
-    if ctx.config.get("compare_open_loop", False):
+    if ctx.config.compare_open_loop:
         # The paper's comparison: the same sweep on the feed-forward alone
         # (interlocks still armed), distances recorded under detail "open_loop".
         status = yield from ctx.move_to(q[0])
@@ -91,7 +92,7 @@ def _axial_correction(ctx: StepContext, capsule: Any) -> Any:
     model (:class:`capsule_actors.planning.axial_correction.AxialCorrection`), or None (no scan,
     too few points, or ``axial_correction`` false in the config)."""
     rows = ctx.results.get("scan_rows")
-    if rows is None or not ctx.config.get("axial_correction", True):
+    if rows is None or not ctx.config.axial_correction:
         return None
     offset = float(ctx.results.get("scan_fiber_offset_m", 0.0))
     faces = fiber_face(rows[:, 0:3], rows[:, 3:6], offset)

@@ -15,6 +15,7 @@ measured are used: never the simulator's truth.
 
 from __future__ import annotations
 
+import enum
 import json
 from collections.abc import Generator
 from typing import Any
@@ -23,9 +24,11 @@ import numpy as np
 
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
 from capsule_actors.messages import Distance, JointState, Message, SwitchState
+from capsule_actors.procedure.config import ProcedureConfig
 from capsule_actors.procedure.machine import (
     FitRequest,
     FitResult,
+    MotionMode,
     MotionRequest,
     MotionStatus,
     SensorConfig,
@@ -36,6 +39,26 @@ from capsule_actors.procedure.machine import (
 from capsule_actors.runtime.records import Tick
 
 NOT_YET = object()
+
+
+class Wait(enum.StrEnum):
+    """What a step script waits for: the first element of each wait it yields."""
+
+    MOTION = "motion"  # (MOTION, request_id): the controller's MotionStatus
+    FIT = "fit"  # (FIT, request_id): a FitResult
+    UNTIL = "until"  # (UNTIL, t_ns): the clock
+    DISTANCES = "distances"  # (DISTANCES, n, deadline_ns): n found distances or the deadline
+    SWITCH = "switch"  # (SWITCH, channel): the switch's echo
+    JOINTS = "joints"  # (JOINTS,): a joint state (at once when one has arrived)
+    EYE_PLACED = "eye_placed"  # (EYE_PLACED,): the operator placed the eye
+
+
+# Waits that can resolve without a new message: JOINTS once a joint state is in
+# and EYE_PLACED once reported (UNTIL never: wait_s asserts a positive time;
+# SWITCH never: switch_to forgets the old echo). No script yields more than two
+# of them in a row, so a resumption loop longer than this is a script that
+# never waits (a bug).
+MAX_IMMEDIATE_WAITS = 4
 AWAITING_EYE = "awaiting eye placement"  # procedure_status detail the operator acts on
 OPEN_LOOP = "open-loop comparison pass"  # procedure_status detail during that pass
 SETTLE_S = 0.25  # inner loop (18 Hz) settles in ~50 ms; the tracker needs 2-3 A-scans
@@ -48,7 +71,7 @@ Script = Generator[Any, Any, tuple[bool, str, dict[str, Any]]]
 
 class StepContext:
     """What a step script sees: emit helpers, latest observations, results so far."""
-    def __init__(self, config: dict[str, Any]) -> None:
+    def __init__(self, config: ProcedureConfig) -> None:
         self.config = config
         self.now_ns = 0
         self.out: list[tuple[str, Message]] = []
@@ -83,28 +106,28 @@ class StepContext:
 
     def stop_motion(self) -> None:
         self.emit("motion_request", MotionRequest(stamp_ns=self.now_ns, request_id=self.new_id(),
-                                                  mode="stop"))
+                                                  mode=MotionMode.STOP))
 
     def immediate(self, waiting: Any) -> Any:
         """The value of a wait that is already satisfied (else NOT_YET)."""
         kind = waiting[0]
-        if kind == "switch" and self.switch_echo == waiting[1]:
+        if kind is Wait.SWITCH and self.switch_echo == waiting[1]:
             return waiting[1]
-        if kind == "until" and self.now_ns >= waiting[1]:
+        if kind is Wait.UNTIL and self.now_ns >= waiting[1]:
             return None
-        if kind == "joints" and self.js is not None:
+        if kind is Wait.JOINTS and self.js is not None:
             return self.js
-        if kind == "eye_placed" and self.eye_placed:
+        if kind is Wait.EYE_PLACED and self.eye_placed:
             return True
         return NOT_YET
 
     def satisfies(self, waiting: Any, msg: Message) -> Any:
         kind = waiting[0]
-        if kind == "motion" and isinstance(msg, MotionStatus) and msg.request_id == waiting[1]:
+        if kind is Wait.MOTION and isinstance(msg, MotionStatus) and msg.request_id == waiting[1]:
             return msg
-        if kind == "fit" and isinstance(msg, FitResult) and msg.request_id == waiting[1]:
+        if kind is Wait.FIT and isinstance(msg, FitResult) and msg.request_id == waiting[1]:
             return msg
-        if kind == "distances":
+        if kind is Wait.DISTANCES:
             _, n, deadline_ns = waiting
             if isinstance(msg, Distance) and msg.found and self.js is not None:
                 self.collected.append((msg, self.js.d3_m))
@@ -115,7 +138,7 @@ class StepContext:
                 got, self.collected = self.collected, []
                 return got
             return NOT_YET
-        if kind in ("until", "switch", "joints", "eye_placed"):
+        if kind in (Wait.UNTIL, Wait.SWITCH, Wait.JOINTS, Wait.EYE_PLACED):
             return self.immediate(waiting)
         return NOT_YET
 
@@ -125,36 +148,37 @@ class StepContext:
                                                                                 MotionStatus]:
         rid = self.new_id()
         self.emit("motion_request", MotionRequest(
-            stamp_ns=self.now_ns, request_id=rid, mode="move", theta1_rad=float(q[0]),
+            stamp_ns=self.now_ns, request_id=rid, mode=MotionMode.MOVE, theta1_rad=float(q[0]),
             theta2_rad=float(q[1]), d3_m=float(q[2]), theta4_rad=float(q[3]),
             speed_fraction=speed_fraction))
-        status = yield ("motion", rid)
+        status = yield (Wait.MOTION, rid)
         return status
 
     def follow(self, trajectory: np.ndarray, setpoint_m: float, distance_control: bool = True
                ) -> Generator[Any, Any, MotionStatus]:
         rid = self.new_id()
         self.emit("motion_request", MotionRequest(
-            stamp_ns=self.now_ns, request_id=rid, mode="follow",
+            stamp_ns=self.now_ns, request_id=rid, mode=MotionMode.FOLLOW,
             distance_control=distance_control,
             setpoint_m=setpoint_m, trajectory=f8_bytes(trajectory)))
-        status = yield ("motion", rid)
+        status = yield (Wait.MOTION, rid)
         return status
 
     def wait_s(self, seconds: float) -> Generator[Any, Any, None]:
-        yield ("until", self.now_ns + round(seconds * 1e9))
+        assert seconds > 0, seconds  # so an UNTIL wait never resolves at once (MAX_IMMEDIATE_WAITS)
+        yield (Wait.UNTIL, self.now_ns + round(seconds * 1e9))
 
     def switch_to(self, channel: int) -> Generator[Any, Any, None]:
         """Command the switch (always: a step never trusts an old echo) and wait
         for its echo; the supervisor faults if it does not come."""
         self.switch_echo = None
         self.emit("switch_request", SwitchRequest(stamp_ns=self.now_ns, channel=channel))
-        yield ("switch", channel)
+        yield (Wait.SWITCH, channel)
 
     def distances(self, n: int = DISTANCES_PER_POSE, wait_s: float = DISTANCE_WAIT_S
                   ) -> Generator[Any, Any, list[tuple[Distance, float]]]:
         self.collected = []
-        got = yield ("distances", n, self.now_ns + round(wait_s * 1e9))
+        got = yield (Wait.DISTANCES, n, self.now_ns + round(wait_s * 1e9))
         return got
 
     def fit(self, actor: str, kind: str, data: np.ndarray | None = None,
@@ -173,7 +197,7 @@ class StepContext:
         for z in volume_z_m:  # V-scans with the window at these Z actuator positions
             self.emit("volume_request", VolumeRequest(stamp_ns=self.now_ns, request_id=rid,
                                                       z_actuator_m=float(z)))
-        result = yield ("fit", rid)
+        result = yield (Wait.FIT, rid)
         return result
 
     def sensor(self, refractive_index: float, fiber_offset_m: float,

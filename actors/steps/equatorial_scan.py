@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from capsule_actors.actors.steps.context import Script, StepContext
+from capsule_actors.actors.steps.context import Script, StepContext, Wait
 from capsule_actors.actors.steps.poses import (
     ROW_FRONT,
     ROW_LENS_LED,
@@ -25,23 +25,14 @@ from capsule_actors.planning.scan_outward import (
     outward_order,
 )
 from capsule_actors.planning.tour import joint_costs, path_cost, solve_local
+from capsule_actors.procedure.config import ScanOrder
 
 SCAN_SETTLE_S = 0.1  # the tracker follows a 3-deg hop within one A-scan
-# The outward, self-correcting scan is opt-in (procedure config ``scan_order =
-# "outward"``, ``scan_standoff_correction = True``): on the phantom it is no
-# worse (full run: model after the update 13.2 vs 14.1 um, cleaning 96.7 %),
-# but on the pig (full run, seed 2, index gate loosened) the scan completed
-# while the simulator's true tool-to-tissue distance reached -225 um (two
-# retracts) where the TSP scan aborts after three retracts. Until that is
-# understood and measured safe the default is the TSP scan (docs/planning.md).
-SCAN_ORDER_DEFAULT = "tsp"
-SCAN_STANDOFF_CORRECTION_DEFAULT = False
-
 
 def equatorial_scan(ctx: StepContext) -> Script:
     """Step 4: waypoints at alpha = 3 deg, mapped outward, tracker running (Sec. IV-D).
 
-    Order (``scan_order``, default :data:`SCAN_ORDER_DEFAULT`): "tsp", one
+    Order (``scan_order``, default "tsp"): "tsp", one
     tour over all; "outward", bands of increasing lateral distance from the
     V-scan cloud's footprint, a short tour in each
     (:func:`capsule_actors.planning.scan_outward.outward_order`). Stand-off
@@ -50,36 +41,37 @@ def equatorial_scan(ctx: StepContext) -> Script:
     measured nearby (:class:`~capsule_actors.planning.scan_outward.OutwardScan`).
     """
     cfg = ctx.config
-    alpha = float(cfg.get("scan_alpha_deg", 3.0))
+    alpha = cfg.scan_alpha_deg
     wp = waypoints_at(ctx, alpha)
     if wp.count < 3:
         return False, f"only {wp.count} scanning waypoints at {alpha:g} deg", {}
-    yield ("joints",)
+    yield (Wait.JOINTS,)
     capsule, pupil = scene(ctx)
     keys = outward_keys(wp.target_in_oct_m, ctx.results.get("pc_cloud"), pupil.center_m,
                         pupil.axis)
     # solve_local, not fast_tsp: fast_tsp works to a wall-clock budget with its
     # own seeds, so a run and its replay (or two runs) could order differently.
     q0 = ctx.q_now()
-    width = float(cfg.get("scan_band_width_m", default_band_width_m(wp.target_in_oct_m)))
-    if cfg.get("scan_order", SCAN_ORDER_DEFAULT) == "tsp":
+    width = default_band_width_m(wp.target_in_oct_m) if cfg.scan_band_width_m is None \
+        else cfg.scan_band_width_m
+    if cfg.scan_order is ScanOrder.TSP:
         tour = solve_local(joint_costs(q0, wp.q), wp.q)
     else:
         tour = outward_order(q0, wp.q, outward_bands(keys, width))
     order = np.asarray(tour.order)
-    cap = int(cfg.get("scan_max_waypoints", 10_000))
+    cap = cfg.scan_max_waypoints
     # A capped outward scan (--quick) takes every k-th waypoint of the order:
     # still outward, over all bands; the neighbourhood grows with the spacing.
     # ("tsp": the first ones, as before.)
     thinning = 1.0
-    if cfg.get("scan_order", SCAN_ORDER_DEFAULT) == "tsp":
+    if cfg.scan_order is ScanOrder.TSP:
         order = order[:cap]
     elif order.size > cap:
         thinning = order.size / max(cap, 1)
         order = order[np.unique(np.linspace(0, order.size - 1, cap).astype(int))]
     offset = ctx.results.get("fiber_offset_m", 0.0)
     scan = None
-    if cfg.get("scan_standoff_correction", SCAN_STANDOFF_CORRECTION_DEFAULT):
+    if cfg.scan_standoff_correction:
         spacing = float(np.sqrt(thinning))
         scan = OutwardScan(wp.q[order], keys[order],
                            radius_rad=NEIGHBOUR_RADIUS_ALPHA * float(np.deg2rad(alpha)) * spacing,

@@ -14,9 +14,9 @@ from capsule_actors.planning.waypoints import REGION_PUPILLARY
 
 def fiber_offset(ctx: StepContext) -> Script:
     """Step 3: d_tip from A-scans at pupillary poses vs the corrected V-scan (Sec. IV-C)."""
-    wp = waypoints_at(ctx, float(ctx.config.get("fiber_alpha_deg", 3.0)))
+    wp = waypoints_at(ctx, ctx.config.fiber_alpha_deg)
     pupillary = np.flatnonzero(wp.region == REGION_PUPILLARY)
-    n = int(ctx.config.get("fiber_poses", 20))
+    n = ctx.config.fiber_poses
     if pupillary.size < 3:
         return False, f"only {pupillary.size} pupillary waypoints", {}
     pick = pupillary[np.linspace(0, pupillary.size - 1, min(n, pupillary.size)).astype(int)]

@@ -23,10 +23,10 @@ def pc_modelling(ctx: StepContext) -> Script:
     """
     cfg = ctx.config
     n_medium = ctx.results.get("refractive_index", 1.0)
-    z0 = float(cfg["fov_min_m"][2])
-    shift = 0.5 * (float(cfg["fov_max_m"][2]) - z0)
-    z_max = float(cfg.get("z_actuator_range_m", z0))
-    params = {"medium_index": n_medium, "cornea_index": cfg["cornea_index"]}
+    z0 = float(cfg.fov_min_m[2])
+    shift = 0.5 * (float(cfg.fov_max_m[2]) - z0)
+    z_max = z0 if cfg.z_actuator_range_m is None else cfg.z_actuator_range_m
+    params = {"medium_index": n_medium, "cornea_index": cfg.cornea_index}
     yield from ctx.switch_to(2)
     ctx.results["vscan_s"] = ctx.now_ns * 1e-9  # the first volume is taken now
     res: FitResult | None = None

@@ -28,7 +28,7 @@ def scene(ctx: StepContext) -> tuple[Any, Any]:
                         np.array(v["rotation"]).reshape(3, 3))
     pupil = PupilAperture(np.array(v["pupil_center_m"]), np.array(v["pupil_axis"]),
                           float(v["pupil_radius_m"]),
-                          float(ctx.config.get("iris_thickness_m", 0.0)))
+                          ctx.config.iris_thickness_m)
     return capsule, pupil
 
 

@@ -12,20 +12,12 @@ from capsule_actors.actors.steps.context import (
     SETTLE_S,
     Script,
     StepContext,
+    Wait,
     median_distance,
 )
 
-from capsule_actors.calibration.refractive_index import MAX_MOTION_POINTS, N_STEPS, STEP_M
+from capsule_actors.calibration.refractive_index import MAX_MOTION_POINTS, STEP_M
 
-# Refractive calibration: tracker distances per d3 step (median). The index
-# is the slope over 20 x 50 um; with the median of 5 A-scans (~3 um per
-# step at the paper's 5.6 um precision) its own std was 0.24 % (phantom in
-# air: 1.0019 +- 0.0024, truth 1.000), and the V-scan correction carries the
-# index error over the ~7.7 mm optical depth of the capsule: 14.5 um of the
-# model's 21 um depth bias, which the fibre-offset fit then absorbed into
-# d_tip (true stand-off 1.033 mm). 30 A-scans (1.5 s at 20 Hz) bring a step
-# to ~1.3 um and the index std to ~0.1 %.
-REFRACTIVE_DISTANCES_PER_STEP = 30
 MAX_INDEX = 2.0  # no ocular medium is optically denser: bounds the physical distance
 APPROACH_OPTICAL_M = 2.5e-3  # refractive calibration starts at <= 2.5 mm optical
 APPROACH_MARGIN_M = 1.0e-3
@@ -56,15 +48,6 @@ def _zigzag(n: int) -> list[int]:
     return out
 
 
-# The index fit's 1-sigma, relative, above which the step fails (see below).
-REFRACTIVE_MAX_REL_STD = 0.01
-# Passes over the d3 positions at most: zig-zag, then the zig-zag backwards,
-# ... while the index is more uncertain than REFRACTIVE_MAX_REL_STD. A still
-# target passes after the first; on a moving one the drift's increments across
-# the moves set the index's std, which falls with the number of transitions
-# (Monte-Carlo, pig motion, 10 steps: 1.1 %, 0.8 % after 2 passes, 0.7 % after
-# 3; docs/calibration.md "Refractive calibration under tissue motion").
-REFRACTIVE_MAX_PASSES = 3
 # Sweeps at most: a fit whose distances jump to a second surface and stay
 # there (a membrane drifting through the window) is discarded with all its
 # samples and the sweep begins again; a surface still there the next time
@@ -117,8 +100,7 @@ def _refractive_pass(ctx: StepContext, order: list[int], d3_start: float,
     """Visit ``order`` (step indices); append every distance as (t_s, d3_m,
     optical_m) to ``rows`` (time stamps strictly increasing) and the steps that
     gave one to ``seen``; "" or the reason the pass stopped."""
-    n_per_step = int(ctx.config.get("refractive_distances_per_step",
-                                    REFRACTIVE_DISTANCES_PER_STEP))
+    n_per_step = ctx.config.refractive_distances_per_step
     for k in order:
         q = ctx.q_now()
         q[2] = d3_start + k * STEP_M
@@ -140,9 +122,8 @@ def _refractive_sweep(ctx: StepContext, n_steps: int, d3_start: float
                       ) -> Generator[Any, Any, tuple[bool, str, dict[str, Any]]]:
     """The d3 passes and the fits after each, until the index is certain enough."""
     cfg = ctx.config
-    max_rel = float(cfg.get("refractive_max_rel_std", REFRACTIVE_MAX_REL_STD))
-    max_passes = int(cfg.get("refractive_max_passes", REFRACTIVE_MAX_PASSES))
-    assert 1 <= max_passes <= 10, max_passes
+    max_rel = cfg.refractive_max_rel_std
+    max_passes = cfg.refractive_max_passes
     rows: list[tuple[float, float, float]] = []
     seen: set[int] = set()
     # Guarded from here: the probe sits >= 1 mm (optical >= physical) from the
@@ -177,19 +158,19 @@ def _refractive_sweep(ctx: StepContext, n_steps: int, d3_start: float
 def refractive_calibration(ctx: StepContext) -> Script:
     """Step 1: 20 x 50 um d3 steps, slope of the optical distance (Sec. IV-A).
 
-    The steps are taken in zig-zag order (:func:`_zigzag`), ``REFRACTIVE_DISTANCES_PER_STEP``
-    tracker distances at each; every distance goes to the calibrator with its
-    time stamp, rows ``(t_s, d3_m, optical_m)``, for the fit that separates
-    the index from tissue motion
+    The steps are taken in zig-zag order (:func:`_zigzag`),
+    ``refractive_distances_per_step`` tracker distances at each; every distance
+    goes to the calibrator with its time stamp, rows ``(t_s, d3_m, optical_m)``,
+    for the fit that separates the index from tissue motion
     (:func:`capsule_actors.calibration.refractive_index.fit_refractive_index_motion`).
-    While the index is more uncertain than ``REFRACTIVE_MAX_REL_STD`` the
+    While the index is more uncertain than ``refractive_max_rel_std`` the
     positions are visited again (:func:`_passes`), at most
-    ``REFRACTIVE_MAX_PASSES`` times, and refitted with all samples. A fit that
+    ``refractive_max_passes`` times, and refitted with all samples. A fit that
     saw a second surface (``n_jumps``) starts the sweep again, at most
     ``REFRACTIVE_MAX_SWEEPS`` sweeps, from the first position."""
-    n_steps = int(ctx.config.get("refractive_steps", N_STEPS))
+    n_steps = ctx.config.refractive_steps
     yield from ctx.switch_to(1)
-    yield ("joints",)
+    yield (Wait.JOINTS,)
     ctx.sensor(1.0, 0.0, SEARCH_CENTRE_M)  # optical distances from the fibre end, wide search
     q_entry = ctx.q_now()
     reason = yield from _approach(ctx, n_steps)

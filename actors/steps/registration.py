@@ -6,7 +6,7 @@ import json
 from typing import Any
 
 import numpy as np
-from capsule_actors.actors.steps.context import AWAITING_EYE, Script, StepContext
+from capsule_actors.actors.steps.context import AWAITING_EYE, Script, StepContext, Wait
 
 from capsule_actors.calibration.registration import (
     calibrate_kinematics,
@@ -26,9 +26,9 @@ def registration(ctx: StepContext) -> Script:
     when the operator reports the eye in place (``eye_placed``).
     """
     result = yield from _register(ctx)
-    if ctx.config.get("preop_in_air", False):
+    if ctx.config.preop_in_air:
         ctx.detail = AWAITING_EYE
-        yield ("eye_placed",)
+        yield (Wait.EYE_PLACED,)
         ctx.detail = ""
     return result
 
@@ -37,12 +37,12 @@ def _register(ctx: StepContext) -> Script:
 
     cfg = ctx.config
     ctx.params = KinematicParams.nominal()  # a restarted step selects and fits from nominal
-    yield ("joints",)
+    yield (Wait.JOINTS,)
     q_start = ctx.q_now()
-    guess = np.asarray(cfg["oct_from_base_guess"], dtype=np.float64).reshape(4, 4)
-    sel = choose_registration_poses(int(cfg.get("registration_poses", 20)), ctx.params, guess,
-                                    cfg["fov_min_m"], cfg["fov_max_m"], ctx.limits,
-                                    ctx.stage_m(), seed=int(cfg.get("seed", 0)))
+    guess = np.asarray(cfg.oct_from_base_guess, dtype=np.float64).reshape(4, 4)
+    sel = choose_registration_poses(cfg.registration_poses, ctx.params, guess,
+                                    cfg.fov_min_m, cfg.fov_max_m, ctx.limits,
+                                    ctx.stage_m(), seed=cfg.seed)
     if not sel.ok:
         return False, sel.reason, {}
     yield from ctx.switch_to(2)
@@ -91,7 +91,7 @@ def _calibrate(ctx: StepContext, rows: np.ndarray, joints: np.ndarray) -> dict[s
     docs/planning.md. When the fit fails, the nominal links and the plain
     registration stay, and the figures say so.
     """
-    if not ctx.config.get("kinematic_calibration", True):
+    if not ctx.config.kinematic_calibration:
         return {"kinematics": "nominal", "kinematics_reason": "disabled by config"}
     # The plain registration again (same rows, same deterministic fit as the
     # calibrator's): calibrate_kinematics needs its inliers and start point.

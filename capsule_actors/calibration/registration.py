@@ -39,9 +39,6 @@ from scipy.stats import qmc
 from capsule_actors.geometry import apply_rotation, apply_transform, make_transform
 from capsule_actors.kinematics import JointLimits, KinematicParams, forward_kinematics
 
-# The paper registers with 20 feature points; fewer poses average the tip
-# detection noise down less (sigma / sqrt(N)).
-REGISTRATION_MIN_POSES = 20
 # Default position/orientation weight: a tool-axis error of 1 mrad costs as
 # much as 1 um of tip error. Tip detections are good to ~10 um and axes to a
 # few mrad, so this keeps the orientation term informative but secondary.

@@ -111,13 +111,12 @@ def _timed_components(timer: _ExclusiveTimer) -> Iterator[None]:
 
 
 def _procedure(scenario: Any, out: Path, quick: bool) -> dict[str, Any]:
-    from capsule_actors.commands.run import available_steps, simulate_procedure
+    from capsule_actors.commands.run import simulate_procedure
 
-    steps, _missing = available_steps()
     timer = _ExclusiveTimer()
     cpu0, wall0 = time.process_time(), time.perf_counter()
     with _timed_components(timer):
-        outcome = simulate_procedure(scenario, out, quick=quick, available=steps)
+        outcome = simulate_procedure(scenario, out, quick=quick)
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
     if outcome.get("error") is not None:
         raise outcome["error"]

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gc
-import importlib
 import json
 import math
 import os
@@ -35,19 +34,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-# Modules each step's algorithm lives in; a step whose module is missing is skipped.
-STEP_MODULES: dict[str, tuple[str, ...]] = {
-    "registration": ("capsule_actors.imaging.tooltip", "capsule_actors.calibration.registration"),
-    "refractive_calibration": ("capsule_actors.sensing.tracker",
-                               "capsule_actors.calibration.refractive_index"),
-    "pc_modelling": ("capsule_actors.imaging.segmentation", "capsule_actors.imaging.refraction",
-                     "capsule_actors.imaging.capsule_model"),
-    "fiber_offset": ("capsule_actors.calibration.fiber_offset",
-                     "capsule_actors.planning.waypoints"),
-    "equatorial_scan": ("capsule_actors.planning.waypoints", "capsule_actors.planning.tour"),
-    "model_update": ("capsule_actors.imaging.capsule_model",),
-    "cleaning": ("capsule_actors.planning.cleaning", "capsule_actors.planning.trajectory"),
-}
 PAPER_TRACKING_WITH_CONTROL_UM = 47.0  # paper Sec. VI-D
 PAPER_TRACKING_WITHOUT_CONTROL_UM = 763.0
 MAX_SUMMARY_DECISIONS = 1000  # run --json lists at most this many supervisor decisions
@@ -97,21 +83,6 @@ def add_parser(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
-def available_steps() -> tuple[tuple[str, ...], dict[str, str]]:
-    """Steps whose algorithm modules import, and why the others do not."""
-    ok, missing = [], {}
-    for step, modules in STEP_MODULES.items():
-        for name in modules:
-            try:
-                importlib.import_module(name)
-            except ModuleNotFoundError as exc:
-                missing[step] = f"module {exc.name} not available"
-                break
-        else:
-            ok.append(step)
-    return tuple(ok), missing
-
-
 def _out_path(args: argparse.Namespace, seed: int) -> Path:
     """The recording's path, checked new (no file, no link) before any work; the
     writer then creates it exclusively (``O_EXCL``)."""
@@ -154,10 +125,9 @@ def run(args: argparse.Namespace) -> int:
     check_json_out(args)
     weakened = _weakened_limits(args.test_weaken_supervisor)
     out = _out_path(args, scenario.seed)
-    steps, missing = available_steps()
     live = _start_live(args) if args.live else None
     try:
-        outcome = simulate_procedure(scenario, out, quick=args.quick, available=steps,
+        outcome = simulate_procedure(scenario, out, quick=args.quick,
                                      skip=tuple(args.skip), duration_s=args.duration,
                                      realtime=args.realtime or devices is not None or live
                                      is not None,
@@ -171,7 +141,6 @@ def run(args: argparse.Namespace) -> int:
         outcome["live"] = {"offered": live.offered, "published": live.published,
                            "dropped": live.dropped,
                            "error": None if live.error is None else repr(live.error)}
-    outcome["missing_algorithms"] = missing
     error = outcome.pop("error")
     if not emit_json(args, schema_name("run"), outcome):
         print_summary(outcome)
@@ -289,7 +258,7 @@ def _load_devices(path: str | None, faults: list[Any]) -> Any:
 
 
 def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
-                       available: tuple[str, ...], skip: tuple[str, ...] = (),
+                       skip: tuple[str, ...] = (),
                        duration_s: float = DEFAULT_DURATION_S, realtime: bool = False,
                        progress: bool = False, compare_open_loop: bool = False,
                        overrides: dict[str, Any] | None = None,
@@ -317,9 +286,8 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
 
     monitor = Monitor()
     box: dict[str, Any] = {}
-    options = RunOptions(seed=scenario.seed, quick=quick, available_steps=available,
-                         skip_steps=skip,
-                         preop_in_air="registration" in available and "registration" not in skip,
+    options = RunOptions(seed=scenario.seed, quick=quick, skip_steps=skip,
+                         preop_in_air="registration" not in skip,
                          compare_open_loop=compare_open_loop,
                          overrides=tuple(sorted((overrides or {}).items())),
                          weakened_limits=weakened_limits)
@@ -328,7 +296,7 @@ def simulate_procedure(scenario: Any, out: Path | None, *, quick: bool,
         clock = WallClock() if realtime else VirtualClock()
         monitor.stop = anyio.Event()
         world = SimWorld.from_scenario(scenario, clock.now_ns)
-        if "registration" in available and "registration" not in skip:
+        if "registration" not in skip:
             preop_world(world, monitor)
         monitor.truth_probe = lambda: world.ascan_truth[-1] if world.ascan_truth else None
         # The judge keeps the nominal threshold, so a weakened supervisor is caught.
@@ -579,7 +547,7 @@ def print_summary(s: dict[str, Any]) -> None:
     rows = []
     for step, state in s["steps"].items():
         fig = s["step_figures"].get(step, {})
-        reason = fig.get("reason", "") or s["missing_algorithms"].get(step, "")
+        reason = fig.get("reason", "")
         rows.append([step, state, reason or _step_line(step, fig)])
     print_table(f"capsule-actors run (seed {s['seed']}): {s['phase']}",
                 ("step", "state", "figures / reason"), rows)

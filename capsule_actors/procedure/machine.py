@@ -8,9 +8,10 @@ Steps, in order::
 Any state can go to ``aborted`` (safety fault, a failed step, operator
 abort). A ``retract`` from the supervisor pauses the procedure; when the
 supervisor reports the condition clear the interrupted step starts again
-(at most :data:`MAX_STEP_ATTEMPTS` times). A step whose algorithm is not
-available, or whose prerequisite was skipped, is marked ``skipped`` (with the
-reason) and never faked.
+(at most :data:`MAX_STEP_ATTEMPTS` times). A step skipped on request, or
+whose prerequisite was skipped, is marked ``skipped`` (with the reason) and
+never faked; every step's code is part of the install (a missing module is an
+install error, never a skipped step).
 
 This module also defines the procedure's messages (frozen msgspec Structs,
 like :mod:`capsule_actors.messages`): motion requests to the controller,
@@ -19,6 +20,7 @@ fit requests to the calibrator / modeller, and the procedure's status.
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass, replace
 from typing import ClassVar
 
@@ -75,10 +77,9 @@ class ProcedureState:
         return self.steps[STEPS.index(step)]
 
 
-def initial_state(available: set[str] | frozenset[str],
-                  skip: set[str] | frozenset[str] = frozenset()) -> ProcedureState:
-    """All steps pending, except those without an algorithm (or asked to skip)."""
-    unknown = (set(available) | set(skip)) - set(STEPS)
+def initial_state(skip: set[str] | frozenset[str] = frozenset()) -> ProcedureState:
+    """All steps pending, except those asked to skip."""
+    unknown = set(skip) - set(STEPS)
     if unknown:
         raise ValueError(f"unknown steps: {sorted(unknown)}")
     steps, reasons = [], []
@@ -86,9 +87,6 @@ def initial_state(available: set[str] | frozenset[str],
         if step in skip:
             steps.append("skipped")
             reasons.append("skipped on request")
-        elif step not in available:
-            steps.append("skipped")
-            reasons.append("algorithm not available")
         else:
             steps.append("pending")
             reasons.append("")
@@ -173,14 +171,22 @@ def operator(state: ProcedureState, command: str) -> ProcedureState:
 # ------------------------------------------------------------------ messages
 
 
+class MotionMode(enum.StrEnum):
+    """``MotionRequest.mode`` (the wire carries the value string)."""
+
+    MOVE = "move"  # to the joint target at speed_fraction of the limits, then "arrived"
+    FOLLOW = "follow"  # play the trajectory, the PI distance loop on d3 if distance_control
+    STOP = "stop"
+
+
 class MotionRequest(Message, frozen=True):
     """Procedure -> controller.
 
-    ``mode``: "move" (go to the joint target at ``speed_fraction`` of the joint
-    speed limits, then report "arrived"), "hold" (stay), "follow" (play the
-    joint trajectory ``trajectory`` = float64 (k, 5) rows ``t_s, theta1, theta2,
-    d3, theta4`` as feed-forward, with the PI distance loop on d3 when
-    ``distance_control``), or "stop".
+    ``mode``: a :class:`MotionMode`: "move" (go to the joint target at
+    ``speed_fraction`` of the joint speed limits, then report "arrived"),
+    "follow" (play the joint trajectory ``trajectory`` = float64 (k, 5) rows
+    ``t_s, theta1, theta2, d3, theta4`` as feed-forward, with the PI distance
+    loop on d3 when ``distance_control``), or "stop".
     """
 
     schema_id: ClassVar[str] = "capsule_actors.procedure.MotionRequest"

@@ -142,15 +142,13 @@ class Service:
 
     def run(self) -> int:
         """Serve until shutdown; 0 after a clean shutdown."""
-        from capsule_actors.commands.run import available_steps, realtime_interpreter
-        from capsule_actors.runtime.clock import run_wall
-
         # Import every step's algorithms now: a first import inside a graph holds
         # the interpreter for seconds while the supervisor's deadlines run.
-        available_steps()
         import capsule_actors.actors.calibrator
         import capsule_actors.actors.modeler
         import capsule_actors.actors.procedure  # noqa: F401
+        from capsule_actors.commands.run import realtime_interpreter
+        from capsule_actors.runtime.clock import run_wall
 
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
         try:
@@ -406,7 +404,6 @@ class Service:
         raise CapsuleError(f"{self.runs_dir}: 100 recordings named {prefix}-{stamp}")
 
     async def _idle(self) -> None:
-        from capsule_actors.procedure.machine import STEPS
         from capsule_actors.wiring import Monitor, RunOptions
 
         problem = storage_problem(self.runs_dir, 0)
@@ -416,22 +413,20 @@ class Service:
             return
         monitor = Monitor()
         monitor.ascans_paused = True  # no probe work between procedures
-        options = RunOptions(seed=self.scenario.seed, available_steps=STEPS, preop_in_air=False,
+        options = RunOptions(seed=self.scenario.seed, preop_in_air=False,
                              operator_to_supervisor=True)
         await self._segment(self._new_path("idle"), options, monitor, procedure=False)
 
     async def _procedure(self, req: Request) -> None:
-        from capsule_actors.commands.run import available_steps
         from capsule_actors.wiring import Monitor, RunOptions, preop_world
 
-        steps, _missing = available_steps()
         skip = tuple(req.skip)
-        preop = "registration" in steps and "registration" not in skip
+        preop = "registration" not in skip
         monitor = Monitor()
         if preop:
             preop_world(self.world, monitor)
-        options = RunOptions(seed=self.scenario.seed, quick=req.quick, available_steps=steps,
-                             skip_steps=skip, preop_in_air=preop, operator_to_supervisor=True)
+        options = RunOptions(seed=self.scenario.seed, quick=req.quick, skip_steps=skip,
+                             preop_in_air=preop, operator_to_supervisor=True)
         self._pending_ops.insert(0, ("start", req.reason))
         n = self.lc.procedures
         try:
