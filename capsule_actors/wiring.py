@@ -551,3 +551,50 @@ def _monitor_driver(monitor: Monitor):
                 monitor.on_update(topic, msg)
     return run
 
+
+# ------------------------------------------------------------------ the graph as a table
+
+
+def graph_table(description: dict[str, Any]) -> str:
+    """The wired graph (``Graph.describe()``) as the Markdown table of docs/architecture.md
+    (a test holds the document to it): one row per topic, its message type, producer
+    and subscribers with their overflow policy; drivers are marked ``*``."""
+    drivers = description["drivers"]
+    consumers: dict[str, list[str]] = {}
+    for kind, table in (("", description["actors"]), ("*", drivers)):
+        for name, spec in table.items():
+            for topic, policy in spec["inputs"].items():
+                consumers.setdefault(topic, []).append(f"{name}{kind} ({policy})")
+    rows = ["| topic | type | producer | subscribers (overflow policy) |", "|---|---|---|---|"]
+    for topic, spec in description["topics"].items():
+        kind = spec["schema"].split("/")[0].rpartition(".")[2]
+        producer = spec["producer"]
+        if producer in description["timers"]:
+            producer = f"timer ({1e9 / description['timers'][producer]['period_ns']:g} Hz)"
+        elif producer in drivers:
+            producer += "*"
+        rows.append(f"| `{topic}` | {kind} | {producer} | "
+                    f"{', '.join(sorted(consumers.get(topic, []))) or '-'} |")
+    rows += ["", "| actor | inbox capacity | supervision |", "|---|---|---|"]
+    for name, spec in description["actors"].items():
+        sup = spec["supervision"]
+        how = sup["policy"]
+        if how == "restart":
+            how = (f"restart ({sup['max_restarts']}x, {sup['backoff_initial_s']:g}.."
+                   f"{sup['backoff_max_s']:g} s backoff)")
+        rows.append(f"| {name} | {spec['capacity']} | {how} |")
+    return "\n".join(rows) + "\n"
+
+
+def wired_graph_description() -> dict[str, Any]:
+    """``describe()`` of the batch run's graph on the built-in scenario (docs, tests)."""
+    from capsule_actors.drivers.sim.scenario import load_scenario
+    from capsule_actors.drivers.sim.world import SimWorld
+
+    scenario = load_scenario(None)
+    return build_graph(scenario, SimWorld.from_scenario(scenario, lambda: 0),
+                       RunOptions(seed=scenario.seed), Monitor()).describe()
+
+
+if __name__ == "__main__":  # python -m capsule_actors.wiring: the table for the docs
+    print(graph_table(wired_graph_description()), end="")

@@ -3,7 +3,7 @@
 The capsule model the scan is planned on is fitted to what the transpupillary
 OCT saw: on a lens-shaped bag (the pig) only a cap within ~2.4 mm of the
 posterior pole, and the single ellipsoid extrapolates badly beyond it (up to
-~1 mm too large at the periphery, measured; docs/architecture.md). A scan
+~1 mm too large at the periphery, measured; docs/measurements.md). A scan
 that reaches the periphery with no measurement nearby comes within ~0.4 mm
 of tissue. So:
 
