@@ -98,6 +98,11 @@ def test_recover_refuses_to_write_over_its_input_or_any_file(runtime_golden: Pat
     assert report.kept_messages == len(read_recording(src).messages)
 
 
+def _samples(path: Path) -> list:
+    """The messages on the test's channel (the writer adds its _rt/chain checkpoints)."""
+    return [m for m in read_recording(path).messages if m.topic == "sample"]
+
+
 def test_recorder_never_overwrites(tmp_path: Path) -> None:
     path = tmp_path / "exists.mcap"
     path.write_bytes(b"x")
@@ -137,7 +142,7 @@ def test_a_crashed_run_loses_only_what_followed_the_last_flush(tmp_path: Path) -
         return True
 
     _poll(finished, "the orphaned writer to finish the file")  # it saw EOF on its pipe
-    seqs = [m.sequence for m in read_recording(path).messages]
+    seqs = [m.sequence for m in read_recording(path).messages if m.topic == "sample"]
     assert seqs == list(range(600))
 
 
@@ -153,8 +158,9 @@ def test_killed_writer_leaves_a_recoverable_file(tmp_path: Path) -> None:
         snapshot = tmp_path / f"snap{time.monotonic_ns()}.mcap"
         try:
             shutil.copy(path, snapshot)
-            return recover_recording(snapshot, tmp_path / (snapshot.name + ".r")).kept_messages \
-                == 300
+            out = tmp_path / (snapshot.name + ".r")
+            recover_recording(snapshot, out)
+            return len(_samples(out)) == 300
         except (RecordingError, OSError):  # not created yet / nothing salvageable yet
             return False
 
@@ -167,7 +173,7 @@ def test_killed_writer_leaves_a_recoverable_file(tmp_path: Path) -> None:
     assert stats.writer_failed
     assert stats.dropped_messages == 100
     report = recover_recording(path, tmp_path / "out.mcap")
-    assert report.kept_messages == 300
+    assert len(_samples(tmp_path / "out.mcap")) == 300
     assert not report.had_footer
 
 
@@ -190,5 +196,5 @@ def test_full_buffer_with_drop_policy_counts_and_never_blocks(tmp_path: Path) ->
         os.kill(rec.writer_pid, signal.SIGCONT)
     stats = rec.close()
     assert not stats.writer_failed
-    kept = read_recording(path).messages
+    kept = _samples(path)
     assert len(kept) == stats.messages == total - stats.dropped_messages

@@ -10,6 +10,7 @@ import pytest
 
 from capsule_actors.cli import main
 from capsule_actors.runtime.reading import RecordedMessage, read_recording, write_recording
+from capsule_actors.runtime.replay import replay_recording
 
 
 def _cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
@@ -43,7 +44,8 @@ def test_golden_recording_verifies(capsys: pytest.CaptureFixture[str],
                                    runtime_golden: Path) -> None:
     code, out, err = _cli(capsys, "replay", str(runtime_golden), "--verify")
     assert (code, err) == (0, "")
-    assert "548 outputs identical" in out
+    assert "hash chains intact: all" in out
+    assert "549 outputs identical" in out
     assert "1 restarts re-enacted" in out
 
 
@@ -56,9 +58,13 @@ def test_one_flipped_output_byte_fails_naming_channel_seq_and_time(
     code, _out, err = _cli(capsys, "replay", str(bad), "--verify")
     assert code == 1
     assert err.count("\n") == 1
-    assert (f"channel {topic!r} sequence {old.sequence} at log time {old.log_time_ns} ns"
-            in err)
-    assert "bytes differ" in err
+    named = f"channel {topic!r} sequence {old.sequence} at log time {old.log_time_ns} ns"
+    assert named in err
+    assert "hash chain" in err  # the edit is caught before replay runs
+    # Replay alone (no chain check) diverges at the same output.
+    divergence = replay_recording(read_recording(bad)).divergence
+    assert divergence is not None
+    assert named in divergence.describe() and "bytes differ" in divergence.describe()
 
 
 def test_flipped_source_input_diverges_downstream(capsys: pytest.CaptureFixture[str],
@@ -68,8 +74,11 @@ def test_flipped_source_input_diverges_downstream(capsys: pytest.CaptureFixture[
     old = _rewrite(runtime_golden, bad, "sample", 10, field=b"value_m")
     code, _out, err = _cli(capsys, "replay", str(bad), "--verify")
     assert code == 1
-    assert "channel 'scaled' sequence 10" in err
+    assert "channel 'sample' sequence 10" in err  # the edited input itself is named
     assert old.sequence == 10
+    divergence = replay_recording(read_recording(bad)).divergence
+    assert divergence is not None
+    assert "channel 'scaled' sequence 10" in divergence.describe()
 
 
 def test_speed_paces_replay_in_recorded_time(runtime_golden: Path) -> None:

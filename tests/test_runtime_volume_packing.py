@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 from pathlib import Path
 
@@ -20,7 +21,7 @@ from capsule_actors.runtime._writer import (
     unpack_payload,
 )
 from capsule_actors.runtime.codec import bulk_field, decode, encode
-from capsule_actors.runtime.reading import Recording, read_recording, write_recording
+from capsule_actors.runtime.reading import read_recording, write_recording
 from capsule_actors.runtime.recorder import Recorder
 
 SHAPE = (41, 37, 129)  # not a multiple of 8 voxels: the bitmap's last byte is partial
@@ -95,14 +96,16 @@ def test_recorder_packs_volumes_and_reading_restores_the_bytes(tmp_path: Path) -
     rec.close()
     raw = sum(len(encode(v)) for v in vols)
     recording = read_recording(path)
-    assert [m.data for m in recording.messages] == [encode(v) for v in vols]
+    assert [m.data for m in recording.messages if m.topic == "volume"] == [encode(v) for v in vols]
+    assert recording.channels[channel].message_encoding == "x-capsule-nzpack-v1"
     assert path.stat().st_size < 0.45 * raw  # measured 0.41 (zstd of the plain payloads: 0.49)
     # A copy with plain payloads (as recover writes) on the same channel reads too.
     out = io.BytesIO()
     write_recording(recording, out)
     copy = tmp_path / "copy.mcap"
     copy.write_bytes(out.getvalue())
-    assert [m.data for m in read_recording(copy).messages] == [encode(v) for v in vols]
+    assert [m.data for m in read_recording(copy).messages
+            if m.topic == "volume"] == [encode(v) for v in vols]
 
 
 def test_a_damaged_packed_volume_is_a_bad_file(tmp_path: Path) -> None:
@@ -114,10 +117,9 @@ def test_a_damaged_packed_volume_is_a_bad_file(tmp_path: Path) -> None:
     packed = pack_span(vol, *span)
     assert packed is not None
     good = read_recording(_recorded(tmp_path / "a.mcap", vol))
-    bad = Recording(good.path, good.schemas, good.channels,
-                    [type(good.messages[0])(m.topic, m.channel_id, m.sequence, m.log_time_ns,
-                                            packed[:-3]) for m in good.messages],
-                    good.metadata, True)
+    bad = dataclasses.replace(good, messages=[
+        dataclasses.replace(m, data=packed[:-3]) if m.topic == "volume" else m
+        for m in good.messages])
     out = io.BytesIO()
     write_recording(bad, out)
     path = tmp_path / "bad.mcap"

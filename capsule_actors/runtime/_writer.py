@@ -13,6 +13,8 @@ summary and footer: ``capsule-actors recover`` salvages every complete chunk.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import signal
 import struct
@@ -32,6 +34,7 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
+    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
@@ -47,6 +50,10 @@ MAGIC = b"\x89MCAP0\r\n"
 # gets the zeros down to their entropy (measured: 2.9 instead of 3.6 bits a voxel).
 PACKING_KEY = "capsule_actors.packing"
 PACKING_NONZERO = "bytes-nonzero-bitmap-v1"
+# The message_encoding of such a channel (docs/runtime.md has the decoder): a payload
+# starting with PACK_MAGIC is packed, any other is plain MessagePack. Files written
+# before this said "msgpack" there.
+PACKED_MESSAGE_ENCODING = "x-capsule-nzpack-v1"
 # 0xc1 is never used by MessagePack, so a packed payload cannot be a plain message
 # (and a plain one, e.g. copied by recover, passes through unpack_payload as is).
 PACK_MAGIC = b"\xc1CAPK1"
@@ -54,6 +61,7 @@ _PACK_HEADER = struct.Struct("<IQI")  # bytes before the packed span, its length
 MIN_PACK_BYTES = 64 * 1024  # smaller tails are not worth it
 FRAME = struct.Struct("<BIQ")  # kind, meta length, data length
 K_START, K_SCHEMA, K_CHANNEL, K_METADATA, K_MESSAGES, K_FLUSH, K_FINISH = range(1, 8)
+ACK = struct.Struct("<Q")  # a FLUSH token, written back once its chunk is in the file
 CHUNK_LIMIT_BYTES = 4 * 1024 * 1024  # close a chunk early when this large
 MAX_FRAME_BYTES = 256 * 1024 * 1024
 ZSTD_LEVEL = 3
@@ -74,7 +82,14 @@ class _File:
 
 
 class McapChunkWriter:
-    """Chunked MCAP writer fed with ready-made Message records (no per-message work)."""
+    """Chunked MCAP writer fed with ready-made Message records.
+
+    Per message it does the work kept off the control loop: the channel's hash
+    chain (:func:`chain_step`), the chunk's MessageIndex entry, and packing of
+    bulk fields. Every chunk ends with a checkpoint message on
+    :data:`CHAIN_TOPIC` (each channel's chain values since the previous one);
+    :meth:`finish` writes every head in the :data:`CHAIN_END_METADATA` record.
+    """
 
     def __init__(self, stream: BinaryIO) -> None:
         self.out = _File(stream)
@@ -83,7 +98,7 @@ class McapChunkWriter:
         self.chunk_start_ns = 0
         self.chunk_end_ns = 0
         self.chunk_messages = 0
-        self.schemas: list[Schema] = []
+        self.schemas: dict[int, Schema] = {}
         self.channels: list[Channel] = []
         self.chunk_indexes: list[ChunkIndex] = []
         self.metadata_indexes: list[MetadataIndex] = []
@@ -91,6 +106,14 @@ class McapChunkWriter:
         self.message_count = 0
         self.start_ns = 0
         self.end_ns = 0
+        self.heads: dict[int, bytes] = {}
+        self.topics: dict[int, str] = {}
+        self.links: dict[int, list] = {}  # channel -> [first index, bytearray of digests]
+        self.index: dict[int, list[tuple[int, int]]] = defaultdict(list)  # this chunk's
+        self.packed: dict[int, str] = {}  # channel id -> bytes field packed
+        self.chain_channel = 0
+        self.meta_head = metadata_root()
+        self.meta_count = 0
 
     def start(self, library: str) -> None:
         self.out.write(MAGIC)
@@ -102,15 +125,26 @@ class McapChunkWriter:
         self.out.write(builder.end())
 
     def add_schema(self, schema: Schema) -> None:
-        self.schemas.append(schema)
+        self.schemas[schema.id] = schema
         self._record(schema)
 
     def add_channel(self, channel: Channel) -> None:
+        schema = self.schemas[channel.schema_id]
         self.channels.append(channel)
+        self.topics[channel.id] = channel.topic
+        self.heads[channel.id] = channel_root(channel, schema)
+        if channel.topic == CHAIN_TOPIC:
+            self.chain_channel = channel.id
+        packing = channel.metadata.get(PACKING_KEY, "")
+        if packing.startswith(PACKING_NONZERO + ":"):
+            self.packed[channel.id] = packing.partition(":")[2]
         self._record(channel)
 
-    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+    def add_metadata(self, name: str, data: dict[str, str], chained: bool = True) -> None:
         self.close_chunk()
+        if chained:
+            self.meta_head = metadata_step(self.meta_head, name, data)
+            self.meta_count += 1
         offset = self.out.offset
         builder = RecordBuilder()
         Metadata(name=name, metadata=data).write(builder)
@@ -124,20 +158,72 @@ class McapChunkWriter:
         if self.chunk_messages == 0:
             self.chunk_start_ns = meta["start"]
         self.chunk_end_ns = max(self.chunk_end_ns, meta["end"])
-        self.chunk_messages += meta["n"]
-        self.chunk += records
         if self.message_count == 0:
             self.start_ns = meta["start"]
-        self.message_count += meta["n"]
         self.end_ns = max(self.end_ns, meta["end"])
-        for channel_id, count in meta["counts"].items():
-            self.counts[int(channel_id)] += count
+        repack = bool(self.packed) and any(int(c) in self.packed for c in meta["counts"])
+        n = self._chain_records(records, repack)
+        self.chunk_messages += n
+        self.message_count += n
         if len(self.chunk) >= CHUNK_LIMIT_BYTES:
             self.close_chunk()
+
+    def _chain_records(self, records: bytes, repack: bool) -> int:
+        """Chain, index (and pack) each record of a batch into the chunk; count them."""
+        view = memoryview(records)
+        base = len(self.chunk)
+        if not repack:
+            self.chunk += records
+        heads, counts, links, index = self.heads, self.counts, self.links, self.index
+        at, n = 0, 0
+        while at < len(records):
+            _op, length, cid, seq, log_ns, pub_ns = _RECORD_HEADER.unpack_from(records, at)
+            end = at + 9 + length
+            data = view[at + _RECORD_HEADER.size:end]
+            head = chain_step(heads[cid], seq, log_ns, pub_ns, data)
+            heads[cid] = head
+            link = links.get(cid)
+            if link is None:
+                link = links[cid] = [counts[cid], bytearray()]
+            link[1] += head[:DIGEST_BYTES]
+            counts[cid] += 1
+            if repack:
+                index[cid].append((log_ns, len(self.chunk)))
+                field = self.packed.get(cid)
+                payload = data if field is None else _pack_message(bytes(data), field)
+                self.chunk += _RECORD_HEADER.pack(_op, length - len(data) + len(payload), cid,
+                                                  seq, log_ns, pub_ns)
+                self.chunk += payload
+            else:
+                index[cid].append((log_ns, base + at))
+            at = end
+            n += 1
+        assert at == len(records), (at, len(records))
+        return n
+
+    def _checkpoint(self) -> None:
+        """Append this chunk's checkpoint on the chain channel (chained like any message)."""
+        cid = self.chain_channel
+        if not cid:
+            return  # a stream without the chain channel (old recorder): no checkpoints
+        links = [{"topic": self.topics[c], "first": first, "digests": bytes(digests)}
+                 for c, (first, digests) in sorted(self.links.items())]
+        seq = self.counts[cid]
+        # Field order of records.ChainCheckpoint (msgspec puts kw_only base fields last).
+        payload = _ENCODER.encode({"seq": seq, "links": links, "metadata_count": self.meta_count,
+                                   "metadata_head": self.meta_head,
+                                   "stamp_ns": self.chunk_end_ns})
+        self.links = {}
+        header = _RECORD_HEADER.pack(0x05, _MESSAGE_FIXED + len(payload), cid, seq,
+                                     self.chunk_end_ns, self.chunk_end_ns)
+        self._chain_records(header + payload, repack=False)
+        self.chunk_messages += 1
+        self.message_count += 1
 
     def close_chunk(self) -> None:
         if self.chunk_messages == 0:
             return
+        self._checkpoint()
         data = bytes(self.chunk)
         compressed = self.compressor.compress(data)
         chunk = Chunk(compression="zstd", data=compressed,
@@ -147,20 +233,34 @@ class McapChunkWriter:
         builder = RecordBuilder()
         chunk.write(builder)
         raw = builder.end()
+        chunk_offset = self.out.offset
+        self.out.write(raw)
+        offsets: dict[int, int] = {}
+        index_start = self.out.offset
+        for cid, entries in sorted(self.index.items()):
+            offsets[cid] = self.out.offset
+            self._record(MessageIndex(channel_id=cid, records=sorted(entries)))
         self.chunk_indexes.append(ChunkIndex(
             message_start_time=self.chunk_start_ns, message_end_time=self.chunk_end_ns,
-            chunk_start_offset=self.out.offset, chunk_length=len(raw),
-            message_index_offsets={}, message_index_length=0, compression="zstd",
-            compressed_size=len(compressed), uncompressed_size=len(data)))
-        self.out.write(raw)
+            chunk_start_offset=chunk_offset, chunk_length=len(raw),
+            message_index_offsets=offsets, message_index_length=self.out.offset - index_start,
+            compression="zstd", compressed_size=len(compressed), uncompressed_size=len(data)))
         self.chunk = bytearray()
+        self.index = defaultdict(list)
         self.chunk_messages = 0
         self.chunk_end_ns = 0
         self.out.stream.flush()
 
     def finish(self) -> None:
-        """Close the chunk, write DataEnd, the summary section and the footer."""
+        """Close the chunk; write the chain heads, DataEnd, the summary and the footer."""
         self.close_chunk()
+        if self.chain_channel:
+            heads = {self.topics[c]: [self.counts[c], self.heads[c].hex()]
+                     for c in sorted(self.topics)}
+            self.add_metadata(CHAIN_END_METADATA, {
+                "version": CHAIN_VERSION, "channels": json.dumps(heads, sort_keys=True),
+                "metadata": json.dumps([self.meta_count, self.meta_head.hex()])},
+                chained=False)
         self._record(DataEnd(data_section_crc=self.out.crc))
         summary_start = self.out.offset
         summary = RecordBuilder()
@@ -178,8 +278,8 @@ class McapChunkWriter:
             channel_count=len(self.channels), attachment_count=0,
             metadata_count=len(self.metadata_indexes), chunk_count=len(self.chunk_indexes),
             message_start_time=self.start_ns, message_end_time=self.end_ns,
-            channel_message_counts=dict(self.counts))
-        group(Opcode.SCHEMA, self.schemas)
+            channel_message_counts={c: n for c, n in self.counts.items() if n})
+        group(Opcode.SCHEMA, list(self.schemas.values()))
         group(Opcode.CHANNEL, self.channels)
         group(Opcode.STATISTICS, [stats])
         group(Opcode.CHUNK_INDEX, self.chunk_indexes)
@@ -196,6 +296,47 @@ class McapChunkWriter:
                             summary_crc=crc))
         self.out.write(MAGIC)
         self.out.stream.flush()
+
+
+# --- the hash chain (see docs/runtime.md, "What a recording proves") ----------------
+CHAIN_TOPIC = "_rt/chain"
+CHAIN_END_METADATA = "capsule_actors.chain_end"
+CHAIN_VERSION = "1"
+DIGEST_BYTES = 8  # a checkpoint keeps this much of each message's chain value
+_CHAIN_DOMAIN = b"capsule-actors/chain/v1\x00"
+_CHAIN_TAIL = struct.Struct("<IQQQ")  # sequence, log time, publish time, payload length
+_MESSAGE_FIXED = 2 + 4 + 8 + 8
+
+
+def _field(data: bytes | str) -> bytes:
+    raw = data.encode() if isinstance(data, str) else data
+    return struct.pack("<Q", len(raw)) + raw
+
+
+def channel_root(channel: Channel, schema: Schema) -> bytes:
+    """h_0 of a channel: SHA-256 over its Channel record's fields and its Schema's."""
+    parts = (channel.topic, channel.message_encoding,
+             json.dumps(dict(channel.metadata), sort_keys=True),
+             schema.name, schema.encoding, schema.data)
+    return hashlib.sha256(_CHAIN_DOMAIN + b"channel" + b"".join(map(_field, parts))).digest()
+
+
+def chain_step(head: bytes, seq: int, log_ns: int, pub_ns: int, data: bytes | memoryview) -> bytes:
+    """h_i = SHA-256(h_{i-1} || sequence || log time || publish time || length || payload)."""
+    h = hashlib.sha256(head)
+    h.update(_CHAIN_TAIL.pack(seq, log_ns, pub_ns, len(data)))
+    h.update(data)
+    return h.digest()
+
+
+def metadata_root() -> bytes:
+    return hashlib.sha256(_CHAIN_DOMAIN + b"metadata").digest()
+
+
+def metadata_step(head: bytes, name: str, data: dict[str, str]) -> bytes:
+    """The metadata chain: SHA-256(previous || name || its key/values as sorted JSON)."""
+    return hashlib.sha256(head + _field(name)
+                          + _field(json.dumps(dict(data), sort_keys=True))).digest()
 
 
 def pack_span(data: bytes, start: int, length: int) -> bytes | None:
@@ -326,11 +467,14 @@ def _read_exact(stream: BinaryIO, n: int) -> bytes | None:
     return data
 
 
-def serve(inp: BinaryIO, out: BinaryIO) -> int:
-    """Apply frames from ``inp`` until FINISH or EOF; always finish the file."""
+def serve(inp: BinaryIO, out: BinaryIO, ack_fd: int | None = None) -> int:
+    """Apply frames from ``inp`` until FINISH or EOF; always finish the file.
+
+    With ``ack_fd``, each FLUSH's token is written back (8 bytes) once its chunk
+    is in the file: the recorder bounds what a crash can lose by those acks.
+    """
     writer = McapChunkWriter(out)
     decoder = msgspec.msgpack.Decoder()
-    packed: dict[int, str] = {}  # channel id -> bytes field packed by pack_tail
     started = False
     while True:
         header = _read_exact(inp, FRAME.size)
@@ -353,16 +497,17 @@ def serve(inp: BinaryIO, out: BinaryIO) -> int:
             writer.add_channel(Channel(id=meta["id"], topic=meta["topic"],
                                        message_encoding=meta["message_encoding"],
                                        schema_id=meta["schema_id"], metadata=meta["metadata"]))
-            if meta["metadata"].get(PACKING_KEY, "").startswith(PACKING_NONZERO + ":"):
-                packed[meta["id"]] = meta["metadata"][PACKING_KEY].partition(":")[2]
         elif kind == K_METADATA:
             writer.add_metadata(meta["name"], meta["data"])
         elif kind == K_MESSAGES:
-            if packed and any(int(c) in packed for c in meta["counts"]):
-                data = pack_records(data, packed)
             writer.add_messages(meta, data)
         elif kind == K_FLUSH:
             writer.close_chunk()
+            if ack_fd is not None and meta:
+                try:
+                    os.write(ack_fd, ACK.pack(meta["token"]))
+                except OSError:  # the parent is gone: keep writing, finish the file
+                    ack_fd = None
         elif kind == K_FINISH:
             break
         else:
@@ -373,16 +518,19 @@ def serve(inp: BinaryIO, out: BinaryIO) -> int:
 
 
 def main(argv: list[str]) -> int:
-    assert len(argv) in (1, 3), "usage: python -P _writer.py OUT.mcap [--nice N]"
+    usage = "usage: python -P _writer.py OUT.mcap [--nice N] [--ack-fd FD]"
     # The recorder starts us with these blocked; ignoring them too means a stray
     # SIGINT to the process group never tears the file (the parent finishes it).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    if len(argv) == 3:
-        assert argv[1] == "--nice", argv
-        os.nice(int(argv[2]))  # live runs: the control loop gets the CPU first
+    assert len(argv) % 2 == 1, usage
+    options = dict(zip(argv[1::2], argv[2::2], strict=True))
+    assert set(options) <= {"--nice", "--ack-fd"}, usage
+    if "--nice" in options:
+        os.nice(int(options["--nice"]))  # live runs: the control loop gets the CPU first
+    ack_fd = int(options["--ack-fd"]) if "--ack-fd" in options else None
     with open(argv[0], "xb") as out:
-        return serve(sys.stdin.buffer, out)
+        return serve(sys.stdin.buffer, out, ack_fd)
 
 
 if __name__ == "__main__":

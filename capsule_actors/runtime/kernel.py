@@ -32,7 +32,12 @@ from capsule_actors.runtime.clock import Clock, VirtualClock, WallClock, run_vir
 from capsule_actors.runtime.codec import bulk_field, encode
 from capsule_actors.runtime.graph import Actor, Graph, GraphError, OverflowSpec, resolve_factory
 from capsule_actors.runtime.offload import run_heavy
-from capsule_actors.runtime.recorder import WRITER_NICE_LIVE, Recorder, RecorderStats
+from capsule_actors.runtime.recorder import (
+    FLUSH_INTERVAL_S,
+    WRITER_NICE_LIVE,
+    Recorder,
+    RecorderStats,
+)
 from capsule_actors.runtime.records import (
     CONSUMED_TOPIC_PREFIX,
     DROP_TOPIC,
@@ -563,7 +568,8 @@ def run_metadata(graph: Graph, clock: Clock, start_ns: int) -> dict[str, str]:
 
 async def run_graph(graph: Graph, *, duration_s: float | None, record: str | Path | None = None,
                     clock: Clock | None = None, recorder_full_policy: str | None = None,
-                    flush_interval_s: float = 0.1, stop: anyio.Event | None = None,
+                    flush_interval_s: float = FLUSH_INTERVAL_S,
+                    stop: anyio.Event | None = None,
                     stop_on_signals: bool = False, tap: Tap | None = None,
                     end_metadata: Callable[[], dict[str, dict[str, str]]] | None = None
                     ) -> RunResult:

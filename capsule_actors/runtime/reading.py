@@ -11,6 +11,7 @@ import json
 import os
 import stat
 import struct
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,7 +19,7 @@ from typing import Any
 
 import zstandard
 from mcap.exceptions import EndOfFile, McapError
-from mcap.records import Channel, Footer, Metadata, Schema
+from mcap.records import Channel, DataEnd, Footer, Metadata, Schema
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -46,6 +47,7 @@ class RecordedMessage:
     sequence: int
     log_time_ns: int
     data: bytes
+    publish_time_ns: int = 0
 
 
 @dataclass
@@ -57,6 +59,7 @@ class Recording:
     channels: dict[int, Channel] = field(default_factory=dict)
     messages: list[RecordedMessage] = field(default_factory=list)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    metadata_records: list[tuple[str, dict[str, str]]] = field(default_factory=list)  # in order
     has_footer: bool = False
 
     def schema_of(self, topic: str) -> str:
@@ -106,6 +109,7 @@ class _Collector:
 
     def __init__(self, rec: Recording) -> None:
         self.rec = rec
+        self.in_summary = False  # after DataEnd: summary records repeat the data section's
 
     def _unpacked(self, channel: Channel, record: McapMessage) -> bytes:
         """The message's original bytes on a channel the writer packs (V-scans)."""
@@ -119,14 +123,36 @@ class _Collector:
             raise RecordingError(f"{self.rec.path}: channel {channel.topic!r} sequence "
                                  f"{record.sequence}: {exc}") from exc
 
+    def _summary_copy(self, record: Schema | Channel) -> None:
+        """A summary Schema/Channel must equal the data section's (which replay uses)."""
+        rec = self.rec
+        table: dict[int, Any] = rec.schemas if isinstance(record, Schema) else rec.channels
+        kind = type(record).__name__
+        known = table.get(record.id)
+        if known is None:
+            raise RecordingError(f"{self.rec.path}: summary {kind} record {record.id} is not in "
+                                 "the data section")
+        if known != record:
+            raise RecordingError(f"{self.rec.path}: summary {kind} record {record.id} differs "
+                                 "from the data section's (a damaged or edited file)")
+
     def add(self, record: Any) -> None:
         rec = self.rec
-        if isinstance(record, Schema):
+        if isinstance(record, DataEnd):
+            self.in_summary = True
+        elif self.in_summary and isinstance(record, Schema | Channel):
+            self._summary_copy(record)
+        elif isinstance(record, Schema):
+            if rec.schemas.get(record.id, record) != record:
+                raise RecordingError(f"{rec.path}: schema {record.id} recorded twice, differently")
             rec.schemas[record.id] = record
         elif isinstance(record, Channel):
             if record.schema_id not in rec.schemas:
                 raise RecordingError(f"{rec.path}: channel {record.topic!r} names unknown "
                                      f"schema {record.schema_id}")
+            if rec.channels.get(record.id, record) != record:
+                raise RecordingError(f"{rec.path}: channel {record.id} recorded twice, "
+                                     "differently")
             rec.channels[record.id] = record
         elif isinstance(record, McapMessage):
             channel = rec.channels.get(record.channel_id)
@@ -136,9 +162,12 @@ class _Collector:
             if PACKING_KEY in channel.metadata:
                 data = self._unpacked(channel, record)
             rec.messages.append(RecordedMessage(channel.topic, record.channel_id,
-                                                record.sequence, record.log_time, data))
+                                                record.sequence, record.log_time, data,
+                                                record.publish_time))
         elif isinstance(record, Metadata):
-            rec.metadata[record.name] = dict(record.metadata)
+            data = dict(record.metadata)  # one object: an edit through either view shows
+            rec.metadata[record.name] = data
+            rec.metadata_records.append((record.name, data))
         elif isinstance(record, Footer):
             rec.has_footer = True
 
@@ -162,9 +191,34 @@ def read_recording(path: str | Path) -> Recording:
                                  "try 'capsule-actors recover'") from exc
         except _PARSE_ERRORS as exc:
             raise RecordingError(f"{path}: corrupt or not MCAP: {_one_line(exc)}") from exc
-    if not rec.has_footer:
-        raise RecordingError(f"{path}: truncated (no footer)")
+        if not rec.has_footer:
+            raise RecordingError(f"{path}: truncated (no footer)")
+        check_summary_crc(stream, path)
     return rec
+
+
+_FOOTER_TAIL = struct.Struct("<BQQQI8s")  # opcode, length, summary start, offsets, crc, magic
+
+
+def check_summary_crc(stream: Any, path: str | Path) -> None:
+    """The footer's summary CRC against the summary bytes (the mcap library skips it)."""
+    stream.seek(0, os.SEEK_END)
+    size = stream.tell()
+    if size < _FOOTER_TAIL.size:
+        raise RecordingError(f"{path}: truncated (no footer)")
+    stream.seek(size - _FOOTER_TAIL.size)
+    _op, _len, summary_start, _offsets, crc, _magic = _FOOTER_TAIL.unpack(
+        stream.read(_FOOTER_TAIL.size))
+    if crc == 0 or summary_start == 0:
+        return  # the writer computed none (allowed by the format)
+    crc_end = size - _FOOTER_TAIL.size + 1 + 8 + 8 + 8  # the CRC covers up to its own field
+    if not 0 < summary_start < crc_end:
+        raise RecordingError(f"{path}: footer summary offset {summary_start} is outside the file")
+    stream.seek(summary_start)
+    actual = zlib.crc32(stream.read(crc_end - summary_start))
+    if actual != crc:
+        raise RecordingError(f"{path}: summary CRC mismatch (footer {crc:#010x}, summary bytes "
+                             f"{actual:#010x}): a damaged or edited summary section")
 
 
 @dataclass(frozen=True)
@@ -233,13 +287,13 @@ def write_recording(rec: Recording, out: Any,
     channel_ids = {cid: writer.register_channel(c.topic, c.message_encoding,
                                                 schema_ids[c.schema_id], dict(c.metadata))
                    for cid, c in sorted(rec.channels.items())}
-    for name, data in rec.metadata.items():
+    for name, data in rec.metadata_records or rec.metadata.items():
         writer.add_metadata(name, data)
     for name, data in (extra_metadata or {}).items():
         writer.add_metadata(name, data)
     for msg in rec.messages:
         writer.add_message(channel_ids[msg.channel_id], msg.log_time_ns, msg.data,
-                           msg.log_time_ns, msg.sequence)
+                           msg.publish_time_ns, msg.sequence)
     writer.finish()
 
 

@@ -44,6 +44,7 @@ from capsule_actors.runtime.codec import (
     json_schema,
     schema_name,
 )
+from capsule_actors.runtime.records import CHAIN_TOPIC, ChainCheckpoint
 
 if TYPE_CHECKING:
     from capsule_actors.runtime.clock import Clock
@@ -52,7 +53,12 @@ if TYPE_CHECKING:
 _MESSAGE_HEADER = struct.Struct("<BQHIQQ")
 _MESSAGE_FIXED_BYTES = 2 + 4 + 8 + 8
 _OPCODE_MESSAGE = 0x05
-FLUSH_INTERVAL_S = 0.1  # the crash-loss bound the issue asks for
+# Each flush tick closes a chunk and (lossless "block" policy) waits until the
+# writer has the previous tick's chunk in the file: a crash loses at most the
+# last two intervals of clock time, CRASH_LOSS_BOUND_S.
+FLUSH_INTERVAL_S = 0.04
+CRASH_LOSS_BOUND_S = 0.1
+assert 2 * FLUSH_INTERVAL_S < CRASH_LOSS_BOUND_S
 BATCH_BYTES = 256 * 1024  # hand-off size between ticks: ~2k A-scans, ~4 ms of pipe time
 # A full V-scan (201 x 201 x 1024 uint8) is one 41.4 MB message: room for three, so
 # a live run never drops one (or the small messages behind it) while the previous
@@ -67,6 +73,7 @@ WRITER_EXIT_TIMEOUT_S = 60.0
 STALL_POLL_S = 0.1
 STALL_POLLS_MAX = 300  # 30 s without the writer taking a byte: give it up as dead
 MAX_CHANNELS = 65_535  # MCAP channel ids are u16
+assert CHAIN_TOPIC == _writer.CHAIN_TOPIC
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 assert BATCH_BYTES < BUFFER_LIMIT_BYTES
 assert BATCH_BYTES < _writer.MAX_FRAME_BYTES
@@ -90,6 +97,7 @@ class RecorderStats:
     max_pending_bytes: int = 0
     writer_failed: bool = False
     writer_exit_code: int | None = None
+    ack_waits: int = 0  # flush ticks that waited for the writer's previous chunk
 
 
 class _Pending:
@@ -177,20 +185,27 @@ class Recorder:
         # (end of frame in queued bytes, messages in it) for frames not fully sent yet
         self._unsent: deque[tuple[int, int]] = deque()
         self._closed = False
+        self._flush_token = 0  # FLUSH frames sent
+        self._acked = 0  # highest FLUSH token the writer has in the file
         # Run the writer as a script (-P: no script dir on sys.path): it then
         # imports only mcap/zstandard/msgspec, not this package, and starts fast.
         assert 0 <= writer_nice <= 19, writer_nice
         nice = ["--nice", str(writer_nice)] if writer_nice else []
+        ack_read, ack_write = os.pipe()
         # SIGINT/SIGTERM are for the main process, which stops the graph and
         # finishes the file: the writer starts with them blocked (and ignores them),
         # so Ctrl-C to the terminal's process group cannot tear the file.
         old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-P", _writer.__file__, str(self.path), *nice],
-                stdin=subprocess.PIPE, bufsize=0)
+                [sys.executable, "-P", _writer.__file__, str(self.path), *nice,
+                 "--ack-fd", str(ack_write)],
+                stdin=subprocess.PIPE, bufsize=0, pass_fds=(ack_write,))
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
+            os.close(ack_write)
+        self._ack_fd = ack_read
+        os.set_blocking(ack_read, False)
         assert self._proc.stdin is not None
         self._fd = self._proc.stdin.fileno()
         with contextlib.suppress(OSError, AttributeError):
@@ -199,6 +214,7 @@ class Recorder:
             fcntl.fcntl(self._fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)  # type: ignore[attr-defined]
         os.set_blocking(self._fd, False)
         self._frame(_writer.K_START, {"library": "capsule-actors recorder"})
+        self.add_channel(CHAIN_TOPIC, ChainCheckpoint)  # the writer fills it
 
     # ------------------------------------------------------------- set-up
 
@@ -218,10 +234,12 @@ class Recorder:
         self._counts.append(0)
         metadata = dict(metadata or {})
         field = bulk_field(msg_type)
+        encoding = MESSAGE_ENCODING
         if field is not None:  # the writer packs this field (read_recording restores it)
             metadata[_writer.PACKING_KEY] = f"{_writer.PACKING_NONZERO}:{field}"
+            encoding = _writer.PACKED_MESSAGE_ENCODING  # not MessagePack on the wire
         self._frame(_writer.K_CHANNEL, {"id": channel_id, "topic": topic,
-                                        "message_encoding": MESSAGE_ENCODING,
+                                        "message_encoding": encoding,
                                         "schema_id": schema_id, "metadata": metadata})
         return channel_id
 
@@ -270,17 +288,59 @@ class Recorder:
         if self._n:
             self._send_batch()
         if close_chunk:
-            self._frame(_writer.K_FLUSH, None)
+            self._flush_token += 1
+            self._frame(_writer.K_FLUSH, {"token": self._flush_token})
         self._pump()
+        self._read_acks()
 
     async def run_flusher(self, clock: Clock) -> None:
-        """Task body: flush every ``flush_interval_s`` of ``clock`` time until cancelled."""
+        """Task body: flush every ``flush_interval_s`` of ``clock`` time until cancelled.
+
+        With the lossless policy each tick then waits (the loop stalls, clock
+        time does not pass on the virtual clock) until the previous tick's chunk
+        is in the file, which bounds a crash's loss by time, not bytes.
+        """
         interval_ns = round(self.flush_interval_s * 1e9)
         next_ns = clock.now_ns() + interval_ns
         while True:
             await clock.sleep_until(next_ns)
             self.flush()
+            if self.full_policy == "block":
+                self.wait_written(self._flush_token - 1)
             next_ns += interval_ns
+
+    def wait_written(self, token: int) -> None:
+        """Block until the writer acknowledged FLUSH ``token`` (its chunk is in the file)."""
+        stalled_polls = 0
+        while self._acked < token and not self.stats.writer_failed:
+            before = (self._acked, len(self._pending))
+            wants_write = [self._fd] if self._pending else []
+            readable, writable, _ = select.select([self._ack_fd], wants_write, [], STALL_POLL_S)
+            if writable:
+                self._pump()
+            if readable:
+                self._read_acks()
+            if (self._acked, len(self._pending)) != before:
+                stalled_polls = 0
+                continue
+            stalled_polls += 1
+            if stalled_polls >= STALL_POLLS_MAX:
+                self._writer_died()
+        self.stats.ack_waits += 1
+
+    def _read_acks(self) -> None:
+        """Take the writer's acks that have arrived (never blocks)."""
+        while True:
+            try:
+                raw = os.read(self._ack_fd, 64 * _writer.ACK.size)
+            except BlockingIOError:
+                return
+            except OSError:
+                return
+            if not raw:
+                return  # the writer closed its end (exited)
+            assert len(raw) % _writer.ACK.size == 0, len(raw)  # 8-byte writes are atomic
+            self._acked = max(self._acked, _writer.ACK.unpack_from(raw, len(raw) - 8)[0])
 
     async def run_drainer(self) -> None:
         """Task body (wall clock): keep the pipe fed between flush ticks until cancelled.
@@ -317,6 +377,8 @@ class Recorder:
             self.stats.writer_exit_code = self._proc.wait()
         if self.stats.writer_exit_code != 0:
             self.stats.writer_failed = True
+        with contextlib.suppress(OSError):
+            os.close(self._ack_fd)
         return self.stats
 
     @property

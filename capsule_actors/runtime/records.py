@@ -8,12 +8,15 @@ from __future__ import annotations
 
 from typing import ClassVar
 
+import msgspec
+
 from capsule_actors.messages import Message
 
 RUNTIME_TOPIC_PREFIX = "_rt/"
 CONSUMED_TOPIC_PREFIX = "_rt/consumed/"  # + actor name; one channel per actor
 DROP_TOPIC = "_rt/drops"
 SUPERVISION_TOPIC = "_rt/supervision"
+CHAIN_TOPIC = "_rt/chain"  # hash-chain checkpoints, one per chunk (written by the writer)
 
 
 class Tick(Message, frozen=True):
@@ -71,3 +74,34 @@ class SupervisionEvent(Message, frozen=True):
     attempt: int
     backoff_s: float
     error: str
+
+
+class ChainLink(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """One channel's part of a :class:`ChainCheckpoint`.
+
+    ``first`` is the channel index (0-based, in file order) of the first message
+    this link covers; ``digests`` holds the first 8 bytes of the chain value
+    after each covered message, in order (the last is the channel's head, cut
+    to 64 bits; the end record has the full heads).
+    """
+
+    topic: str
+    first: int
+    digests: bytes
+
+
+class ChainCheckpoint(Message, frozen=True):
+    """Written by the recorder's writer at the end of every chunk, on ``_rt/chain``.
+
+    ``stamp_ns`` is the chunk's last log time; ``seq`` counts checkpoints from 0;
+    ``links`` cover every channel's messages since the previous checkpoint (this
+    channel's own previous checkpoint included); ``metadata_count`` and
+    ``metadata_head`` state the metadata chain so far. See docs/runtime.md.
+    """
+
+    schema_id: ClassVar[str] = "capsule_actors.runtime.records.ChainCheckpoint"
+
+    seq: int
+    links: list[ChainLink]
+    metadata_count: int
+    metadata_head: bytes

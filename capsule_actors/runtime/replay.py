@@ -20,8 +20,10 @@ from typing import Any
 
 from capsule_actors.errors import DecodeError, RecordingError, VerificationFailed
 from capsule_actors.messages import Message
+from capsule_actors.runtime import integrity
 from capsule_actors.runtime.codec import decode, encode, type_from_schema_name
 from capsule_actors.runtime.graph import Actor, RecordableFactory, resolve_recorded_factory
+from capsule_actors.runtime.integrity import ChainReport
 from capsule_actors.runtime.kernel import _Topic, collect_outputs
 from capsule_actors.runtime.reading import (
     RECOVERED_METADATA,
@@ -60,6 +62,7 @@ class ReplayReport:
     outputs_compared: dict[str, int] = field(default_factory=dict)
     restarts: dict[str, int] = field(default_factory=dict)
     divergence: Divergence | None = None
+    chain: ChainReport | None = None  # with check_chain: what the hash chains cover
 
     @property
     def ok(self) -> bool:
@@ -143,7 +146,8 @@ def verify_recording(path: str | Path, *, speed: float | None = None,
                      sleep: Callable[[float], None] = time.sleep,
                      monotonic: Callable[[], float] = time.monotonic,
                      factories: Iterable[Callable[..., Actor]] = ()) -> ReplayReport:
-    """Replay and compare; raise :class:`VerificationFailed` on the first divergence.
+    """Check the hash chains, replay and compare; :class:`VerificationFailed` on the first
+    edited input (:func:`~capsule_actors.runtime.integrity.check_chain`) or divergence.
 
     ``speed`` paces the replay at ``speed`` x recorded time (None: as fast as
     possible). ``factories``: actor factories of the calling program that the
@@ -153,7 +157,7 @@ def verify_recording(path: str | Path, *, speed: float | None = None,
     if speed is not None and not speed > 0:
         raise ValueError(f"speed must be > 0, got {speed}")
     report = replay_recording(read_recording(path), speed=speed, sleep=sleep,
-                              monotonic=monotonic, factories=factories)
+                              monotonic=monotonic, factories=factories, check_chain=True)
     if report.divergence is not None:
         raise VerificationFailed(report.divergence.describe())
     return report
@@ -162,23 +166,26 @@ def verify_recording(path: str | Path, *, speed: float | None = None,
 def replay_recording(rec: Recording, *, speed: float | None = None,
                      sleep: Callable[[float], None] = time.sleep,
                      monotonic: Callable[[], float] = time.monotonic,
-                     factories: Iterable[Callable[..., Actor]] = ()) -> ReplayReport:
+                     factories: Iterable[Callable[..., Actor]] = (),
+                     check_chain: bool = False) -> ReplayReport:
     """Replay every actor of ``rec``; the report carries the earliest divergence, if any.
 
     Every recorded factory and config is checked (:func:`_checked_factories`)
-    before any message is read or any actor built.
+    before any message is read or any actor built; then, with ``check_chain``,
+    the file's hash chains (raises :class:`VerificationFailed` if they break).
     """
     graph = rec.graph()
     actors_spec = graph.get("actors")
     if not isinstance(actors_spec, dict):
         raise RecordingError(f"{rec.path}: graph metadata has no actors")
     checked = _checked_factories(actors_spec, tuple(factories))
+    chain = integrity.check_chain(rec) if check_chain else None
     by_topic = _index_by_topic(rec)
     types = {ch.topic: type_from_schema_name(rec.schemas[ch.schema_id].name)
              for ch in rec.channels.values()}
     recovered = RECOVERED_METADATA in rec.metadata
     replays, queues = _build_replays(rec, actors_spec, types, recovered, checked)
-    report = ReplayReport()
+    report = ReplayReport(chain=chain)
     start_wall = monotonic()
     first_ns: int | None = None
     for stamp_ns, _idx, name, c, log_time_ns in _merged(queues):
