@@ -7,10 +7,12 @@ from pathlib import Path
 from capsule_actors.runtime import simulate
 from capsule_actors.runtime.demo import GOLDEN_DURATION_S, build_demo_graph, write_golden
 from capsule_actors.runtime.reading import read_recording
+from capsule_actors.runtime.records import CHAIN_TOPIC
 
 
-def _log(path: Path) -> list[tuple[str, int, int, bytes]]:
-    return [(m.topic, m.sequence, m.log_time_ns, m.data) for m in read_recording(path).messages]
+def _log(path: Path, skip: str = "") -> list[tuple[str, int, int, bytes]]:
+    return [(m.topic, m.sequence, m.log_time_ns, m.data) for m in read_recording(path).messages
+            if m.topic != skip]
 
 
 def test_same_seed_gives_byte_identical_message_logs_and_files(tmp_path: Path) -> None:
@@ -37,6 +39,9 @@ def test_another_seed_gives_other_samples(tmp_path: Path) -> None:
 def test_golden_recording_is_reproduced_by_the_current_code(tmp_path: Path,
                                                             runtime_golden: Path) -> None:
     write_golden(str(tmp_path / "again.mcap"))
-    assert _log(tmp_path / "again.mcap") == _log(runtime_golden)
+    # The _rt/chain checkpoints also chain the run metadata, which names the git
+    # revision: compare everything else (same-revision files match byte for byte above).
+    assert _log(tmp_path / "again.mcap", skip=CHAIN_TOPIC) == _log(runtime_golden,
+                                                                    skip=CHAIN_TOPIC)
     assert GOLDEN_DURATION_S == 5.0
     assert runtime_golden.stat().st_size < 200_000

@@ -151,6 +151,11 @@ def test_bad_files_give_one_line_and_exit_2(capsys: pytest.CaptureFixture[str],
     if command == "recover" and kind in ("truncated", "corrupt"):
         assert code == 0  # salvageable: recover is for exactly these
         return
+    if command == "info" and kind == "corrupt":
+        # info answers from the summary section and reads no chunk; replay checks them
+        assert code == 0
+        assert "read from the summary section" in _out
+        return
     assert code == 2
     assert err.count("\n") == 1
     assert err.startswith(f"capsule-actors {command}: error: ")

@@ -148,3 +148,29 @@ def test_a_recording_from_before_the_chain_still_opens_replays_and_verifies(
     out = capsys.readouterr().out
     assert "no hash chain" in out
     assert "548 outputs identical" in out
+
+
+def test_info_reads_the_summary_and_falls_back_to_a_scan(
+        fresh: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from mcap.writer import Writer
+
+    from capsule_actors.commands.info import _scanned, summarize
+
+    from_summary = summarize(str(fresh))
+    assert from_summary["source"] == "summary section"
+    scanned = _scanned(str(fresh))
+    assert {**from_summary, "source": ""} == {**scanned, "source": ""}
+    rec = read_recording(fresh)
+    bare = tmp_path / "no-summary.mcap"
+    with open(bare, "wb") as out:  # a valid MCAP whose summary has no statistics
+        writer = Writer(out, use_statistics=False, repeat_channels=False, repeat_schemas=False,
+                        index_types=__import__("mcap.writer").writer.IndexType.NONE)
+        writer.start()
+        sid = writer.register_schema("s", "jsonschema", b"{}")
+        cid = writer.register_channel("/x", "msgpack", sid)
+        for m in rec.messages[:10]:
+            writer.add_message(cid, m.log_time_ns, m.data, m.log_time_ns)
+        writer.finish()
+    assert main(["info", str(bare)]) == 0
+    out = capsys.readouterr().out
+    assert "10 messages" in out and "read from the scan" in out

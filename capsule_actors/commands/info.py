@@ -20,7 +20,21 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def summarize(path: str) -> dict[str, Any]:
-    """The info of a recording as a JSON-able dict (validated read)."""
+    """The info of a recording as a JSON-able dict.
+
+    From the summary section when the file has one (its CRC checked; only the
+    chunks holding ``_rt/drops`` messages are read), else from a validated scan
+    of the whole file; ``"source"`` says which.
+    """
+    from capsule_actors.runtime.reading import summary_info
+
+    info = summary_info(path)
+    if info is None:
+        info = _scanned(path)
+    return info
+
+
+def _scanned(path: str) -> dict[str, Any]:
     from capsule_actors.runtime.codec import decode
     from capsule_actors.runtime.reading import read_recording
     from capsule_actors.runtime.records import DROP_TOPIC, SUPERVISION_TOPIC, Drop
@@ -42,6 +56,7 @@ def summarize(path: str) -> dict[str, Any]:
     end = max((m.log_time_ns for m in rec.messages), default=0)
     return {
         "file": str(path),
+        "source": "scan (the file has no summary section)",
         "messages": len(rec.messages),
         "start_ns": start, "end_ns": end, "duration_s": (end - start) / 1e9,
         "channels": [{"id": cid, "topic": ch.topic,
@@ -67,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     if emit_json(args, schema_name("info"), info):
         return 0
     print(f"{info['file']}: {info['messages']} messages over {info['duration_s']:.3f} s "
-          f"({info['start_ns']} .. {info['end_ns']} ns)")
+          f"({info['start_ns']} .. {info['end_ns']} ns); read from the {info['source']}")
     print("channels:")
     for ch in info["channels"]:
         producer = ch["metadata"].get("producer") or ch["metadata"].get("actor", "")

@@ -221,6 +221,62 @@ def check_summary_crc(stream: Any, path: str | Path) -> None:
                              f"{actual:#010x}): a damaged or edited summary section")
 
 
+def summary_info(path: str | Path) -> dict[str, Any] | None:
+    """What ``capsule-actors info`` shows, from the summary section; None if there is none.
+
+    Reads the footer, the summary (its CRC checked) and the metadata records
+    it indexes; of the data, only chunks that hold ``_rt/drops`` messages
+    (found through the message indexes, or every chunk of an older file
+    without them, and only when the statistics count any drop).
+    """
+    from mcap.reader import SeekingReader
+
+    from capsule_actors.runtime.codec import decode
+    from capsule_actors.runtime.records import DROP_TOPIC, SUPERVISION_TOPIC, Drop
+
+    with _open(path) as stream:
+        try:
+            reader = SeekingReader(stream, validate_crcs=True)
+            summary = reader.get_summary()
+        except (*_PARSE_ERRORS, OSError, EndOfFile):
+            return None  # no readable footer: the scan says what is wrong
+        if summary is None or summary.statistics is None:
+            return None
+        check_summary_crc(stream, path)
+        try:
+            stats = summary.statistics
+            counts = stats.channel_message_counts
+            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+            by_topic = {ch.topic: cid for cid, ch in summary.channels.items()}
+            drops: dict[str, int] = {}
+            if counts.get(by_topic.get(DROP_TOPIC, -1), 0):
+                for _s, _c, message in reader.iter_messages(topics=[DROP_TOPIC]):
+                    drop = decode(Drop, message.data)
+                    assert isinstance(drop, Drop)
+                    key = f"{drop.topic}->{drop.subscriber} ({drop.policy})"
+                    drops[key] = drops.get(key, 0) + 1
+        except _PARSE_ERRORS as exc:
+            raise RecordingError(f"{path}: corrupt or not MCAP: {_one_line(exc)}") from exc
+    start, end = stats.message_start_time, stats.message_end_time
+    schemas = summary.schemas
+    return {
+        "file": str(path),
+        "source": "summary section",
+        "messages": stats.message_count,
+        "start_ns": start, "end_ns": end, "duration_s": (end - start) / 1e9,
+        "channels": [{"id": cid, "topic": ch.topic,
+                      "schema": schemas[ch.schema_id].name if ch.schema_id in schemas else "",
+                      "message_encoding": ch.message_encoding,
+                      "metadata": dict(ch.metadata), "messages": counts.get(cid, 0)}
+                     for cid, ch in sorted(summary.channels.items())],
+        "schemas": [{"id": sid, "name": s.name, "encoding": s.encoding, "bytes": len(s.data)}
+                    for sid, s in sorted(schemas.items())],
+        "drops": drops, "drops_total": sum(drops.values()),
+        "supervision_events": counts.get(by_topic.get(SUPERVISION_TOPIC, -1), 0),
+        "metadata": metadata,
+    }
+
+
 @dataclass(frozen=True)
 class RecoverReport:
     kept_messages: int
