@@ -12,7 +12,7 @@ import argparse
 
 from capsule_actors.cli import import_optional
 
-TARGETS: tuple[str, ...] = ("runtime", "plan", "control", "serve", "sim", "faults")
+TARGETS: tuple[str, ...] = ("runtime", "plan", "control", "serve", "sim", "faults", "info")
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
