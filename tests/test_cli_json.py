@@ -56,6 +56,12 @@ def test_json_out_writes_the_same_document_and_keeps_the_human_output(
     assert "already exists" in capsys.readouterr().err
 
 
+def test_bench_info_json(capsys: pytest.CaptureFixture[str]) -> None:
+    doc = _json(["bench", "info", str(GOLDEN), "--scan"], capsys)
+    assert doc["source"] == "summary section"
+    assert_documented(doc)
+
+
 def test_bench_runtime_json(capsys: pytest.CaptureFixture[str]) -> None:
     doc = _json(["bench", "runtime", "--messages", "100", "--repeats", "1", "--live-pairs", "1"],
                 capsys)
@@ -88,7 +94,7 @@ def test_key_patterns() -> None:
 def test_every_schema_in_the_docs_has_a_command() -> None:
     expected = {"run", "info", "events", "faults", "scenario", "plan", "reproduce",
                 "bench.runtime", "bench.plan", "bench.control", "bench.serve", "bench.sim",
-                "bench.faults", "ctl", "ctl.event"}
+                "bench.faults", "bench.info", "ctl", "ctl.event"}
     assert {s.removeprefix("capsule-actors.").removesuffix("/1") for s in documented()} == expected
 
 

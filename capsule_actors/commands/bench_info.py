@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 TARGET_SUMMARY_S = 1.0  # issue #12: info on the full default run's recording
@@ -11,12 +10,14 @@ REPEATS = 3
 
 
 def add_target(subparsers: argparse._SubParsersAction) -> None:
+    from capsule_actors.commands._output import add_json_options
+
     parser = subparsers.add_parser(
         "info", help="time 'info FILE' from the summary section (and, with --scan, the scan)")
     parser.add_argument("file", help="MCAP recording")
     parser.add_argument("--scan", action="store_true",
                         help="also time the full validated scan (the fallback)")
-    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    add_json_options(parser, "the figures")
     parser.set_defaults(func=run)
 
 
@@ -32,8 +33,10 @@ def _best_of(fn, path: str) -> tuple[float, dict]:  # type: ignore[no-untyped-de
 def run(args: argparse.Namespace) -> int:
     import os
 
+    from capsule_actors.commands._output import check_json_out, emit_json, schema_name
     from capsule_actors.commands.info import _scanned, summarize
 
+    check_json_out(args)
     figures: dict[str, object] = {"file": args.file, "bytes": os.path.getsize(args.file)}
     summary_s, info = _best_of(summarize, args.file)
     figures.update({"source": info["source"], "messages": info["messages"],
@@ -41,8 +44,7 @@ def run(args: argparse.Namespace) -> int:
     if args.scan:
         scan_s, _ = _best_of(_scanned, args.file)
         figures["scan_s"] = scan_s
-    if args.json:
-        print(json.dumps(figures, indent=2))
+    if emit_json(args, schema_name("bench.info"), figures):
         return 0
     print(f"{args.file}: {figures['bytes']} bytes, {info['messages']} messages")
     print(f"  info from the {info['source']}: {summary_s:.3f} s (best of {REPEATS}; "
