@@ -176,3 +176,4 @@ def test_a_local_cluster_campaign_resumes_to_the_same_table(tmp_path: Path) -> N
     assert all(r["verify_exit"] == 0 for r in kept)
     # Resuming with other settings would mix two campaigns in one table.
     assert _campaign("--runs", "2", "--out", str(part), "--resume", *REDUCED, "--seed", "9") == 2
+

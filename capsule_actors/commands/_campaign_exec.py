@@ -69,15 +69,15 @@ def spec_from_args(args: Any) -> dict[str, Any]:
 
 
 def _user_table(path: str) -> dict[str, Any]:
+    """The scenario file resolved (every key, defaults filled in), so that a case moves every
+    documented value, not only those the file names."""
     from capsule_actors.drivers.sim.scenario import ScenarioError, load_scenario
-    from capsule_actors.drivers.tomlfile import read_toml_file
 
     try:
-        load_scenario(path)  # every check the run will make, up front
+        scenario = load_scenario(path)
     except ScenarioError as exc:
         raise BadInput(f"--scenario: {exc}") from None
-    return read_toml_file(Path(path), where=path, max_bytes=MAX_SPEC_BYTES, kind="a scenario",
-                          error=BadInput, missing="no such scenario file")
+    return scenario.to_dict()
 
 
 def new_campaign_dir(out: Path, spec: dict[str, Any], spec_file: str) -> None:
