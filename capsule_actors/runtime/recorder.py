@@ -296,16 +296,17 @@ class Recorder:
     async def run_flusher(self, clock: Clock) -> None:
         """Task body: flush every ``flush_interval_s`` of ``clock`` time until cancelled.
 
-        With the lossless policy each tick then waits (the loop stalls, clock
-        time does not pass on the virtual clock) until the previous tick's chunk
-        is in the file, which bounds a crash's loss by time, not bytes.
+        On the virtual clock with the lossless policy each tick then waits (the
+        loop stalls, clock time does not pass) until the previous tick's chunk is
+        in the file, which bounds a crash's loss by clock time, not bytes. On the
+        wall clock that wait would stall control (and the bench), so it is not made.
         """
         interval_ns = round(self.flush_interval_s * 1e9)
         next_ns = clock.now_ns() + interval_ns
         while True:
             await clock.sleep_until(next_ns)
             self.flush()
-            if self.full_policy == "block":
+            if self.full_policy == "block" and clock.virtual:
                 self.wait_written(self._flush_token - 1)
             next_ns += interval_ns
 
