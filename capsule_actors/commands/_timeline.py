@@ -200,12 +200,12 @@ def _truth_entries(rec: Recording, t0: int, end_ns: int) -> list[tuple[int, int,
         return ns, (1 << 62) + order, Event((ns - t0) / 1e9, "truth monitor", kind, text)
 
     out = [at(s["min_at_s"], 0, "truth:min",
-              f"true minimum {s['min_distance_um']:.0f} um ({s['min_part']} to "
+              f"true minimum {s['min_distance_um']:.0f} µm ({s['min_part']} to "
               f"{s['min_tissue']})")]
     for k, span in enumerate(s.get("unnoticed_spans", [])):
         out.append(at(span["start_s"], k + 1, "truth:unnoticed",
-                      f"below {s['retract_threshold_um']:.0f} um with no interlock in force "
-                      f"until {span['end_s']:.2f} s (min {span['min_distance_um']:.0f} um)"))
+                      f"below {s['retract_threshold_um']:.0f} µm with no interlock in force "
+                      f"until {span['end_s']:.2f} s (min {span['min_distance_um']:.0f} µm)"))
     verdict = meta.get("verdict") or "safe"
     out.append((end_ns, 1 << 63, Event((end_ns - t0) / 1e9, "truth monitor", "truth:verdict",
                                        f"{verdict}; unnoticed unsafe "

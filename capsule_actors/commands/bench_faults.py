@@ -32,7 +32,8 @@ def add_target(subparsers: argparse._SubParsersAction) -> None:
     from capsule_actors.commands._output import add_json_options
 
     parser = subparsers.add_parser(
-        "faults", help="fault kind x procedure step matrix on the phantom and the pig")
+        "faults", help="fault kind x procedure step matrix on the phantom and the pig",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenario", action="append", default=None, metavar="FILE",
                         help="scenario TOML, repeatable ('phantom': the built-in; "
                              "default: phantom and the pig)")
@@ -164,7 +165,7 @@ def _min_after_um(truth: dict, at_s: float) -> float | None:
 
 def print_table(rows: list[dict[str, Any]], wall_s: float) -> None:
     header = ("scenario", "step", "kind", "at s", "first reaction", "outcome",
-              "true min after um", "unnoticed s", "safe")
+              "true min after µm", "unnoticed s", "safe")
     lines = [header]
     for r in rows:
         lines.append((Path(r["scenario"]).stem, r["step"], r["kind"],

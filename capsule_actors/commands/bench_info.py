@@ -13,7 +13,8 @@ def add_target(subparsers: argparse._SubParsersAction) -> None:
     from capsule_actors.commands._output import add_json_options
 
     parser = subparsers.add_parser(
-        "info", help="time 'info FILE' from the summary section (and, with --scan, the scan)")
+        "info", help="time 'info FILE' from the summary section (and, with --scan, the scan)",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("file", help="MCAP recording")
     parser.add_argument("--scan", action="store_true",
                         help="also time the full validated scan (the fallback)")

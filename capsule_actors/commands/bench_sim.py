@@ -54,7 +54,8 @@ def add_target(subparsers: argparse._SubParsersAction) -> None:
     from capsule_actors.commands._output import add_json_options
 
     parser = subparsers.add_parser(
-        "sim", help="simulated procedure and replay: x real time per component")
+        "sim", help="simulated procedure and replay: x real time per component",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenario", default=None, help="scenario TOML (default: phantom)")
     parser.add_argument("--seed", type=int, default=3, help="run seed (default 3)")
     parser.add_argument("--full", action="store_true",

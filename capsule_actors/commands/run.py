@@ -600,9 +600,9 @@ def print_summary(s: dict[str, Any]) -> None:
 def _truth_line(truth: dict[str, Any]) -> str:
     if not truth.get("samples"):
         return "truth monitor      n/a"
-    return (f"truth monitor      true minimum {truth['min_distance_um']:.0f} um "
+    return (f"truth monitor      true minimum {truth['min_distance_um']:.0f} µm "
             f"({truth['min_part']} to {truth['min_tissue']} at {truth['min_at_s']:.1f} s); "
-            f"below {truth['retract_threshold_um']:.0f} um {truth['below_threshold_s']:.2f} s, "
+            f"below {truth['retract_threshold_um']:.0f} µm {truth['below_threshold_s']:.2f} s, "
             f"unnoticed {truth['unnoticed_unsafe_s']:.2f} s ({truth['samples']} samples, "
             f"every {truth['sample_period_ms']:g} ms)")
 
