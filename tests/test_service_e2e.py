@@ -279,9 +279,10 @@ def _verify_all(runs: Path, procedures: int) -> None:
         assert report.ok
         assert len(report.consumed) == 8, (f, report)
     if idle_failures:
-        # Known bug (#14, seen in CI at acef4bb): an idle segment closed at shutdown
-        # can end between a recorded consumption and its output. Procedure files
-        # must verify; this reports the idle-segment race until it is fixed.
+        # Seen once in CI at acef4bb (#14): an idle segment stopped while the
+        # procedure's offloaded handler ran kept the consumption without its output.
+        # The kernel now shields that handler; if this still shows, the race has
+        # another cause. Procedure files must verify regardless.
         pytest.xfail("idle segment does not verify: " + "; ".join(idle_failures))
 
 

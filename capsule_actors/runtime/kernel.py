@@ -435,8 +435,11 @@ class _Kernel:
                     Consumed(stamp_ns=now_ns, seq=cseq, topic=topic.name, topic_seq=topic_seq)))
             try:
                 if offload:  # live only: a worker thread; same outputs, the loop keeps running
-                    outputs = await run_heavy(collect_outputs, state.name, state.instance,
-                                              state.outputs, msg, now_ns, virtual=False)
+                    # Shielded: a consumption already recorded must get its outputs
+                    # recorded too, or a run stopped meanwhile does not replay.
+                    with anyio.CancelScope(shield=True):
+                        outputs = await run_heavy(collect_outputs, state.name, state.instance,
+                                                  state.outputs, msg, now_ns, virtual=False)
                 else:
                     outputs = collect_outputs(state.name, state.instance, state.outputs, msg,
                                               now_ns)
