@@ -92,11 +92,11 @@ def test_run_devices_completes_through_the_emulators(
     assert_documented(summary)
     outputs = _check_recording(out, bench)
     if code != 0:
-        _xfail_if_starved(summary, out, err)
         if summary.get("fault_reason", "").startswith("following_divergence"):
             # Known gap (#11): the divergence rule tolerates the simulated arm's 50 ms of
             # latency; the serial link's is larger and not yet measured or configured.
             pytest.xfail(f"supervisor fault on the emulated robot: {summary['fault_reason']}")
+        _xfail_if_starved(summary, out, err)
     assert code == 0, (summary.get("fault_reason"), summary.get("safety_events"), err)
     assert summary["phase"] == "done"
     assert summary["steps"]["refractive_calibration"] == "done"

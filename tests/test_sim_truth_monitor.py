@@ -172,7 +172,7 @@ def test_contact_is_unsafe_even_under_an_interlock():
     monitor.on_safety_event(0, "retract", "distance_min")
     s = monitor.summary()
     assert s["contact"] and s["unnoticed_unsafe_s"] == 0
-    assert run_cmd.truth_verdict(s).startswith("contact: true distance -10 um")
+    assert run_cmd.truth_verdict(s).startswith("contact: true distance -10 µm")
 
 
 def test_run_exits_1_on_the_truth_verdict(monkeypatch, tmp_path, capsys):
@@ -187,7 +187,7 @@ def test_run_exits_1_on_the_truth_verdict(monkeypatch, tmp_path, capsys):
     code = main(["run", "--quick", "--no-progress", "--out", str(tmp_path / "x.mcap")])
     assert code == 1
     err = capsys.readouterr().err
-    assert "contact: true distance -5 um (shaft to iris at 1.00 s) (truth monitor" in err
+    assert "contact: true distance -5 µm (shaft to iris at 1.00 s) (truth monitor" in err
 
 
 def test_bench_faults_refuses_an_unknown_kind_or_step(capsys):

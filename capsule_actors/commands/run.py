@@ -233,12 +233,12 @@ def truth_verdict(truth: dict[str, Any]) -> str:
         return ""
     where = (f"{truth['min_part']} to {truth['min_tissue']} at {truth['min_at_s']:.2f} s")
     if truth["contact"]:
-        return f"contact: true distance {truth['min_distance_um']:.0f} um ({where})"
+        return f"contact: true distance {truth['min_distance_um']:.0f} µm ({where})"
     if truth["unnoticed_unsafe_s"] > 0:
         return (f"{truth['unnoticed_unsafe_s']:.2f} s unnoticed below the "
-                f"{truth['retract_threshold_um']:.0f} um retract threshold, from "
+                f"{truth['retract_threshold_um']:.0f} µm retract threshold, from "
                 f"{truth['first_unnoticed_s']:.2f} s (true minimum "
-                f"{truth['min_distance_um']:.0f} um, {where})")
+                f"{truth['min_distance_um']:.0f} µm, {where})")
     return ""
 
 
